@@ -1,0 +1,1 @@
+//! Data sets: the domain-pair layout, builders for fonts and furniture.

@@ -1,0 +1,1 @@
+//! Meshes: OBJ, PLY, STL; area-uniform sampling.

@@ -1,0 +1,4 @@
+//! Reading and writing point clouds and meshes.
+
+pub mod ply;
+pub mod mesh;

@@ -1,0 +1,1 @@
+//! Pictures: point clouds to PNG, contact sheets, curves.
