@@ -1,0 +1,25 @@
+// Copies a block of columns between row-major matrices with the same number of rows:
+// dst[r, dst_off + c] = src[r, src_off + c] for c < len. Slice, zero-pad and concat
+// along the feature axis are all made of this.
+
+struct Params {
+    rows: u32,
+    src_cols: u32,
+    dst_cols: u32,
+    src_off: u32,
+    dst_off: u32,
+    len: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> src: array<f32>;
+@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+
+@compute @workgroup_size(256)
+fn copy_cols(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 256u;
+    if t >= p.rows * p.len { return; }
+    let r = t / p.len;
+    let c = t % p.len;
+    dst[r * p.dst_cols + p.dst_off + c] = src[r * p.src_cols + p.src_off + c];
+}

@@ -1,0 +1,97 @@
+//! Reverse-mode differentiation over the tape that tensors carry.
+//!
+//! `grad(loss, wrt, create_graph)` walks the recorded ops once, in reverse topological
+//! order, handing each op the gradient of its output and adding what it returns into
+//! its inputs' gradients. Gradients are dropped as soon as their op has consumed them.
+//! With `create_graph`, the backward ops are themselves recorded, so the returned
+//! gradients can be differentiated again.
+
+use crate::error::{EngineError, Result};
+use crate::ops::elementwise::add;
+use crate::tensor::{no_grad, Tensor};
+use std::collections::{HashMap, HashSet};
+
+/// Gradients of the scalar `loss` with respect to each of `wrt` (zeros where no path).
+pub fn grad(loss: &Tensor, wrt: &[&Tensor], create_graph: bool) -> Result<Vec<Tensor>> {
+    if loss.numel() != 1 {
+        return Err(EngineError::Shape {
+            op: "grad".into(),
+            msg: format!("loss must have one element, has shape {:?}", loss.shape()),
+        });
+    }
+    let seed = crate::ops::elementwise::full(loss.shape(), 1.0)?;
+    grad_with_seed(loss, &seed, wrt, create_graph)
+}
+
+/// Like [`grad`] for a tensor of any shape, with the output gradient given.
+pub fn grad_with_seed(out: &Tensor, seed: &Tensor, wrt: &[&Tensor], create_graph: bool) -> Result<Vec<Tensor>> {
+    let run = || -> Result<Vec<Tensor>> {
+        let order = topo_order(out);
+        let wanted: HashSet<u64> = wrt.iter().map(|t| t.id()).collect();
+        let mut grads: HashMap<u64, Tensor> = HashMap::new();
+        let mut found: HashMap<u64, Tensor> = HashMap::new();
+        grads.insert(out.id(), seed.clone());
+        for t in order.iter().rev() {
+            let Some(g) = grads.remove(&t.id()) else { continue };
+            if wanted.contains(&t.id()) {
+                found.insert(t.id(), g.clone());
+            }
+            let Some(node) = t.node() else { continue };
+            let input_grads = (node.backward)(t, &g)?;
+            for (input, ig) in node.inputs.iter().zip(input_grads) {
+                let Some(ig) = ig else { continue };
+                if !input.requires_grad() {
+                    continue;
+                }
+                if ig.shape() != input.shape() {
+                    return Err(EngineError::Shape {
+                        op: format!("backward of {}", node.op),
+                        msg: format!("gradient shape {:?} for input {:?}", ig.shape(), input.shape()),
+                    });
+                }
+                let sum = match grads.remove(&input.id()) {
+                    Some(prev) => add(&prev, &ig)?,
+                    None => ig,
+                };
+                grads.insert(input.id(), sum);
+            }
+        }
+        wrt.iter()
+            .map(|t| match found.remove(&t.id()) {
+                Some(g) => Ok(g),
+                None => Tensor::zeros(t.shape()),
+            })
+            .collect()
+    };
+    if create_graph {
+        run()
+    } else {
+        no_grad(run)
+    }
+}
+
+/// Tensors reachable from `out` through tracked inputs, inputs before their users.
+fn topo_order(out: &Tensor) -> Vec<Tensor> {
+    let mut order = Vec::new();
+    let mut seen = HashSet::new();
+    // Iterative DFS: deep graphs (long chains of elementwise ops) must not overflow the stack.
+    let mut stack: Vec<(Tensor, bool)> = vec![(out.clone(), false)];
+    while let Some((t, expanded)) = stack.pop() {
+        if expanded {
+            order.push(t);
+            continue;
+        }
+        if !seen.insert(t.id()) {
+            continue;
+        }
+        stack.push((t.clone(), true));
+        if let Some(node) = t.node() {
+            for i in &node.inputs {
+                if i.requires_grad() && !seen.contains(&i.id()) {
+                    stack.push((i.clone(), false));
+                }
+            }
+        }
+    }
+    order
+}

@@ -1,0 +1,473 @@
+//! The one wgpu device of the process: adapter choice, pipelines, buffer pool, batched
+//! command recording and error capture.
+//!
+//! Everything goes through [`gpu()`]. One device per process because lavapipe leaks
+//! when devices are created repeatedly; [`init`] chooses the adapter before first use.
+
+use crate::error::{EngineError, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// How to pick the adapter.
+#[derive(Debug, Clone, Default)]
+pub struct DeviceOptions {
+    /// Case-insensitive substring of the adapter name; `LOGAN_ADAPTER` when `None`.
+    pub adapter: Option<String>,
+}
+
+/// A compute kernel: one WGSL file and one entry point.
+#[derive(Debug, Clone, Copy)]
+pub struct Kernel {
+    pub name: &'static str,
+    pub source: &'static str,
+    pub entry: &'static str,
+}
+
+/// Declares a kernel from a file in `shaders/`.
+#[macro_export]
+macro_rules! kernel {
+    ($file:literal, $entry:literal) => {
+        $crate::device::Kernel {
+            name: concat!($file, "::", $entry),
+            source: include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $file)),
+            entry: $entry,
+        }
+    };
+}
+
+const PARAM_SLOT: u64 = 256;
+const PARAM_RING_SLOTS: u64 = 4096;
+/// Pending passes before we submit anyway, so huge graphs do not grow one encoder forever.
+const MAX_PENDING_PASSES: usize = 2048;
+
+struct Pending {
+    encoder: Option<wgpu::CommandEncoder>,
+    passes: usize,
+    param_slot: u64,
+    last_op: &'static str,
+}
+
+/// Counters for tests and benchmarks.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Stats {
+    pub buffers_created: u64,
+    pub bytes_live: u64,
+    pub bytes_peak: u64,
+    pub dispatches: u64,
+    pub submits: u64,
+}
+
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    modules: Mutex<HashMap<String, Arc<wgpu::ShaderModule>>>,
+    pool: Mutex<HashMap<(u64, bool), Vec<wgpu::Buffer>>>,
+    pending: Mutex<Pending>,
+    params: wgpu::Buffer,
+    errors: Arc<Mutex<Vec<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+    stats: Mutex<Stats>,
+}
+
+static GPU: OnceLock<std::result::Result<Gpu, EngineError>> = OnceLock::new();
+
+/// Creates the device with these options; later calls return the existing one.
+pub fn init(opts: &DeviceOptions) -> Result<&'static Gpu> {
+    GPU.get_or_init(|| Gpu::new(opts))
+        .as_ref()
+        .map_err(|e| e.clone())
+}
+
+/// The process's device (created with default options on first use).
+pub fn gpu() -> Result<&'static Gpu> {
+    init(&DeviceOptions::default())
+}
+
+const NO_ADAPTER: &str = "no GPU adapter found: install a Vulkan driver, or the CPU one with `apt-get install mesa-vulkan-drivers libvulkan1`";
+
+fn type_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// Names of all adapters wgpu can see, for `logan-gpu info` and error messages.
+pub fn list_adapters() -> Vec<wgpu::AdapterInfo> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+        .iter()
+        .map(|a| a.get_info())
+        .collect()
+}
+
+impl Gpu {
+    fn new(opts: &DeviceOptions) -> Result<Gpu> {
+        // lavapipe complains loudly without a valid runtime dir; give it a private one.
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            let dir = std::env::temp_dir().join(format!("logan-xdg-{}", std::process::id()));
+            if std::fs::create_dir_all(&dir).is_ok() {
+                #[cfg(unix)]
+                {
+                    use std::os::unix::fs::PermissionsExt;
+                    let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+                }
+                // SAFETY: called before any other thread of ours uses the environment.
+                unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+            }
+        }
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        if adapters.is_empty() {
+            return Err(EngineError::NoAdapter(NO_ADAPTER.into()));
+        }
+        let wanted = opts
+            .adapter
+            .clone()
+            .or_else(|| std::env::var("LOGAN_ADAPTER").ok())
+            .filter(|s| !s.is_empty());
+        if let Some(w) = &wanted {
+            let w = w.to_lowercase();
+            adapters.retain(|a| a.get_info().name.to_lowercase().contains(&w));
+            if adapters.is_empty() {
+                let names: Vec<String> = list_adapters().into_iter().map(|i| i.name).collect();
+                return Err(EngineError::NoAdapter(format!(
+                    "no adapter matches '{w}'; available: {}",
+                    names.join(", ")
+                )));
+            }
+        }
+        // Vulkan first among equals: it is the backend we test on.
+        adapters.sort_by_key(|a| {
+            let i = a.get_info();
+            (type_rank(i.device_type), i.backend != wgpu::Backend::Vulkan)
+        });
+        let adapter = adapters.remove(0);
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("logan"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| EngineError::NoAdapter(format!("could not open adapter '{}': {e}", info.name)))?;
+
+        let errors = Arc::new(Mutex::new(Vec::new()));
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap().push(e.to_string());
+        }));
+        let lost = Arc::new(Mutex::new(None));
+        let lost_sink = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            *lost_sink.lock().unwrap() = Some(format!("{reason:?}: {msg}"));
+        });
+        let params = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params-ring"),
+            size: PARAM_SLOT * PARAM_RING_SLOTS,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            pipelines: Mutex::new(HashMap::new()),
+            modules: Mutex::new(HashMap::new()),
+            pool: Mutex::new(HashMap::new()),
+            pending: Mutex::new(Pending { encoder: None, passes: 0, param_slot: 0, last_op: "" }),
+            params,
+            errors,
+            lost,
+            stats: Mutex::new(Stats::default()),
+        })
+    }
+
+    pub fn stats(&self) -> Stats {
+        *self.stats.lock().unwrap()
+    }
+
+    pub fn reset_peak(&self) {
+        let mut s = self.stats.lock().unwrap();
+        s.bytes_peak = s.bytes_live;
+    }
+
+    /// Largest buffer a kernel may bind.
+    pub fn max_binding(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+
+    /// Turns captured wgpu errors into one engine error naming the op that ran last.
+    pub fn check(&self) -> Result<()> {
+        if let Some(m) = self.lost.lock().unwrap().clone() {
+            return Err(EngineError::DeviceLost(m));
+        }
+        let mut errs = self.errors.lock().unwrap();
+        if let Some(first) = errs.first().cloned() {
+            errs.clear();
+            let op = self.pending.lock().unwrap().last_op;
+            return Err(EngineError::Device { op: op.to_string(), msg: first });
+        }
+        Ok(())
+    }
+
+    /// Takes a storage buffer of at least `bytes` from the pool, or creates one.
+    pub(crate) fn alloc(&self, bytes: u64, name: &str, readback: bool) -> Result<wgpu::Buffer> {
+        let size = bytes.max(4).div_ceil(256) * 256;
+        if !readback && bytes > self.max_binding() {
+            return Err(EngineError::TooLarge { tensor: name.into(), bytes, limit: self.max_binding() });
+        }
+        if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop()) {
+            self.account(size as i64, false);
+            return Ok(b);
+        }
+        let usage = if readback {
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST
+        } else {
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST
+        };
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(name),
+            size,
+            usage,
+            mapped_at_creation: false,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(EngineError::Device {
+                op: format!("allocating '{name}' ({bytes} bytes)"),
+                msg: format!("{e} (use a smaller batch or point count)"),
+            });
+        }
+        self.account(size as i64, true);
+        Ok(buf)
+    }
+
+    fn account(&self, delta: i64, created: bool) {
+        let mut s = self.stats.lock().unwrap();
+        s.bytes_live = (s.bytes_live as i64 + delta).max(0) as u64;
+        s.bytes_peak = s.bytes_peak.max(s.bytes_live);
+        if created {
+            s.buffers_created += 1;
+        }
+    }
+
+    /// Returns a buffer to the pool. Safe while recorded commands still use it: queue
+    /// order keeps later writers behind earlier readers.
+    pub(crate) fn release(&self, buf: wgpu::Buffer, readback: bool) {
+        let size = buf.size();
+        self.account(-(size as i64), false);
+        self.pool.lock().unwrap().entry((size, readback)).or_default().push(buf);
+    }
+
+    fn pipeline(&self, k: &Kernel, constants: &[(&str, f64)]) -> Arc<wgpu::ComputePipeline> {
+        let mut key = k.name.to_string();
+        for (n, v) in constants {
+            key.push_str(&format!("|{n}={v}"));
+        }
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return p.clone();
+        }
+        let file = k.name.split("::").next().unwrap_or(k.name);
+        let module = self
+            .modules
+            .lock()
+            .unwrap()
+            .entry(file.to_string())
+            .or_insert_with(|| {
+                Arc::new(self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(file),
+                    source: wgpu::ShaderSource::Wgsl(k.source.into()),
+                }))
+            })
+            .clone();
+        let p = Arc::new(self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(k.name),
+            layout: None,
+            module: &module,
+            entry_point: Some(k.entry),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        }));
+        self.pipelines.lock().unwrap().insert(key, p.clone());
+        p
+    }
+
+    /// Records one dispatch. Binding 0 is the uniform `params` (at most 64 words), the
+    /// others are `(binding, buffer)` pairs: exactly those the entry point uses.
+    /// Nothing runs until [`Gpu::flush`] or a read.
+    pub fn dispatch(
+        &self,
+        k: &Kernel,
+        constants: &[(&str, f64)],
+        params: &[u32],
+        buffers: &[(u32, &wgpu::Buffer)],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        if groups.contains(&0) {
+            return Ok(());
+        }
+        let max = self.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) {
+            return Err(EngineError::Device {
+                op: k.name.into(),
+                msg: format!("dispatch of {groups:?} workgroups exceeds the limit {max}"),
+            });
+        }
+        let pipeline = self.pipeline(k, constants);
+        let mut pending = self.pending.lock().unwrap();
+        if pending.param_slot >= PARAM_RING_SLOTS || pending.passes >= MAX_PENDING_PASSES {
+            self.submit_locked(&mut pending);
+        }
+        let offset = pending.param_slot * PARAM_SLOT;
+        pending.param_slot += 1;
+        let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
+        bytes[..params.len()].copy_from_slice(params);
+        self.queue.write_buffer(&self.params, offset, bytemuck::cast_slice(&bytes));
+        let layout = pipeline.get_bind_group_layout(0);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &self.params,
+                offset,
+                size: wgpu::BufferSize::new(PARAM_SLOT),
+            }),
+        }];
+        for (binding, b) in buffers {
+            entries.push(wgpu::BindGroupEntry { binding: *binding, resource: b.as_entire_binding() });
+        }
+        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(k.name),
+            layout: &layout,
+            entries: &entries,
+        });
+        let enc = pending.encoder.get_or_insert_with(|| {
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+        });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(k.name),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&pipeline);
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        }
+        pending.passes += 1;
+        pending.last_op = k.name;
+        self.stats.lock().unwrap().dispatches += 1;
+        Ok(())
+    }
+
+    /// Records a zero fill of a buffer.
+    pub(crate) fn clear(&self, buf: &wgpu::Buffer) {
+        let mut pending = self.pending.lock().unwrap();
+        let enc = pending.encoder.get_or_insert_with(|| {
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+        });
+        enc.clear_buffer(buf, 0, None);
+    }
+
+    /// Records a buffer-to-buffer copy.
+    pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
+        let mut pending = self.pending.lock().unwrap();
+        let enc = pending.encoder.get_or_insert_with(|| {
+            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+        });
+        enc.copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+    }
+
+    fn submit_locked(&self, pending: &mut Pending) {
+        if let Some(enc) = pending.encoder.take() {
+            self.queue.submit([enc.finish()]);
+            self.stats.lock().unwrap().submits += 1;
+        }
+        pending.passes = 0;
+        pending.param_slot = 0;
+    }
+
+    /// Submits everything recorded so far (does not wait).
+    pub fn flush(&self) {
+        let mut pending = self.pending.lock().unwrap();
+        self.submit_locked(&mut pending);
+    }
+
+    /// Submits and waits for the device to finish; reports captured errors.
+    pub fn sync(&self) -> Result<()> {
+        self.flush();
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| EngineError::DeviceLost(e.to_string()))?;
+        self.check()
+    }
+
+    /// Writes host data into a buffer, ordered after all work recorded so far.
+    pub(crate) fn upload(&self, buf: &wgpu::Buffer, data: &[u8]) {
+        // write_buffer lands before the *next* submit's commands, so recorded work that
+        // still reads this (pooled) buffer's old contents must be submitted first.
+        self.flush();
+        if !data.is_empty() {
+            self.queue.write_buffer(buf, 0, data);
+        }
+    }
+
+    /// Copies a buffer's first `bytes` back to the host (submits and waits).
+    pub(crate) fn download(&self, buf: &wgpu::Buffer, bytes: u64, name: &str) -> Result<Vec<u8>> {
+        if bytes == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.alloc(bytes, name, true)?;
+        self.copy(buf, &staging, bytes.div_ceil(4) * 4);
+        self.flush();
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, 0..bytes.div_ceil(4) * 4, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| EngineError::DeviceLost(e.to_string()))?;
+        self.check()?;
+        let mapped = rx
+            .recv()
+            .map_err(|e| EngineError::DeviceLost(e.to_string()))?
+            .map_err(|e| EngineError::Device { op: format!("reading '{name}'"), msg: e.to_string() })?;
+        let _ = mapped;
+        let out = {
+            let view = staging
+                .get_mapped_range(0..bytes.div_ceil(4) * 4)
+                .map_err(|e| EngineError::Device { op: format!("reading '{name}'"), msg: e.to_string() })?;
+            view[..bytes as usize].to_vec()
+        };
+        staging.unmap();
+        self.release(staging, true);
+        Ok(out)
+    }
+}
+
+/// Workgroup counts for `n` invocations of `wg` threads, split over x and y so no
+/// dimension passes the 65,535 limit. Shaders compute `i = gid.x + gid.y * nwg.x * wg`.
+pub fn grid(n: u64, wg: u32) -> [u32; 3] {
+    let groups = n.div_ceil(wg as u64);
+    if groups <= 65535 {
+        [groups as u32, 1, 1]
+    } else {
+        let y = groups.div_ceil(65535);
+        [groups.div_ceil(y) as u32, y as u32, 1]
+    }
+}

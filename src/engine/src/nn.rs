@@ -1,0 +1,136 @@
+//! Layers with parameters: the fully connected layer and batch norm, Xavier init.
+
+use crate::error::Result;
+use crate::ops::elementwise::{add_row, affine, mul, mul_row, rsqrt, sub_row};
+use crate::ops::matmul::linear;
+use crate::ops::reduce::mean_rows;
+use crate::tensor::{no_grad, Tensor};
+use rand::{Rng, SeedableRng};
+
+/// Xavier (Glorot) uniform values for a `[fan_in, fan_out]` weight, from a seed.
+pub fn xavier_uniform(fan_in: usize, fan_out: usize, rng: &mut impl Rng) -> Vec<f32> {
+    let limit = (6.0 / (fan_in + fan_out).max(1) as f64).sqrt() as f32;
+    (0..fan_in * fan_out).map(|_| rng.random_range(-limit..=limit)).collect()
+}
+
+/// A seeded RNG for parameter init, so the same seed gives the same network.
+pub fn init_rng(seed: u64) -> rand::rngs::StdRng {
+    rand::rngs::StdRng::seed_from_u64(seed)
+}
+
+/// A named parameter, for optimisers and checkpoints.
+#[derive(Clone, Debug)]
+pub struct Param {
+    pub name: String,
+    pub tensor: Tensor,
+}
+
+/// Fully connected layer y = x W + b, W `[in, out]` Xavier-initialised, b zero.
+pub struct Linear {
+    pub w: Tensor,
+    pub b: Tensor,
+    pub name: String,
+}
+
+impl Linear {
+    pub fn new(name: &str, fan_in: usize, fan_out: usize, rng: &mut impl Rng) -> Result<Linear> {
+        Ok(Linear {
+            w: Tensor::param(&xavier_uniform(fan_in, fan_out, rng), &[fan_in, fan_out])?,
+            b: Tensor::param(&vec![0.0; fan_out], &[fan_out])?,
+            name: name.to_string(),
+        })
+    }
+    pub fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        linear(x, &self.w, &self.b, relu)
+    }
+    pub fn params(&self) -> Vec<Param> {
+        vec![
+            Param { name: format!("{}.w", self.name), tensor: self.w.clone() },
+            Param { name: format!("{}.b", self.name), tensor: self.b.clone() },
+        ]
+    }
+}
+
+/// Batch norm over the rows of `[rows, features]`.
+///
+/// Training mode normalises with the batch's own mean and (biased) variance and updates
+/// running averages; inference mode uses the running averages. Built from differentiable
+/// ops, so its gradient can be differentiated again (needed inside the WGAN-GP critic).
+pub struct BatchNorm {
+    pub gamma: Tensor,
+    pub beta: Tensor,
+    pub running_mean: Tensor,
+    pub running_var: Tensor,
+    pub momentum: f32,
+    pub eps: f32,
+    pub name: String,
+}
+
+impl BatchNorm {
+    pub fn new(name: &str, features: usize) -> Result<BatchNorm> {
+        Ok(BatchNorm {
+            gamma: Tensor::param(&vec![1.0; features], &[features])?,
+            beta: Tensor::param(&vec![0.0; features], &[features])?,
+            running_mean: Tensor::from_f32(&vec![0.0; features], &[features])?,
+            running_var: Tensor::from_f32(&vec![1.0; features], &[features])?,
+            momentum: 0.01,
+            eps: 1e-5,
+            name: name.to_string(),
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, training: bool) -> Result<Tensor> {
+        if training {
+            self.forward_train(x, true)
+        } else {
+            let inv = no_grad(|| rsqrt(&affine(&self.running_var, 1.0, self.eps)?))?;
+            let xn = mul_row(&sub_row(x, &self.running_mean)?, &inv)?;
+            add_row(&mul_row(&xn, &self.gamma)?, &self.beta)
+        }
+    }
+
+    /// Batch statistics; `update` also moves the running averages toward them.
+    pub fn forward_train(&self, x: &Tensor, update: bool) -> Result<Tensor> {
+        let rows = x.dim(0);
+        let mean = mean_rows(x)?;
+        let xc = sub_row(x, &mean)?;
+        let var = mean_rows(&mul(&xc, &xc)?)?;
+        let inv = rsqrt(&affine(&var, 1.0, self.eps)?)?;
+        let y = add_row(&mul_row(&mul_row(&xc, &inv)?, &self.gamma)?, &self.beta)?;
+        if update {
+            no_grad(|| -> Result<()> {
+                let m = self.momentum;
+                let unbiased = rows as f32 / (rows.max(2) - 1) as f32;
+                let rm = crate::ops::add(&affine(&self.running_mean, 1.0 - m, 0.0)?, &affine(&mean.detach(), m, 0.0)?)?;
+                let rv = crate::ops::add(&affine(&self.running_var, 1.0 - m, 0.0)?, &affine(&var.detach(), m * unbiased, 0.0)?)?;
+                copy_into(&rm, &self.running_mean)?;
+                copy_into(&rv, &self.running_var)
+            })?;
+        }
+        Ok(y)
+    }
+
+    pub fn params(&self) -> Vec<Param> {
+        vec![
+            Param { name: format!("{}.gamma", self.name), tensor: self.gamma.clone() },
+            Param { name: format!("{}.beta", self.name), tensor: self.beta.clone() },
+        ]
+    }
+
+    /// Running statistics: state saved in checkpoints but not trained.
+    pub fn buffers(&self) -> Vec<Param> {
+        vec![
+            Param { name: format!("{}.running_mean", self.name), tensor: self.running_mean.clone() },
+            Param { name: format!("{}.running_var", self.name), tensor: self.running_var.clone() },
+        ]
+    }
+}
+
+/// Copies `src` into `dst`'s buffer (same size), recorded in order with other work.
+pub fn copy_into(src: &Tensor, dst: &Tensor) -> Result<()> {
+    if src.numel() != dst.numel() {
+        return crate::error::shape_err("copy_into", format!("{:?} into {:?}", src.shape(), dst.shape()));
+    }
+    crate::device::gpu()?.copy(src.buffer(), dst.buffer(), src.numel() as u64 * 4);
+    Ok(())
+}

@@ -1,0 +1,341 @@
+//! Elementwise ops: unary maps, binary ops with row / column / scalar broadcasting,
+//! affine maps, fills and dropout. Shader: `shaders/elementwise.wgsl`.
+//!
+//! Broadcasting is limited to what the model needs: `y` is the same shape as `x`, one row
+//! (`[cols]` over `[rows, cols]`), one column (`[rows]`), or a single value.
+
+use crate::device::{gpu, grid, Kernel};
+use crate::error::{shape_err, Result};
+use crate::kernel;
+use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
+use crate::tensor::{DType, Tensor};
+
+const UNARY: Kernel = kernel!("elementwise.wgsl", "unary");
+const BINARY: Kernel = kernel!("elementwise.wgsl", "binary");
+const DROPOUT: Kernel = kernel!("elementwise.wgsl", "dropout");
+const FILL: Kernel = kernel!("elementwise.wgsl", "fill");
+
+/// Unary op codes, matching the shader's `switch`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unary {
+    Relu = 0,
+    Sigmoid = 1,
+    Abs = 2,
+    Sqrt = 3,
+    Square = 4,
+    Step = 5,
+    Sign = 6,
+    Recip = 7,
+    SafeRecip = 8,
+    Rsqrt = 9,
+    Affine = 10,
+    Fill = 11,
+}
+
+impl Unary {
+    /// The CPU reference of each map.
+    pub fn cpu(self, v: f32, a: f32, b: f32) -> f32 {
+        match self {
+            Unary::Relu => v.max(0.0),
+            Unary::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+            Unary::Abs => v.abs(),
+            Unary::Sqrt => v.max(0.0).sqrt(),
+            Unary::Square => v * v,
+            Unary::Step => (v > 0.0) as u8 as f32,
+            Unary::Sign => {
+                if v > 0.0 {
+                    1.0
+                } else if v < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                }
+            }
+            Unary::Recip => 1.0 / v,
+            Unary::SafeRecip => {
+                if v != 0.0 {
+                    1.0 / v
+                } else {
+                    0.0
+                }
+            }
+            Unary::Rsqrt => 1.0 / v.sqrt(),
+            Unary::Affine => a * v + b,
+            Unary::Fill => a,
+        }
+    }
+}
+
+/// Binary op codes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Binary {
+    Add = 0,
+    Sub = 1,
+    Mul = 2,
+    Div = 3,
+}
+
+/// How the second operand broadcasts over the first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bcast {
+    Same = 0,
+    Row = 1,
+    Col = 2,
+    Scalar = 3,
+}
+
+fn params(n: usize, cols: usize, a: f32, b: f32) -> [u32; 6] {
+    [n as u32, cols as u32, a.to_bits(), b.to_bits(), 0, 0]
+}
+
+fn check_f32(op: &str, t: &Tensor) -> Result<()> {
+    if t.dtype() != DType::F32 {
+        return shape_err(op, "expects an f32 tensor");
+    }
+    Ok(())
+}
+
+/// Runs a unary map without recording it.
+pub fn unary_raw(x: &Tensor, op: Unary, a: f32, b: f32) -> Result<Tensor> {
+    check_f32("unary", x)?;
+    let out = Tensor::empty(x.shape(), DType::F32, "unary")?;
+    gpu()?.dispatch(
+        &UNARY,
+        &[("UNARY", op as u32 as f64)],
+        &params(x.numel(), 1, a, b),
+        &[(1, x.buffer()), (3, out.buffer())],
+        grid(x.numel() as u64, 256),
+    )?;
+    Ok(out)
+}
+
+/// A tensor filled with one value.
+pub fn full(shape: &[usize], value: f32) -> Result<Tensor> {
+    let out = Tensor::empty(shape, DType::F32, "full")?;
+    let n: usize = shape.iter().product();
+    gpu()?.dispatch(&FILL, &[], &params(n, 1, value, 0.0), &[(3, out.buffer())], grid(n as u64, 256))?;
+    Ok(out)
+}
+
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Relu, 0.0, 0.0)?;
+    let xs = x.clone();
+    Ok(out.record(
+        "relu",
+        vec![x.clone()],
+        Box::new(move |_, g| Ok(vec![Some(mul(g, &unary_raw(&xs, Unary::Step, 0.0, 0.0)?)?)])),
+    ))
+}
+
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Sigmoid, 0.0, 0.0)?;
+    Ok(out.record(
+        "sigmoid",
+        vec![x.clone()],
+        Box::new(|y, g| {
+            let ds = mul(y, &affine(y, -1.0, 1.0)?)?;
+            Ok(vec![Some(mul(g, &ds)?)])
+        }),
+    ))
+}
+
+pub fn abs(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Abs, 0.0, 0.0)?;
+    let xs = x.clone();
+    Ok(out.record(
+        "abs",
+        vec![x.clone()],
+        Box::new(move |_, g| Ok(vec![Some(mul(g, &unary_raw(&xs, Unary::Sign, 0.0, 0.0)?)?)])),
+    ))
+}
+
+pub fn square(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Square, 0.0, 0.0)?;
+    let xs = x.clone();
+    Ok(out.record(
+        "square",
+        vec![x.clone()],
+        Box::new(move |_, g| Ok(vec![Some(scale(&mul(g, &xs)?, 2.0)?)])),
+    ))
+}
+
+/// Square root; its gradient 1 / (2 sqrt x) is taken as 0 where x = 0.
+pub fn sqrt(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Sqrt, 0.0, 0.0)?;
+    Ok(out.record(
+        "sqrt",
+        vec![x.clone()],
+        Box::new(|y, g| Ok(vec![Some(scale(&mul(g, &unary_raw(y, Unary::SafeRecip, 0.0, 0.0)?)?, 0.5)?)])),
+    ))
+}
+
+/// 1 / sqrt(x).
+pub fn rsqrt(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Rsqrt, 0.0, 0.0)?;
+    Ok(out.record(
+        "rsqrt",
+        vec![x.clone()],
+        Box::new(|y, g| {
+            // d/dx x^-1/2 = -1/2 x^-3/2 = -1/2 y^3
+            let y3 = mul(&mul(y, y)?, y)?;
+            Ok(vec![Some(scale(&mul(g, &y3)?, -0.5)?)])
+        }),
+    ))
+}
+
+/// a * x + b.
+pub fn affine(x: &Tensor, a: f32, b: f32) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::Affine, a, b)?;
+    Ok(out.record("affine", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scale(g, a)?)]))))
+}
+
+pub fn scale(x: &Tensor, s: f32) -> Result<Tensor> {
+    affine(x, s, 0.0)
+}
+
+fn check_bcast(op: &str, x: &Tensor, y: &Tensor, bc: Bcast) -> Result<usize> {
+    let cols = if x.dims() >= 2 { *x.shape().last().unwrap() } else { 1 };
+    let ok = match bc {
+        Bcast::Same => x.shape() == y.shape(),
+        Bcast::Scalar => y.numel() == 1,
+        Bcast::Row => x.dims() == 2 && y.numel() == x.dim(1),
+        Bcast::Col => x.dims() == 2 && y.numel() == x.dim(0),
+    };
+    if !ok || x.dtype() != DType::F32 || y.dtype() != DType::F32 {
+        return shape_err(op, format!("cannot combine {:?} with {:?} ({bc:?})", x.shape(), y.shape()));
+    }
+    Ok(cols.max(1))
+}
+
+fn binary_with(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, cols: usize) -> Result<Tensor> {
+    let out = Tensor::empty(x.shape(), DType::F32, "binary")?;
+    gpu()?.dispatch(
+        &BINARY,
+        &[("BINARY", op as u32 as f64), ("BROADCAST", bc as u32 as f64)],
+        &params(x.numel(), cols, 0.0, 0.0),
+        &[(1, x.buffer()), (2, y.buffer()), (3, out.buffer())],
+        grid(x.numel() as u64, 256),
+    )?;
+    Ok(out)
+}
+
+/// Reduces a gradient of x's shape to y's shape under the broadcast `bc`.
+fn unbroadcast(g: &Tensor, bc: Bcast, y_shape: &[usize]) -> Result<Tensor> {
+    match bc {
+        Bcast::Same => Ok(g.clone()),
+        Bcast::Row => sum_rows(&g.reshape(&[g.numel() / y_shape[0], y_shape[0]])?),
+        Bcast::Col => sum_cols(&g.reshape(&[y_shape[0], g.numel() / y_shape[0]])?),
+        Bcast::Scalar => sum_all(g)?.reshape(y_shape),
+    }
+}
+
+fn binary_op(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, name: &'static str) -> Result<Tensor> {
+    let cols = check_bcast(name, x, y, bc)?;
+    let out = binary_with(x, y, op, bc, cols)?;
+    let (xs, ys) = (x.clone(), y.clone());
+    let y_shape = y.shape().to_vec();
+    Ok(out.record(
+        name,
+        vec![x.clone(), y.clone()],
+        Box::new(move |_, g| {
+            let (gx, gy) = match op {
+                Binary::Add => (Some(g.clone()), Some(unbroadcast(g, bc, &y_shape)?)),
+                Binary::Sub => (Some(g.clone()), Some(scale(&unbroadcast(g, bc, &y_shape)?, -1.0)?)),
+                Binary::Mul => (
+                    xs.requires_grad().then(|| binary_op(g, &ys, Binary::Mul, bc, "mul")).transpose()?,
+                    ys.requires_grad().then(|| unbroadcast(&mul(g, &xs)?, bc, &y_shape)).transpose()?,
+                ),
+                Binary::Div => {
+                    // d(x/y)/dx = 1/y; d(x/y)/dy = -x/y^2
+                    let gx = binary_op(g, &ys, Binary::Div, bc, "div")?;
+                    let gy = unbroadcast(&scale(&mul(&gx, &binary_op(&xs, &ys, Binary::Div, bc, "div")?)?, -1.0)?, bc, &y_shape)?;
+                    (Some(gx), Some(gy))
+                }
+            };
+            Ok(vec![gx, gy])
+        }),
+    ))
+}
+
+/// Same-shape (or scalar `y`) elementwise ops.
+pub fn add(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    binary_op(x, y, Binary::Add, same_or_scalar(x, y), "add")
+}
+pub fn sub(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    binary_op(x, y, Binary::Sub, same_or_scalar(x, y), "sub")
+}
+pub fn mul(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    binary_op(x, y, Binary::Mul, same_or_scalar(x, y), "mul")
+}
+pub fn div(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    binary_op(x, y, Binary::Div, same_or_scalar(x, y), "div")
+}
+
+fn same_or_scalar(x: &Tensor, y: &Tensor) -> Bcast {
+    if y.numel() == 1 && x.numel() != 1 {
+        Bcast::Scalar
+    } else {
+        Bcast::Same
+    }
+}
+
+/// `x [rows, cols] op row [cols]`, the row repeated down every row.
+pub fn add_row(x: &Tensor, row: &Tensor) -> Result<Tensor> {
+    binary_op(x, row, Binary::Add, Bcast::Row, "add_row")
+}
+pub fn sub_row(x: &Tensor, row: &Tensor) -> Result<Tensor> {
+    binary_op(x, row, Binary::Sub, Bcast::Row, "sub_row")
+}
+pub fn mul_row(x: &Tensor, row: &Tensor) -> Result<Tensor> {
+    binary_op(x, row, Binary::Mul, Bcast::Row, "mul_row")
+}
+/// `x [rows, cols] op col [rows]`, each row's value repeated along the row.
+pub fn mul_col(x: &Tensor, col: &Tensor) -> Result<Tensor> {
+    binary_op(x, col, Binary::Mul, Bcast::Col, "mul_col")
+}
+pub fn sub_col(x: &Tensor, col: &Tensor) -> Result<Tensor> {
+    binary_op(x, col, Binary::Sub, Bcast::Col, "sub_col")
+}
+
+/// Runs a binary op without recording it.
+pub fn binary_raw(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast) -> Result<Tensor> {
+    let cols = check_bcast("binary", x, y, bc)?;
+    binary_with(x, y, op, bc, cols)
+}
+
+/// The CPU reference of the dropout mask: keep (scaled by 1/(1-p)) where this is true.
+pub fn dropout_keep_cpu(seed: u32, i: u32, p: f32) -> bool {
+    fn hash(v: u32) -> u32 {
+        let s = v.wrapping_mul(747796405).wrapping_add(2891336453);
+        let w = ((s >> ((s >> 28).wrapping_add(4))) ^ s).wrapping_mul(277803737);
+        (w >> 22) ^ w
+    }
+    let u = (hash(i ^ hash(seed)) >> 8) as f32 / 16777216.0;
+    u >= p
+}
+
+/// Inverted dropout with a mask that is a pure function of (seed, element index).
+pub fn dropout(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {
+    if !(0.0..1.0).contains(&p) {
+        return shape_err("dropout", format!("probability {p} not in [0, 1)"));
+    }
+    let out = dropout_raw(x, p, seed)?;
+    Ok(out.record(
+        "dropout",
+        vec![x.clone()],
+        Box::new(move |_, g| Ok(vec![Some(dropout(g, p, seed)?)])),
+    ))
+}
+
+fn dropout_raw(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {
+    check_f32("dropout", x)?;
+    let out = Tensor::empty(x.shape(), DType::F32, "dropout")?;
+    gpu()?.dispatch(
+        &DROPOUT,
+        &[],
+        &[x.numel() as u32, 1, 0, 0, seed, p.to_bits()],
+        &[(1, x.buffer()), (3, out.buffer())],
+        grid(x.numel() as u64, 256),
+    )?;
+    Ok(out)
+}

@@ -1,0 +1,448 @@
+//! CPU auction reference.
+//!
+//! The auction algorithm for the min-cost bijection between two equal-size clouds
+//! (benefit `-||a_i - b_j||`), written exactly the way the WGSL kernels will run it, so the
+//! GPU can be checked against it step by step. Everything is f32 except the reported cost.
+//!
+//! # Algorithm (Jacobi auction with epsilon scaling)
+//!
+//! State per cloud, all O(n): `price[n]` (f32, starts at 0, only grows, kept between
+//! phases), `a2b[n]` / `b2a[n]` (u32, [`NONE`] = unassigned), `bid_target[n]`,
+//! `bid_value[n]` (per bidder), `max_bid_bits[n]`, `winner[n]` (per target).
+//!
+//! The eps schedule is [`eps_schedule`]: `eps_start`, times `eps_factor` each phase,
+//! clamped to and ending at `eps_final`. Each phase starts with everyone unassigned
+//! ([`start_phase`], prices kept), then repeats rounds until every `a_i` is assigned or
+//! `max_rounds` rounds were run in that phase. One round is three passes, one kernel each:
+//!
+//! 1. [`bid_phase`] (one invocation per unassigned `a_i`, scanning all `b_j`):
+//!    `value_j = -dist(a_i, b_j) - price_j`; best `w1` at `j1`, second best `w2`
+//!    (`w2 = w1` when n = 1). Ties on the best value are broken by [`tie_key`]`(i, j)`
+//!    (lowest key wins), not by lowest j: identical bidders then spread over identical
+//!    targets instead of all fighting for the same one (duplicated points would otherwise
+//!    need one round per copy). The bid is `price[j1] + (w1 - w2) + eps` (> 0, since
+//!    prices are >= 0), stored in `bid_target[i]`, `bid_value[i]`, and
+//!    `atomicMax(max_bid_bits[j1], bits(bid))`: non-negative f32 bit patterns order like
+//!    u32, so a u32 atomicMax is a float max.
+//! 2. [`resolve_phase`] (one invocation per unassigned `a_i`): if
+//!    `bits(bid_value[i]) == max_bid_bits[bid_target[i]]`, `atomicMin(winner[j1], i)`:
+//!    highest bid wins, ties go to the lowest bidder index (deterministic).
+//! 3. [`assign_phase`] (one invocation per target `j`): if `winner[j] != NONE`, evict
+//!    `b2a[j]` (its `a2b` becomes NONE), assign the winner, `price[j] = max bid`; then
+//!    reset `winner[j] = NONE`, `max_bid_bits[j] = 0` for the next round. No two targets
+//!    touch the same `a2b` entry, so there is no race.
+//!
+//! # Guarantees
+//!
+//! The result is always a bijection. When `converged` (the final phase, at `eps_final`,
+//! assigned everyone within `max_rounds` rounds), eps-complementary slackness holds for
+//! every pair, so the total cost is within `n * eps_final` of the optimum (Bertsekas;
+//! up to f32 rounding). Measured gaps are far below that bound.
+//!
+//! A non-final phase that runs out of rounds simply moves on to the next phase (which
+//! unassigns everyone anyway; only speed depends on the earlier phases). If the final
+//! phase runs out of rounds, the few leftovers are finished by [`repair`]: one shortest
+//! augmenting path each (a Jonker-Volgenant step on the host CPU), with the auction's
+//! prices as starting duals. That keeps the bijection and, because the prices are
+//! eps-optimal, measured gaps stay as small as converged runs (<= 0.05%), but the
+//! `n * eps_final` bound is no longer guaranteed: `converged` is then false.
+//!
+//! Why a cap plus repair: the Jacobi auction has a long serial tail (a handful of
+//! bidders, each evicting the next, for thousands of rounds; at n = 2048 a phase takes
+//! 300..9000 rounds, 90% of them with < 10 bidders). Capping each phase at a few hundred
+//! to a thousand rounds and repairing the 0..20 leftovers is far cheaper on a GPU
+//! than running the tail. ([`greedy_fill`], nearest free target, is a GPU-only
+//! alternative but costs 0.5..13% gap per leftover chain; not used.)
+//!
+//! Requirements: finite coordinates, equal sizes, `eps_final` well above the f32 ulp of
+//! the prices (prices are of the order of the cloud diameter, so `eps_final >= 1e-6 *
+//! diameter`), `0 < eps_factor < 1`.
+//!
+//! The GPU version computes `dist` with its own sqrt (WGSL does not require correct
+//! rounding), so it matches this reference in cost and gap, not necessarily bit for bit.
+
+/// Marks an unassigned point / a target with no bid.
+pub const NONE: u32 = u32::MAX;
+
+/// Lower bound for values in the bid scan (the GPU uses the same finite sentinel).
+pub const NEG_BIG: f32 = -f32::MAX;
+
+/// Parameters of the epsilon-scaled auction. Distances are in cloud units: the defaults
+/// are for clouds of diameter ~1 (e.g. inside [-0.5, 0.5]^3); scale all three eps by the
+/// cloud diameter otherwise.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AuctionParams {
+    /// Epsilon of the first phase.
+    pub eps_start: f32,
+    /// Epsilon of the last phase; the converged cost is within `n * eps_final` of optimum.
+    pub eps_final: f32,
+    /// Multiplier of eps from one phase to the next, in (0, 1).
+    pub eps_factor: f32,
+    /// Round limit per phase (see the module doc for what happens when it is hit).
+    pub max_rounds: u32,
+}
+
+impl Default for AuctionParams {
+    /// `eps_start = 0.1`, `eps_final = 1e-4`, `eps_factor = 0.25`, `max_rounds = 1000`:
+    /// 6 phases (0.1, 0.025, 6.25e-3, 1.5625e-3, 3.9e-4, 1e-4), at most 6000 rounds,
+    /// then [`repair`] of the leftovers (0..5 measured at n = 2048..4096). Measured gap
+    /// to the exact optimum <= 0.05% at n = 1024..4096 on uniform, clustered and
+    /// duplicated clouds of diameter ~1 (the `n * eps_final` bound is 0.1..0.7%).
+    fn default() -> Self {
+        AuctionParams {
+            eps_start: 0.1,
+            eps_final: 1e-4,
+            eps_factor: 0.25,
+            max_rounds: 1000,
+        }
+    }
+}
+
+impl AuctionParams {
+    /// Fewer rounds: `eps_start = 0.1`, `eps_final = 1e-4`, `eps_factor = 0.1`,
+    /// `max_rounds = 300`: 4 phases (0.1, 0.01, 1e-3, 1e-4), at most 1200 rounds, then
+    /// [`repair`] of more leftovers (~2..30). Measured gap <= 0.03%; the host repair costs
+    /// ~5 ms per leftover at n = 2048, ~30 ms at 4096.
+    pub fn fast() -> Self {
+        AuctionParams {
+            eps_start: 0.1,
+            eps_final: 1e-4,
+            eps_factor: 0.1,
+            max_rounds: 300,
+        }
+    }
+
+    /// No practical round limit (100,000 per phase): runs every phase to completion, so
+    /// `converged` is true and the `n * eps_final` bound holds; up to ~20k rounds at
+    /// n = 4096.
+    pub fn exhaustive() -> Self {
+        AuctionParams {
+            max_rounds: 100_000,
+            ..Self::default()
+        }
+    }
+}
+
+/// Result of [`auction_cpu`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct AuctionResult {
+    /// `a[i] -> b[assign[i]]`, always a bijection.
+    pub assign: Vec<u32>,
+    /// Total Euclidean cost of `assign`, in f64 ([`auction_cost`]).
+    pub cost: f64,
+    /// Rounds run over all phases.
+    pub rounds: u32,
+    /// True when the final phase assigned everyone within `max_rounds` (no fallback).
+    pub converged: bool,
+}
+
+/// Per-phase statistics of a run ([`auction_cpu_with_stats`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct AuctionStats {
+    /// Eps of each phase.
+    pub phase_eps: Vec<f32>,
+    /// Rounds of each phase.
+    pub phase_rounds: Vec<u32>,
+    /// Bids placed (= bid-kernel invocations doing an O(n) scan), per phase.
+    pub phase_bids: Vec<u64>,
+    /// Points left unassigned by the final phase and assigned by [`repair`] (0 when
+    /// converged).
+    pub fallback_assigned: u32,
+}
+
+/// The eps of each phase: `eps_start, eps_start * f, ...` while above `eps_final` (by
+/// more than 0.1%, so f32 rounding adds no near-duplicate phase), then exactly
+/// `eps_final`. Computed in f32, as the host side of the GPU does.
+pub fn eps_schedule(p: &AuctionParams) -> Vec<f32> {
+    assert!(p.eps_final > 0.0, "eps_final must be > 0");
+    assert!(
+        p.eps_factor > 0.0 && p.eps_factor < 1.0,
+        "eps_factor must be in (0, 1)"
+    );
+    let mut out = Vec::new();
+    let mut eps = p.eps_start;
+    while eps > p.eps_final * 1.001 {
+        out.push(eps);
+        eps *= p.eps_factor;
+    }
+    out.push(p.eps_final);
+    out
+}
+
+/// Deterministic per-(bidder, target) key breaking ties between equal best values in the
+/// bid scan (lower key wins). Plain u32 wrapping arithmetic, same in WGSL.
+#[inline(always)]
+pub fn tie_key(i: u32, j: u32) -> u32 {
+    let mut x = j ^ i.wrapping_mul(0x9E37_79B9);
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7FEB_352D);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846C_A68B);
+    x ^= x >> 16;
+    x
+}
+
+/// f32 distance, written as the kernel writes it.
+#[inline(always)]
+pub fn dist_f32(p: &[f32; 3], q: &[f32; 3]) -> f32 {
+    let dx = p[0] - q[0];
+    let dy = p[1] - q[1];
+    let dz = p[2] - q[2];
+    (dx * dx + dy * dy + dz * dz).sqrt()
+}
+
+/// The auction's buffers for one cloud pair (each maps to one GPU storage buffer).
+#[derive(Clone, Debug)]
+pub struct AuctionState {
+    /// Object prices, >= 0, kept across phases.
+    pub price: Vec<f32>,
+    /// a -> b, or NONE.
+    pub a2b: Vec<u32>,
+    /// b -> a, or NONE.
+    pub b2a: Vec<u32>,
+    /// Target of each bidder's last bid.
+    pub bid_target: Vec<u32>,
+    /// Value of each bidder's last bid.
+    pub bid_value: Vec<f32>,
+    /// Per target, max of the f32 bits of the bids of this round (0 = none).
+    pub max_bid_bits: Vec<u32>,
+    /// Per target, the winning bidder of this round, or NONE.
+    pub winner: Vec<u32>,
+}
+
+impl AuctionState {
+    /// Fresh state for n points: prices 0, no assignment, no bids.
+    pub fn new(n: usize) -> Self {
+        AuctionState {
+            price: vec![0.0; n],
+            a2b: vec![NONE; n],
+            b2a: vec![NONE; n],
+            bid_target: vec![NONE; n],
+            bid_value: vec![0.0; n],
+            max_bid_bits: vec![0; n],
+            winner: vec![NONE; n],
+        }
+    }
+}
+
+/// Phase start: everyone unassigned, prices kept.
+pub fn start_phase(s: &mut AuctionState) {
+    s.a2b.fill(NONE);
+    s.b2a.fill(NONE);
+}
+
+/// Bid kernel. For each unassigned `a_i`, scan all targets, place the bid and do the
+/// atomicMax on `max_bid_bits`. Returns the number of bidders.
+pub fn bid_phase(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState, eps: f32) -> u32 {
+    let n = a.len();
+    let mut bidders = 0;
+    for i in 0..n {
+        if s.a2b[i] != NONE {
+            continue;
+        }
+        bidders += 1;
+        let p = &a[i];
+        let mut best = NEG_BIG;
+        let mut second = NEG_BIG;
+        let mut bj = 0u32;
+        for (j, q) in b.iter().enumerate() {
+            let v = -dist_f32(p, q) - s.price[j];
+            if v > best || (v == best && tie_key(i as u32, j as u32) < tie_key(i as u32, bj)) {
+                second = best;
+                best = v;
+                bj = j as u32;
+            } else if v > second {
+                second = v;
+            }
+        }
+        if second == NEG_BIG {
+            second = best; // n == 1: increment is eps
+        }
+        let bid = s.price[bj as usize] + (best - second) + eps;
+        s.bid_target[i] = bj;
+        s.bid_value[i] = bid;
+        let m = &mut s.max_bid_bits[bj as usize];
+        *m = (*m).max(bid.to_bits()); // atomicMax on u32
+    }
+    bidders
+}
+
+/// Resolve kernel. Each unassigned bidder whose bid equals its target's max does
+/// atomicMin on the target's winner: ties go to the lowest bidder index.
+pub fn resolve_phase(s: &mut AuctionState) {
+    for i in 0..s.a2b.len() {
+        if s.a2b[i] != NONE {
+            continue;
+        }
+        let j = s.bid_target[i] as usize;
+        if s.bid_value[i].to_bits() == s.max_bid_bits[j] {
+            let w = &mut s.winner[j];
+            *w = (*w).min(i as u32); // atomicMin on u32
+        }
+    }
+}
+
+/// Assign kernel, one invocation per target. Returns how many targets changed owner.
+pub fn assign_phase(s: &mut AuctionState) -> u32 {
+    let mut changed = 0;
+    for j in 0..s.b2a.len() {
+        let w = s.winner[j];
+        if w != NONE {
+            let prev = s.b2a[j];
+            if prev != NONE {
+                s.a2b[prev as usize] = NONE;
+            }
+            s.b2a[j] = w;
+            s.a2b[w as usize] = j as u32;
+            s.price[j] = f32::from_bits(s.max_bid_bits[j]);
+            changed += 1;
+        }
+        s.winner[j] = NONE;
+        s.max_bid_bits[j] = 0;
+    }
+    changed
+}
+
+/// Cheap alternative fallback (not used by [`auction_cpu`]): each unassigned `a_i` in
+/// increasing i takes the nearest free target (f32 distance, lowest j on ties). Keeps a
+/// bijection, but one leftover can cost a long edge (0.5..13% gap measured). Returns the
+/// number of points it assigned.
+pub fn greedy_fill(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState) -> u32 {
+    let mut count = 0;
+    for i in 0..a.len() {
+        if s.a2b[i] != NONE {
+            continue;
+        }
+        let mut bd = f32::INFINITY;
+        let mut bj = NONE;
+        for (j, q) in b.iter().enumerate() {
+            if s.b2a[j] == NONE {
+                let d = dist_f32(&a[i], q);
+                if d < bd {
+                    bd = d;
+                    bj = j as u32;
+                }
+            }
+        }
+        // Free targets exist: #free targets == #unassigned points.
+        s.a2b[i] = bj;
+        s.b2a[bj as usize] = i as u32;
+        count += 1;
+    }
+    count
+}
+
+/// One round: bid, resolve, assign. Returns (bidders, unassigned after the round).
+/// The GPU gets the unassigned count from the assign pass (atomicAdd) or a reduction.
+pub fn round(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState, eps: f32) -> (u32, u32) {
+    let bidders = bid_phase(a, b, s, eps);
+    resolve_phase(s);
+    assign_phase(s);
+    let left = s.a2b.iter().filter(|&&x| x == NONE).count() as u32;
+    (bidders, left)
+}
+
+/// Fallback after the final phase ran out of rounds (host side, CPU): completes the
+/// assignment by one shortest augmenting path per leftover point (Jonker-Volgenant step,
+/// [`exact::complete_assignment`](super::exact::complete_assignment)) starting from the
+/// auction's prices as duals. Keeps a bijection; since the prices are eps-optimal, the
+/// result stays close to the optimum (measured: gaps like a converged run even when
+/// phases are cut at a few hundred rounds). Cost O(k * n * rows visited) for k leftovers;
+/// O(n) memory. Updates `a2b` and `b2a` (prices untouched). Returns k.
+pub fn repair(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState) -> u32 {
+    let k = super::exact::complete_assignment(a, b, &mut s.a2b, &s.price) as u32;
+    s.b2a.fill(NONE);
+    for (i, &j) in s.a2b.iter().enumerate() {
+        s.b2a[j as usize] = i as u32;
+    }
+    k
+}
+
+/// Epsilon-scaled Jacobi auction (see the module doc). Always returns a bijection.
+pub fn auction_cpu(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) -> AuctionResult {
+    auction_cpu_with_stats(a, b, params).0
+}
+
+/// [`auction_cpu`] plus per-phase statistics.
+pub fn auction_cpu_with_stats(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    params: AuctionParams,
+) -> (AuctionResult, AuctionStats) {
+    assert_eq!(a.len(), b.len(), "auction_cpu: clouds must have equal size");
+    let n = a.len();
+    let schedule = eps_schedule(&params);
+    let mut stats = AuctionStats::default();
+    if n == 0 {
+        let r = AuctionResult {
+            assign: Vec::new(),
+            cost: 0.0,
+            rounds: 0,
+            converged: true,
+        };
+        return (r, stats);
+    }
+    let mut s = AuctionState::new(n);
+    let mut rounds = 0u32;
+    let mut unassigned = n as u32;
+    for &eps in &schedule {
+        start_phase(&mut s);
+        unassigned = n as u32;
+        let mut phase_rounds = 0u32;
+        let mut phase_bids = 0u64;
+        while unassigned > 0 && phase_rounds < params.max_rounds {
+            let (bidders, left) = round(a, b, &mut s, eps);
+            phase_bids += bidders as u64;
+            unassigned = left;
+            phase_rounds += 1;
+        }
+        rounds += phase_rounds;
+        stats.phase_eps.push(eps);
+        stats.phase_rounds.push(phase_rounds);
+        stats.phase_bids.push(phase_bids);
+    }
+    // `unassigned` is now the final phase's leftover count.
+    let converged = unassigned == 0;
+    if !converged {
+        stats.fallback_assigned = repair(a, b, &mut s);
+    }
+    let cost = auction_cost(a, b, &s.a2b);
+    let r = AuctionResult {
+        assign: s.a2b,
+        cost,
+        rounds,
+        converged,
+    };
+    (r, stats)
+}
+
+/// Total Euclidean cost `sum_i ||a[i] - b[assign[i]]||` in f64.
+pub fn auction_cost(a: &[[f32; 3]], b: &[[f32; 3]], assign: &[u32]) -> f64 {
+    assert_eq!(a.len(), assign.len());
+    a.iter()
+        .zip(assign)
+        .map(|(p, &j)| {
+            let q = &b[j as usize];
+            let dx = p[0] as f64 - q[0] as f64;
+            let dy = p[1] as f64 - q[1] as f64;
+            let dz = p[2] as f64 - q[2] as f64;
+            (dx * dx + dy * dy + dz * dz).sqrt()
+        })
+        .sum()
+}
+
+/// True when `assign` (length n) is a permutation of `0..n`.
+pub fn is_bijection(assign: &[u32], n: usize) -> bool {
+    if assign.len() != n {
+        return false;
+    }
+    let mut seen = vec![false; n];
+    for &j in assign {
+        let j = j as usize;
+        if j >= n || seen[j] {
+            return false;
+        }
+        seen[j] = true;
+    }
+    true
+}

@@ -1,0 +1,254 @@
+//! Exact assignment (Jonker-Volgenant).
+//!
+//! [`exact_assignment`] solves the linear sum assignment problem between two equal-size
+//! point clouds with cost `||a_i - b_j||` (Euclidean, computed in f64 from the f32
+//! coordinates): it returns the optimal bijection `a[i] -> b[assign[i]]` and its total
+//! cost. This is the ground truth the auction (CPU reference and GPU kernels) is checked
+//! against; it is not meant for training.
+//!
+//! Algorithm: Jonker-Volgenant column reduction as the initial partial assignment, then
+//! one shortest augmenting path (Dijkstra on reduced costs, as in Crouse 2016 and scipy's
+//! `linear_sum_assignment`) per unassigned row. O(n^3) worst case, far less on point
+//! clouds. Up to [`DENSE_MAX`] points the n x n f64 cost matrix is stored (128 MB at
+//! 4096); above that each scanned row is recomputed on the fly (O(n) memory).
+//!
+//! Inputs must be finite; `a` and `b` must have the same length.
+
+/// Largest n for which the full f64 cost matrix is stored.
+pub const DENSE_MAX: usize = 4096;
+
+const NONE: usize = usize::MAX;
+
+#[inline(always)]
+fn dist_f64(p: &[f32; 3], q: &[f32; 3]) -> f64 {
+    let dx = p[0] as f64 - q[0] as f64;
+    let dy = p[1] as f64 - q[1] as f64;
+    let dz = p[2] as f64 - q[2] as f64;
+    (dx * dx + dy * dy + dz * dz).sqrt()
+}
+
+/// Access to the cost matrix `c[i][j] = ||a_i - b_j||`.
+trait CostRows {
+    fn cost(&self, i: usize, j: usize) -> f64;
+}
+
+struct Dense {
+    n: usize,
+    c: Vec<f64>,
+}
+
+impl Dense {
+    fn new(a: &[[f32; 3]], b: &[[f32; 3]]) -> Self {
+        let n = a.len();
+        let mut c = Vec::with_capacity(n * n);
+        for p in a {
+            c.extend(b.iter().map(|q| dist_f64(p, q)));
+        }
+        Dense { n, c }
+    }
+}
+
+impl CostRows for Dense {
+    #[inline(always)]
+    fn cost(&self, i: usize, j: usize) -> f64 {
+        self.c[i * self.n + j]
+    }
+}
+
+/// Costs computed when scanned (only the columns still unsettled are computed).
+struct OnTheFly<'a> {
+    a: &'a [[f32; 3]],
+    b: &'a [[f32; 3]],
+}
+
+impl CostRows for OnTheFly<'_> {
+    #[inline(always)]
+    fn cost(&self, i: usize, j: usize) -> f64 {
+        dist_f64(&self.a[i], &self.b[j])
+    }
+}
+
+/// Optimal bijection minimising `sum_i ||a[i] - b[assign[i]]||`, and that total (f64).
+///
+/// Handles n = 0 (empty, cost 0), n = 1 and duplicated points. Panics if the lengths
+/// differ.
+pub fn exact_assignment(a: &[[f32; 3]], b: &[[f32; 3]]) -> (Vec<usize>, f64) {
+    assert_eq!(a.len(), b.len(), "exact_assignment: clouds must have equal size");
+    let n = a.len();
+    if n == 0 {
+        return (Vec::new(), 0.0);
+    }
+    let assign = if n <= DENSE_MAX {
+        solve(n, Dense::new(a, b))
+    } else {
+        solve(n, OnTheFly { a, b })
+    };
+    let cost = assign
+        .iter()
+        .enumerate()
+        .map(|(i, &j)| dist_f64(&a[i], &b[j]))
+        .sum();
+    (assign, cost)
+}
+
+/// Shortest augmenting path solver. Invariants: reduced costs `c[i][j] - u[i] - v[j]`
+/// are >= 0 everywhere and 0 on assigned pairs.
+fn solve<C: CostRows>(n: usize, c: C) -> Vec<usize> {
+    let inf = f64::INFINITY;
+    let mut u = vec![0.0f64; n];
+    let mut v = vec![inf; n];
+    let mut col4row = vec![NONE; n];
+    let mut row4col = vec![NONE; n];
+
+    // Column reduction: v[j] = min_i c[i][j]; assign column j to its argmin row when that
+    // row is still free (u = 0 keeps every reduced cost >= 0, assigned pairs tight).
+    let mut argmin = vec![0usize; n];
+    for i in 0..n {
+        for j in 0..n {
+            let cij = c.cost(i, j);
+            if cij < v[j] {
+                v[j] = cij;
+                argmin[j] = i;
+            }
+        }
+    }
+    for j in (0..n).rev() {
+        let i = argmin[j];
+        if col4row[i] == NONE {
+            col4row[i] = j;
+            row4col[j] = i;
+        }
+    }
+
+    augment_rows(n, &c, &mut u, &mut v, &mut col4row, &mut row4col);
+    col4row
+}
+
+/// Augments every free row by a shortest path in reduced costs `c - u - v`. Keeps the
+/// assignment a bijection whatever the duals; optimal when reduced costs are >= 0 and 0 on
+/// the assigned pairs on entry.
+fn augment_rows<C: CostRows>(
+    n: usize,
+    c: &C,
+    u: &mut [f64],
+    v: &mut [f64],
+    col4row: &mut [usize],
+    row4col: &mut [usize],
+) {
+    let inf = f64::INFINITY;
+    let mut spc = vec![inf; n]; // shortest path cost to each column
+    let mut path = vec![NONE; n]; // predecessor row of each column
+    let mut remaining: Vec<usize> = Vec::with_capacity(n);
+    let mut sr: Vec<usize> = Vec::with_capacity(n); // rows in the tree
+    let mut sc: Vec<usize> = Vec::with_capacity(n); // columns scanned (settled)
+
+    for cur in 0..n {
+        if col4row[cur] != NONE {
+            continue;
+        }
+        remaining.clear();
+        remaining.extend((0..n).rev());
+        spc.fill(inf);
+        sr.clear();
+        sc.clear();
+
+        let mut min_val = 0.0f64;
+        let mut i = cur;
+        let sink;
+        loop {
+            sr.push(i);
+            let base = min_val - u[i];
+            let mut lowest = inf;
+            let mut index = NONE;
+            for (it, &j) in remaining.iter().enumerate() {
+                let r = base + c.cost(i, j) - v[j];
+                let mut s = spc[j];
+                if r < s {
+                    path[j] = i;
+                    spc[j] = r;
+                    s = r;
+                }
+                if s < lowest || (s == lowest && row4col[j] == NONE) {
+                    lowest = s;
+                    index = it;
+                }
+            }
+            assert!(index != NONE, "exact_assignment: non-finite costs");
+            min_val = lowest;
+            let j = remaining.swap_remove(index);
+            sc.push(j);
+            if row4col[j] == NONE {
+                sink = j;
+                break;
+            }
+            i = row4col[j];
+        }
+
+        // Dual update.
+        u[cur] += min_val;
+        for &r in &sr[1..] {
+            u[r] += min_val - spc[col4row[r]];
+        }
+        for &j in &sc {
+            v[j] -= min_val - spc[j];
+        }
+
+        // Augment along the path back to `cur`.
+        let mut j = sink;
+        loop {
+            let r = path[j];
+            row4col[j] = r;
+            let prev = col4row[r];
+            col4row[r] = j;
+            if r == cur {
+                break;
+            }
+            j = prev;
+        }
+    }
+}
+
+/// Completes a partial assignment (`a2b[i] = j` or `u32::MAX` for free; injective) into
+/// a bijection by one shortest augmenting path per free `a_i`, using `price` (the auction's
+/// prices, duals `v_j = -price_j`) as the starting duals, matched pairs made tight. With
+/// eps-optimal prices (an auction cut short) the result is within about the auction's
+/// bound; in every case it is a bijection that keeps the given pairs unless an augmenting
+/// path reroutes them. Rows are computed on the fly (O(n) memory). Returns the number of
+/// points that were free.
+pub fn complete_assignment(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    a2b: &mut [u32],
+    price: &[f32],
+) -> usize {
+    let n = a.len();
+    assert!(b.len() == n && a2b.len() == n && price.len() == n);
+    let mut col4row = vec![NONE; n];
+    let mut row4col = vec![NONE; n];
+    for (i, &j) in a2b.iter().enumerate() {
+        if j != u32::MAX {
+            let j = j as usize;
+            assert!(j < n && row4col[j] == NONE, "complete_assignment: not injective");
+            col4row[i] = j;
+            row4col[j] = i;
+        }
+    }
+    let free = col4row.iter().filter(|&&j| j == NONE).count();
+    if free == 0 {
+        return 0;
+    }
+    let v0: Vec<f64> = price.iter().map(|&p| -(p as f64)).collect();
+    let mut v = v0;
+    let mut u: Vec<f64> = (0..n)
+        .map(|i| match col4row[i] {
+            NONE => 0.0,
+            j => dist_f64(&a[i], &b[j]) - v[j],
+        })
+        .collect();
+    let c = OnTheFly { a, b };
+    augment_rows(n, &c, &mut u, &mut v, &mut col4row, &mut row4col);
+    for (o, &j) in a2b.iter_mut().zip(&col4row) {
+        *o = j as u32;
+    }
+    free
+}

@@ -1,0 +1,34 @@
+//! Losses and norms built from the elementwise and reduction ops (so they are
+//! differentiable to any order those are).
+
+use crate::error::Result;
+use crate::ops::elementwise::{abs, mul, mul_col, sub, unary_raw, Unary};
+use crate::ops::reduce::{mean_all, sum_cols};
+use crate::tensor::Tensor;
+
+/// mean |a - b| over all elements.
+pub fn l1_loss(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    mean_all(&abs(&sub(a, b)?)?)
+}
+
+/// Euclidean norm of each row of `[rows, cols]`: `[rows]`. Its gradient x / ||x|| is
+/// taken as zero for a zero row (where the norm has no derivative).
+pub fn row_norm(x: &Tensor) -> Result<Tensor> {
+    let sq = crate::tensor::no_grad(|| sum_cols(&unary_raw(x, Unary::Square, 0.0, 0.0)?))?;
+    let out = unary_raw(&sq, Unary::Sqrt, 0.0, 0.0)?;
+    let xs = x.clone();
+    Ok(out.record(
+        "row_norm",
+        vec![x.clone()],
+        Box::new(move |n, g| {
+            let w = mul(g, &unary_raw(n, Unary::SafeRecip, 0.0, 0.0)?)?;
+            Ok(vec![Some(mul_col(&xs, &w)?)])
+        }),
+    ))
+}
+
+/// mean (a - b)^2.
+pub fn mse_loss(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let d = sub(a, b)?;
+    mean_all(&mul(&d, &d)?)
+}

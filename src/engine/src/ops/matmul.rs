@@ -1,0 +1,118 @@
+//! Matrix products and the fully connected layer. Shader: `shaders/matmul.wgsl`.
+//!
+//! `matmul(a, b, ta, tb)` = op(a) op(b) with op = transpose where asked;
+//! `linear(x, w, b, relu)` = relu?(x w + b) for x `[rows, in]`, w `[in, out]`, b `[out]`.
+
+use crate::device::{gpu, Kernel};
+use crate::error::{shape_err, Result};
+use crate::kernel;
+use crate::ops::elementwise::{mul, unary_raw, Unary};
+use crate::ops::reduce::sum_rows;
+use crate::tensor::{DType, Tensor};
+
+const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
+
+fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, usize, usize)> {
+    if a.dims() != 2 || b.dims() != 2 || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+        return shape_err(op, format!("expects f32 matrices, got {:?} and {:?}", a.shape(), b.shape()));
+    }
+    let (m, k) = if ta { (a.dim(1), a.dim(0)) } else { (a.dim(0), a.dim(1)) };
+    let (k2, n) = if tb { (b.dim(1), b.dim(0)) } else { (b.dim(0), b.dim(1)) };
+    if k != k2 {
+        return shape_err(op, format!("inner sizes differ: {:?}{} x {:?}{}", a.shape(), if ta { "^T" } else { "" }, b.shape(), if tb { "^T" } else { "" }));
+    }
+    Ok((m, n, k))
+}
+
+fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
+    let (m, n, k) = dims("matmul", a, b, ta, tb)?;
+    if let Some(bias) = bias {
+        if bias.numel() != n {
+            return shape_err("linear", format!("bias of {} values for {n} outputs", bias.numel()));
+        }
+    }
+    let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
+    let b_or_dummy = bias.map(|t| t.buffer()).unwrap_or(a.buffer());
+    gpu()?.dispatch(
+        &MATMUL,
+        &[
+            ("TA", ta as u32 as f64),
+            ("TB", tb as u32 as f64),
+            ("BIAS", bias.is_some() as u32 as f64),
+            ("RELU", relu as u32 as f64),
+        ],
+        &[m as u32, n as u32, k as u32],
+        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer())],
+        [n.div_ceil(32) as u32, m.div_ceil(32) as u32, 1],
+    )?;
+    Ok(out)
+}
+
+/// op(a) op(b), differentiable in both.
+pub fn matmul(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<Tensor> {
+    let out = matmul_raw(a, b, None, ta, tb, false)?;
+    let (a_, b_) = (a.clone(), b.clone());
+    Ok(out.record(
+        "matmul",
+        vec![a.clone(), b.clone()],
+        Box::new(move |_, g| {
+            // C = A B: dA = G B^T, dB = A^T G; with transposes the roles swap.
+            let ga = if !a_.requires_grad() {
+                None
+            } else if ta {
+                Some(matmul(&b_, g, tb, true)?)
+            } else {
+                Some(matmul(g, &b_, false, !tb)?)
+            };
+            let gb = if !b_.requires_grad() {
+                None
+            } else if tb {
+                Some(matmul(g, &a_, true, ta)?)
+            } else {
+                Some(matmul(&a_, g, !ta, false)?)
+            };
+            Ok(vec![ga, gb])
+        }),
+    ))
+}
+
+/// The fully connected layer relu?(x w + b), one kernel forward.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
+    let out = matmul_raw(x, w, Some(b), false, false, relu)?;
+    let (x_, w_) = (x.clone(), w.clone());
+    Ok(out.record(
+        "linear",
+        vec![x.clone(), w.clone(), b.clone()],
+        Box::new(move |y, g| {
+            // Through the ReLU the gradient passes where the output is positive; the mask
+            // is constant, so this rule is itself differentiable in g, x and w.
+            let g = if relu { mul(g, &unary_raw(y, Unary::Step, 0.0, 0.0)?)? } else { g.clone() };
+            let gx = if x_.requires_grad() { Some(matmul(&g, &w_, false, true)?) } else { None };
+            let gw = matmul(&x_, &g, true, false)?;
+            let gb = sum_rows(&g)?;
+            Ok(vec![gx, Some(gw), Some(gb)])
+        }),
+    ))
+}
+
+/// CPU reference of op(a) op(b) (+bias, relu) in f64 accumulation.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_cpu(a: &[f32], b: &[f32], bias: Option<&[f32]>, m: usize, n: usize, k: usize, ta: bool, tb: bool, relu: bool) -> Vec<f32> {
+    let mut c = vec![0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0f64;
+            for kk in 0..k {
+                let av = if ta { a[kk * m + i] } else { a[i * k + kk] };
+                let bv = if tb { b[j * k + kk] } else { b[kk * n + j] };
+                s += av as f64 * bv as f64;
+            }
+            let mut v = s as f32 + bias.map_or(0.0, |bb| bb[j]);
+            if relu {
+                v = v.max(0.0);
+            }
+            c[i * n + j] = v;
+        }
+    }
+    c
+}

@@ -1,0 +1,218 @@
+//! Device tensors (f32 or u32, row-major, with a shape) and the autodiff graph they carry.
+//!
+//! A tensor made by an op that had a tracked input remembers that op (its inputs and a
+//! backward rule): the list of those records, walked in reverse by [`crate::autograd`],
+//! is the tape. Backward rules are written with ordinary ops, so a gradient has a tape of
+//! its own and can be differentiated again (the WGAN-GP penalty needs this).
+
+use crate::device::gpu;
+use crate::error::{EngineError, Result};
+use std::cell::Cell;
+use std::rc::Rc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    U32,
+}
+
+/// A pooled device buffer; goes back to the pool when the last tensor using it drops.
+pub struct Storage {
+    buf: Option<wgpu::Buffer>,
+}
+
+impl Drop for Storage {
+    fn drop(&mut self) {
+        if let (Some(b), Ok(g)) = (self.buf.take(), gpu()) {
+            g.release(b, false);
+        }
+    }
+}
+
+/// The backward rule of an op: given the op's output and the gradient of the loss with
+/// respect to it, the gradients with respect to each input (`None`: not differentiable).
+pub type BackwardFn = Box<dyn Fn(&Tensor, &Tensor) -> Result<Vec<Option<Tensor>>>>;
+
+pub struct Node {
+    pub op: &'static str,
+    pub inputs: Vec<Tensor>,
+    pub backward: BackwardFn,
+}
+
+pub struct Inner {
+    id: u64,
+    shape: Vec<usize>,
+    dtype: DType,
+    storage: Rc<Storage>,
+    node: Option<Node>,
+    param: bool,
+}
+
+/// A handle to a device tensor; cloning is cheap and shares the buffer.
+#[derive(Clone)]
+pub struct Tensor(Rc<Inner>);
+
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+thread_local! {
+    static GRAD_ENABLED: Cell<bool> = const { Cell::new(true) };
+}
+
+/// Runs `f` without recording any op on the tape.
+pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
+    let prev = GRAD_ENABLED.with(|g| g.replace(false));
+    let r = f();
+    GRAD_ENABLED.with(|g| g.set(prev));
+    r
+}
+
+pub fn grad_enabled() -> bool {
+    GRAD_ENABLED.with(|g| g.get())
+}
+
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Tensor#{}{:?}{:?}", self.0.id, self.0.dtype, self.0.shape)
+    }
+}
+
+impl Tensor {
+    /// An uninitialised tensor; ops fill every element they own.
+    pub fn empty(shape: &[usize], dtype: DType, name: &str) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let bytes = n as u64 * 4;
+        let buf = gpu()?.alloc(bytes, name, false)?;
+        Ok(Tensor::wrap(shape.to_vec(), dtype, Rc::new(Storage { buf: Some(buf) }), None, false))
+    }
+
+    fn wrap(shape: Vec<usize>, dtype: DType, storage: Rc<Storage>, node: Option<Node>, param: bool) -> Tensor {
+        Tensor(Rc::new(Inner {
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            shape,
+            dtype,
+            storage,
+            node,
+            param,
+        }))
+    }
+
+    pub fn zeros(shape: &[usize]) -> Result<Tensor> {
+        let t = Tensor::empty(shape, DType::F32, "zeros")?;
+        gpu()?.clear(t.buffer());
+        Ok(t)
+    }
+
+    pub fn from_f32(data: &[f32], shape: &[usize]) -> Result<Tensor> {
+        check_len("from_f32", data.len(), shape)?;
+        let t = Tensor::empty(shape, DType::F32, "upload")?;
+        gpu()?.upload(t.buffer(), bytemuck::cast_slice(data));
+        Ok(t)
+    }
+
+    pub fn from_u32(data: &[u32], shape: &[usize]) -> Result<Tensor> {
+        check_len("from_u32", data.len(), shape)?;
+        let t = Tensor::empty(shape, DType::U32, "upload")?;
+        gpu()?.upload(t.buffer(), bytemuck::cast_slice(data));
+        Ok(t)
+    }
+
+    /// A trainable leaf: gradients are computed for it.
+    pub fn param(data: &[f32], shape: &[usize]) -> Result<Tensor> {
+        let t = Tensor::from_f32(data, shape)?;
+        Ok(Tensor::wrap(t.0.shape.clone(), DType::F32, t.0.storage.clone(), None, true))
+    }
+
+    /// Overwrites the contents in place (checkpoint loading, data batches).
+    pub fn write_f32(&self, data: &[f32]) -> Result<()> {
+        check_len("write_f32", data.len(), &self.0.shape)?;
+        gpu()?.upload(self.buffer(), bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    pub fn to_vec_f32(&self) -> Result<Vec<f32>> {
+        let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    pub fn to_vec_u32(&self) -> Result<Vec<u32>> {
+        let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// The single value of a one-element tensor.
+    pub fn item(&self) -> Result<f32> {
+        if self.numel() != 1 {
+            return Err(EngineError::Shape { op: "item".into(), msg: format!("tensor has shape {:?}", self.shape()) });
+        }
+        Ok(self.to_vec_f32()?[0])
+    }
+
+    pub fn id(&self) -> u64 {
+        self.0.id
+    }
+    pub fn shape(&self) -> &[usize] {
+        &self.0.shape
+    }
+    pub fn dims(&self) -> usize {
+        self.0.shape.len()
+    }
+    pub fn dim(&self, i: usize) -> usize {
+        self.0.shape[i]
+    }
+    pub fn numel(&self) -> usize {
+        self.0.shape.iter().product()
+    }
+    pub fn dtype(&self) -> DType {
+        self.0.dtype
+    }
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.0.storage.buf.as_ref().expect("storage present until drop")
+    }
+    pub fn node(&self) -> Option<&Node> {
+        self.0.node.as_ref()
+    }
+    pub fn is_param(&self) -> bool {
+        self.0.param
+    }
+    /// Whether gradients flow into this tensor.
+    pub fn requires_grad(&self) -> bool {
+        self.0.param || self.0.node.is_some()
+    }
+
+    /// The same data, cut off from the tape.
+    pub fn detach(&self) -> Tensor {
+        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, false)
+    }
+
+    /// Wraps an op's freshly written output, recording the op when any input is tracked.
+    pub fn record(self, op: &'static str, inputs: Vec<Tensor>, backward: BackwardFn) -> Tensor {
+        if !grad_enabled() || !inputs.iter().any(|t| t.requires_grad()) {
+            return self;
+        }
+        let node = Node { op, inputs, backward };
+        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), Some(node), false)
+    }
+
+    /// The same data viewed with another shape of equal size.
+    pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if n != self.numel() {
+            return Err(EngineError::Shape {
+                op: "reshape".into(),
+                msg: format!("cannot view {:?} as {:?}", self.shape(), shape),
+            });
+        }
+        let old = self.shape().to_vec();
+        let view = Tensor::wrap(shape.to_vec(), self.0.dtype, self.0.storage.clone(), None, false);
+        Ok(view.record("reshape", vec![self.clone()], Box::new(move |_, g| Ok(vec![Some(g.reshape(&old)?)]))))
+    }
+}
+
+fn check_len(op: &str, len: usize, shape: &[usize]) -> Result<()> {
+    let n: usize = shape.iter().product();
+    if n != len {
+        return Err(EngineError::Shape { op: op.into(), msg: format!("{len} values for shape {shape:?}") });
+    }
+    Ok(())
+}
