@@ -73,7 +73,7 @@ impl BatchNorm {
             beta: Tensor::param(&vec![0.0; features], &[features])?,
             running_mean: Tensor::from_f32(&vec![0.0; features], &[features])?,
             running_var: Tensor::from_f32(&vec![1.0; features], &[features])?,
-            momentum: 0.01,
+            momentum: 0.1,
             eps: 1e-5,
             name: name.to_string(),
         })

@@ -123,6 +123,11 @@ impl Tensor {
         Ok(Tensor::wrap(t.0.shape.clone(), DType::F32, t.0.storage.clone(), None, true))
     }
 
+    /// A trainable leaf over the same data (the point at which a gradient is wanted).
+    pub fn leaf(&self) -> Tensor {
+        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, true)
+    }
+
     /// Overwrites the contents in place (checkpoint loading, data batches).
     pub fn write_f32(&self, data: &[f32]) -> Result<()> {
         check_len("write_f32", data.len(), &self.0.shape)?;
@@ -132,12 +137,13 @@ impl Tensor {
 
     pub fn to_vec_f32(&self) -> Result<Vec<f32>> {
         let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
-        Ok(bytemuck::cast_slice(&bytes).to_vec())
+        // Not cast_slice: a Vec<u8> is only 1-aligned (an empty one always misaligned).
+        Ok(bytes.chunks_exact(4).map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
     pub fn to_vec_u32(&self) -> Result<Vec<u32>> {
         let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
-        Ok(bytemuck::cast_slice(&bytes).to_vec())
+        Ok(bytes.chunks_exact(4).map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
     /// The single value of a one-element tensor.

@@ -1,1 +1,269 @@
-fn main() {}
+//! `logan-gpu`: train LOGAN and translate shapes with it. Every failure prints one line
+//! naming the file or cause and exits non-zero.
+
+use clap::{Args, Parser, Subcommand};
+use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig};
+use logan_gpu::error::{Error, Result};
+use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "logan-gpu", version, about = "LOGAN unpaired shape transform on any GPU wgpu reaches")]
+struct Cli {
+    /// Choose the adapter whose name contains this (also: LOGAN_ADAPTER).
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Print the adapter, backend, driver, limits and features in use.
+    Info,
+    /// Run every stage in order: autoencoder, encoding, translators (resumable).
+    Train(TrainArgs),
+    /// Stage 1: train the autoencoder.
+    TrainAe(TrainArgs),
+    /// Write the latent codes of every shape and the test reconstruction error.
+    Encode {
+        #[arg(long, alias = "checkpoint")]
+        run: PathBuf,
+        /// The domain pair (default: the one the run was trained on).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        #[arg(long)]
+        skip_bad: bool,
+    },
+    /// Decode shapes from z and from each z_k alone, with a picture grid.
+    Reconstruct {
+        #[arg(long)]
+        run: PathBuf,
+        /// PLY files or a folder of them.
+        inputs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Stage 2: train the latent translators on the run's codes.
+    TrainTranslator(GanArgs),
+    /// Translate shapes: one file, a folder, or the whole test set.
+    Translate {
+        #[arg(long)]
+        run: PathBuf,
+        /// Target domain (its name, or A / B).
+        #[arg(long)]
+        to: Option<String>,
+        /// A PLY file or a folder of them.
+        input: Option<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Translate the test split of both directions with contact sheets, retrieval check and latent analysis.
+        #[arg(long)]
+        test_set: bool,
+        /// Skip the nearest-training-shape check (it runs one EMD per training shape).
+        #[arg(long)]
+        no_retrieval: bool,
+    },
+    /// Earth Mover's Distance between two clouds of the same size.
+    Emd {
+        a: PathBuf,
+        b: PathBuf,
+        /// Also solve the exact assignment on the CPU and print the gap.
+        #[arg(long)]
+        exact: bool,
+        #[arg(long)]
+        eps: Option<f32>,
+        #[arg(long)]
+        max_rounds: Option<u32>,
+    },
+    /// Chamfer distance between two clouds.
+    Chamfer { a: PathBuf, b: PathBuf },
+}
+
+#[derive(Args, Clone)]
+struct TrainArgs {
+    /// Domain pair folder `<root>/<A>-<B>` with A_train, A_test, B_train, B_test.
+    #[arg(long, default_value = "data/G-R")]
+    data: PathBuf,
+    /// Run directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// `paper` (2,048 points, the paper's widths) or `small` (512 points, narrower: for CPU drivers).
+    #[arg(long, default_value = "paper")]
+    preset: String,
+    #[arg(long)]
+    points: Option<usize>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+    /// Translator epochs (`train` only).
+    #[arg(long)]
+    gan_epochs: Option<usize>,
+    #[arg(long)]
+    resume: bool,
+    #[arg(long)]
+    force: bool,
+    /// Skip unreadable shapes with a warning instead of stopping.
+    #[arg(long)]
+    skip_bad: bool,
+    #[arg(long)]
+    no_feature_loss: bool,
+    #[arg(long)]
+    no_cycle_loss: bool,
+}
+
+#[derive(Args, Clone)]
+struct GanArgs {
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    #[arg(long)]
+    lr: Option<f32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    lambda2: Option<f32>,
+    #[arg(long)]
+    no_feature_loss: bool,
+    #[arg(long)]
+    no_cycle_loss: bool,
+    #[arg(long)]
+    resume: bool,
+    #[arg(long)]
+    force: bool,
+}
+
+fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
+    let mut model = match a.preset.as_str() {
+        "paper" => AeConfig::default(),
+        "small" => AeConfig::small(a.points.unwrap_or(512), 4),
+        p => return Err(Error::new(format!("--preset {p}: expected paper or small"))),
+    };
+    if let Some(p) = a.points {
+        if a.preset == "paper" {
+            model = AeConfig { points: p, ..model };
+        }
+    }
+    let mut train = AeTrainConfig::default();
+    if a.preset == "small" {
+        train.epochs = 12;
+        train.checkpoint_every = 2;
+    }
+    train.epochs = a.epochs.unwrap_or(train.epochs);
+    train.batch = a.batch.unwrap_or(train.batch);
+    train.lr = a.lr.unwrap_or(train.lr);
+    train.seed = a.seed.unwrap_or(train.seed);
+    train.checkpoint_every = a.checkpoint_every.unwrap_or(train.checkpoint_every);
+    Ok((model, train))
+}
+
+fn gan_config(epochs: Option<usize>, batch: Option<usize>, lr: Option<f32>, seed: Option<u64>, no_fp: bool, no_cy: bool) -> TranslatorConfig {
+    let mut c = TranslatorConfig::default();
+    c.epochs = epochs.unwrap_or(c.epochs);
+    c.batch = batch.unwrap_or(c.batch);
+    c.lr = lr.unwrap_or(c.lr);
+    c.seed = seed.unwrap_or(c.seed);
+    c.feature_loss = !no_fp;
+    c.cycle_loss = !no_cy;
+    c
+}
+
+fn run(cli: Cli) -> Result<()> {
+    logan_engine::init(&logan_engine::DeviceOptions { adapter: cli.adapter.clone() })?;
+    match cli.cmd {
+        Cmd::Info => logan_gpu::info::print_info(),
+        Cmd::TrainAe(a) => {
+            let (model, train) = ae_configs(&a)?;
+            let opts = stage_ae::AeOptions { data: a.data, out: a.out, model, train, resume: a.resume, force: a.force, skip_bad: a.skip_bad };
+            stage_ae::train_ae(&opts).map(|_| ())
+        }
+        Cmd::Train(a) => {
+            let (model, train) = ae_configs(&a)?;
+            let ae_done = a.out.join(logan_gpu::run::AE_CKPT).exists() && a.resume;
+            let opts = stage_ae::AeOptions { data: a.data.clone(), out: a.out.clone(), model, train: train.clone(), resume: a.resume, force: a.force, skip_bad: a.skip_bad };
+            if ae_done {
+                eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
+            } else {
+                eprintln!("stage 1/3: autoencoder");
+            }
+            stage_ae::train_ae(&opts)?;
+            eprintln!("stage 2/3: encoding every shape");
+            stage_encode::encode(&a.out, &a.data, a.skip_bad, &stage_ae::emd_params(&train))?;
+            eprintln!("stage 3/3: latent translators");
+            let mut cfg = gan_config(a.gan_epochs, None, None, a.seed, a.no_feature_loss, a.no_cycle_loss);
+            if a.preset == "small" && a.gan_epochs.is_none() {
+                cfg.epochs = 300;
+                cfg.lr_halve_every = 100;
+            }
+            stage_gan::train_translator(&a.out, &stage_gan::GanOptions { cfg, resume: a.resume, force: a.force || !a.resume })?;
+            eprintln!("done: run `logan-gpu translate --run {} --test-set`", a.out.display());
+            Ok(())
+        }
+        Cmd::Encode { run, data, skip_bad } => {
+            let data = match data {
+                Some(d) => d,
+                None => PathBuf::from(
+                    logan_gpu::run::read_json(&run.join("run.json"))?.get("data").and_then(|d| d.as_str()).unwrap_or_default(),
+                ),
+            };
+            let (_, ck) = stage_ae::load_ae(&run, None)?;
+            let train: AeTrainConfig = serde_json::from_str(ck.get("train", &run.join(logan_gpu::run::AE_CKPT))?).unwrap_or_default();
+            stage_encode::encode(&run, &data, skip_bad, &stage_ae::emd_params(&train)).map(|_| ())
+        }
+        Cmd::Reconstruct { run, inputs, out } => {
+            let mut files = Vec::new();
+            for i in inputs {
+                if i.is_dir() {
+                    let mut v: Vec<PathBuf> = std::fs::read_dir(&i).map_err(|e| Error::new(format!("{}: {e}", i.display())))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "ply")).collect();
+                    v.sort();
+                    files.extend(v);
+                } else {
+                    files.push(i);
+                }
+            }
+            if files.is_empty() {
+                return Err(Error::new("reconstruct: no input shapes given"));
+            }
+            stage_encode::reconstruct(&run, &files, &out)
+        }
+        Cmd::TrainTranslator(g) => {
+            let mut cfg = gan_config(g.epochs, g.batch, g.lr, g.seed, g.no_feature_loss, g.no_cycle_loss);
+            if let Some(l) = g.lambda2 {
+                cfg.lambda2 = l;
+            }
+            stage_gan::train_translator(&g.run, &stage_gan::GanOptions { cfg, resume: g.resume, force: g.force })
+        }
+        Cmd::Translate { run, to, input, out, test_set, no_retrieval } => {
+            if test_set {
+                let out = out.unwrap_or_else(|| run.join("translations"));
+                stage_translate::translate_test_set(&run, &out, !no_retrieval, &logan_engine::ops::emd::AuctionParams::default()).map(|_| ())
+            } else {
+                let (Some(to), Some(input), Some(out)) = (to, input, out) else {
+                    return Err(Error::new("translate: give --to DOMAIN INPUT --out DIR, or --test-set"));
+                };
+                let to_b = stage_translate::direction(&run, &to)?;
+                stage_translate::translate_files(&run, to_b, &input, &out).map(|_| ())
+            }
+        }
+        Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::info::emd_command(&a, &b, exact, eps, max_rounds),
+        Cmd::Chamfer { a, b } => logan_gpu::info::chamfer_command(&a, &b),
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}

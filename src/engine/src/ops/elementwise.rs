@@ -165,7 +165,18 @@ pub fn sqrt(x: &Tensor) -> Result<Tensor> {
     Ok(out.record(
         "sqrt",
         vec![x.clone()],
-        Box::new(|y, g| Ok(vec![Some(scale(&mul(g, &unary_raw(y, Unary::SafeRecip, 0.0, 0.0)?)?, 0.5)?)])),
+        Box::new(|y, g| Ok(vec![Some(scale(&mul(g, &safe_recip(y)?)?, 0.5)?)])),
+    ))
+}
+
+/// 1 / x, taken as 0 where x = 0; differentiable (-1 / x^2, 0 at 0), so gradient rules
+/// built on it can be differentiated again.
+pub fn safe_recip(x: &Tensor) -> Result<Tensor> {
+    let out = unary_raw(x, Unary::SafeRecip, 0.0, 0.0)?;
+    Ok(out.record(
+        "safe_recip",
+        vec![x.clone()],
+        Box::new(|r, g| Ok(vec![Some(scale(&mul(g, &mul(r, r)?)?, -1.0)?)])),
     ))
 }
 
@@ -221,10 +232,12 @@ fn binary_with(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, cols: usize) -> Re
 
 /// Reduces a gradient of x's shape to y's shape under the broadcast `bc`.
 fn unbroadcast(g: &Tensor, bc: Bcast, y_shape: &[usize]) -> Result<Tensor> {
+    // y may be [cols] or [1, cols] (a row), [rows] or [rows, 1] (a column).
+    let n: usize = y_shape.iter().product();
     match bc {
         Bcast::Same => Ok(g.clone()),
-        Bcast::Row => sum_rows(&g.reshape(&[g.numel() / y_shape[0], y_shape[0]])?),
-        Bcast::Col => sum_cols(&g.reshape(&[y_shape[0], g.numel() / y_shape[0]])?),
+        Bcast::Row => sum_rows(&g.reshape(&[g.numel() / n.max(1), n])?)?.reshape(y_shape),
+        Bcast::Col => sum_cols(&g.reshape(&[n, g.numel() / n.max(1)])?)?.reshape(y_shape),
         Bcast::Scalar => sum_all(g)?.reshape(y_shape),
     }
 }

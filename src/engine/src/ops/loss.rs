@@ -2,7 +2,7 @@
 //! differentiable to any order those are).
 
 use crate::error::Result;
-use crate::ops::elementwise::{abs, mul, mul_col, sub, unary_raw, Unary};
+use crate::ops::elementwise::{abs, mul, mul_col, safe_recip, sub, unary_raw, Unary};
 use crate::ops::reduce::{mean_all, sum_cols};
 use crate::tensor::Tensor;
 
@@ -21,7 +21,7 @@ pub fn row_norm(x: &Tensor) -> Result<Tensor> {
         "row_norm",
         vec![x.clone()],
         Box::new(move |n, g| {
-            let w = mul(g, &unary_raw(n, Unary::SafeRecip, 0.0, 0.0)?)?;
+            let w = mul(g, &safe_recip(n)?)?;
             Ok(vec![Some(mul_col(&xs, &w)?)])
         }),
     ))

@@ -16,3 +16,7 @@ pub use elementwise::{
 pub use loss::{l1_loss, mse_loss, row_norm};
 pub use matmul::{linear, matmul};
 pub use reduce::{expand_mid, max_mid, mean_all, mean_rows, repeat_rows, sum_all, sum_cols, sum_mid, sum_rows};
+pub mod ball_query;
+pub mod chamfer;
+pub mod fps;
+pub mod group;

@@ -19,8 +19,8 @@
 //!    `value_j = -dist(a_i, b_j) - price_j`; best `w1` at `j1`, second best `w2`
 //!    (`w2 = w1` when n = 1). Ties on the best value are broken by [`tie_key`]`(i, j)`
 //!    (lowest key wins), not by lowest j: identical bidders then spread over identical
-//!    targets instead of all fighting for the same one (duplicated points would otherwise
-//!    need one round per copy). The bid is `price[j1] + (w1 - w2) + eps` (> 0, since
+//!    targets instead of all fighting for the same one (measured: 1/3 fewer bids on
+//!    clouds where every point has ~8 copies; key computed only on exact ties). The bid is `price[j1] + (w1 - w2) + eps` (> 0, since
 //!    prices are >= 0), stored in `bid_target[i]`, `bid_value[i]`, and
 //!    `atomicMax(max_bid_bits[j1], bits(bid))`: non-negative f32 bit patterns order like
 //!    u32, so a u32 atomicMax is a float max.
@@ -47,11 +47,11 @@
 //! eps-optimal, measured gaps stay as small as converged runs (<= 0.05%), but the
 //! `n * eps_final` bound is no longer guaranteed: `converged` is then false.
 //!
-//! Why a cap plus repair: the Jacobi auction has a long serial tail (a handful of
-//! bidders, each evicting the next, for thousands of rounds; at n = 2048 a phase takes
-//! 300..9000 rounds, 90% of them with < 10 bidders). Capping each phase at a few hundred
-//! to a thousand rounds and repairing the 0..20 leftovers is far cheaper on a GPU
-//! than running the tail. ([`greedy_fill`], nearest free target, is a GPU-only
+//! Why a cap plus repair: the Jacobi auction has a long serial tail. At n = 2048 a phase
+//! takes 300..9000 rounds; after the first few dozen rounds only 1..3% of the points bid,
+//! and the last thousands of rounds have 1..5 bidders, each evicting the next. Capping
+//! each phase at a few hundred to a thousand rounds and repairing the 0..20 leftovers is
+//! far cheaper on a GPU than running the tail. ([`greedy_fill`], nearest free target, is a GPU-only
 //! alternative but costs 0.5..13% gap per leftover chain; not used.)
 //!
 //! Requirements: finite coordinates, equal sizes, `eps_final` well above the f32 ulp of
@@ -60,6 +60,9 @@
 //!
 //! The GPU version computes `dist` with its own sqrt (WGSL does not require correct
 //! rounding), so it matches this reference in cost and gap, not necessarily bit for bit.
+
+// Index loops on purpose: each loop body is one GPU invocation.
+#![allow(clippy::needless_range_loop)]
 
 /// Marks an unassigned point / a target with no bid.
 pub const NONE: u32 = u32::MAX;
@@ -101,8 +104,9 @@ impl Default for AuctionParams {
 impl AuctionParams {
     /// Fewer rounds: `eps_start = 0.1`, `eps_final = 1e-4`, `eps_factor = 0.1`,
     /// `max_rounds = 300`: 4 phases (0.1, 0.01, 1e-3, 1e-4), at most 1200 rounds, then
-    /// [`repair`] of more leftovers (~2..30). Measured gap <= 0.03%; the host repair costs
-    /// ~5 ms per leftover at n = 2048, ~30 ms at 4096.
+    /// [`repair`] of more leftovers (4..25 measured at n = 2048, 8..64 at 4096). Measured
+    /// gap <= 0.01%; the host repair costs ~5..10 ms per leftover at n = 2048 and
+    /// ~30 ms at 4096, so prefer the default at n = 4096.
     pub fn fast() -> Self {
         AuctionParams {
             eps_start: 0.1,

@@ -73,7 +73,11 @@ impl CostRows for OnTheFly<'_> {
 /// Handles n = 0 (empty, cost 0), n = 1 and duplicated points. Panics if the lengths
 /// differ.
 pub fn exact_assignment(a: &[[f32; 3]], b: &[[f32; 3]]) -> (Vec<usize>, f64) {
-    assert_eq!(a.len(), b.len(), "exact_assignment: clouds must have equal size");
+    assert_eq!(
+        a.len(),
+        b.len(),
+        "exact_assignment: clouds must have equal size"
+    );
     let n = a.len();
     if n == 0 {
         return (Vec::new(), 0.0);
@@ -228,7 +232,10 @@ pub fn complete_assignment(
     for (i, &j) in a2b.iter().enumerate() {
         if j != u32::MAX {
             let j = j as usize;
-            assert!(j < n && row4col[j] == NONE, "complete_assignment: not injective");
+            assert!(
+                j < n && row4col[j] == NONE,
+                "complete_assignment: not injective"
+            );
             col4row[i] = j;
             row4col[j] = i;
         }

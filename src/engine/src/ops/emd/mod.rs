@@ -1,4 +1,85 @@
 //! Earth Mover's Distance between two equal-size clouds by the auction algorithm.
+//!
+//! - [`emd`]`(a [B, n, 3], b [B, n, 3], params)`: the min-cost bijection per cloud pair by
+//!   an epsilon-scaled Jacobi auction on the device ([`gpu`], kernel
+//!   `shaders/emd_auction.wgsl`), and its cost `sum_i ||a_i - b_assign(i)||` as a `[B]`
+//!   tensor differentiable with respect to both clouds (the assignment held fixed).
+//! - [`cpu`]: the auction's CPU reference; [`exact`]: the exact optimum (JV), for tests.
+//!
+//! Guarantees: the assignment is always a bijection (a final phase that hits
+//! `max_rounds` is completed on the host as in [`cpu::auction_cpu`]); the same inputs give
+//! the same assignment (integer atomics only); when the final phase converges the cost
+//! is within `n * eps_final` of the optimum. Sizes: any `n >= 0`; `n = 0` (or `B = 0`)
+//! gives a zero cost `[B]` and an empty assignment `[B, 0]`. Clouds of different shapes
+//! are an error naming both. Eps values are in cloud units (see [`AuctionParams`]).
+//!
+//! The gradient of `||x - y||` is `(x - y) / ||x - y||`, taken as 0 where the points
+//! coincide ([`crate::ops::loss::row_norm`]).
 
 pub mod cpu;
 pub mod exact;
+pub mod gpu;
+
+pub use cpu::AuctionParams;
+
+use crate::error::Result;
+use crate::ops::elementwise::sub;
+use crate::ops::group::gather_points;
+use crate::ops::loss::row_norm;
+use crate::ops::reduce::sum_mid;
+use crate::tensor::Tensor;
+
+/// Output of [`emd`].
+pub struct EmdOutput {
+    /// f32 `[B]`: the matching's total Euclidean cost per cloud pair; differentiable
+    /// with respect to both clouds.
+    pub cost: Tensor,
+    /// u32 `[B, n]`: `a[c, i]` is matched to `b[c, assign[c, i]]` (a bijection).
+    pub assign: Tensor,
+}
+
+/// Host-side information about one [`emd_with_stats`] call.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EmdStats {
+    /// Auction rounds per cloud over all phases.
+    pub rounds: Vec<u32>,
+    /// Points per cloud the final phase left unassigned (completed on the host).
+    pub repaired: Vec<u32>,
+}
+
+/// EMD of each cloud pair of `a`, `b` (`[B, n, 3]`, same shape): see the module doc.
+pub fn emd(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<EmdOutput> {
+    Ok(emd_with_stats(a, b, params)?.0)
+}
+
+/// [`emd`] plus round and repair counts.
+pub fn emd_with_stats(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<(EmdOutput, EmdStats)> {
+    let (batch, n) = gpu::pair_dims(a, b)?;
+    let run = crate::tensor::no_grad(|| gpu::auction_gpu(a, b, params))?;
+    let cost = matching_cost(a, b, &run.assign, batch, n)?;
+    Ok((EmdOutput { cost, assign: run.assign }, EmdStats { rounds: run.rounds, repaired: run.repaired }))
+}
+
+/// `sum_i ||a[c, i] - b[c, assign[c, i]]||` per cloud, `[B]`, differentiable in `a` and
+/// `b` through the fixed assignment: gather, subtract, row norm, sum per cloud.
+pub fn matching_cost(a: &Tensor, b: &Tensor, assign: &Tensor, batch: usize, n: usize) -> Result<Tensor> {
+    if batch == 0 || n == 0 {
+        return Tensor::zeros(&[batch]);
+    }
+    let matched = gather_points(b, assign)?; // [B, n, 3]
+    let diff = sub(a, &matched)?.reshape(&[batch * n, 3])?;
+    let norms = row_norm(&diff)?; // [B * n]
+    sum_mid(&norms, batch, n, 1)?.reshape(&[batch])
+}
+
+/// The CPU reference on the same inputs: [`cpu::auction_cpu`] per cloud pair (reads the
+/// tensors back; for tests and benchmarks).
+pub fn emd_cpu(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<Vec<cpu::AuctionResult>> {
+    let (batch, n) = gpu::pair_dims(a, b)?;
+    gpu::check_params(params)?;
+    let (av, bv) = (a.to_vec_f32()?, b.to_vec_f32()?);
+    let pts = |v: &[f32], c: usize| -> Vec<[f32; 3]> {
+        v[c * n * 3..(c + 1) * n * 3].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
+    };
+    Ok((0..batch).map(|c| cpu::auction_cpu(&pts(&av, c), &pts(&bv, c), *params)).collect())
+}

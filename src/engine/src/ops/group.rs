@@ -1,0 +1,258 @@
+//! Gathering point rows by index (PointNet++ grouping) and its deterministic adjoint.
+//! Shader: `shaders/group.wgsl`.
+//!
+//! - [`gather_points`]`(x [B, N, C], idx u32 [B, L]) -> [B, L, C]`:
+//!   `out[b, l] = x[b, idx[b, l]]` (a row of zeros where `idx >= N`). Differentiable in
+//!   `x`. `gather_points(xyz, fps_idx)` gives the sampled centroids `new_xyz`; with a
+//!   ball-query index `[B, M, k]` (viewed as `[B, M * k]`) it gives the neighbours.
+//! - [`scatter_add`]`(g [B, L, C], index) -> [B, N, C]`: `out[b, s] = sum of g[b, l]
+//!   over the l with idx[b, l] == s`, the adjoint of the gather. Deterministic: no
+//!   float atomics; each source adds its entries in ascending `l` order, using the
+//!   inverted index ([`GatherIndex::inverse`]: integer counting, a per-cloud prefix
+//!   sum, a fill and a per-source rank sort). Its own adjoint is the gather again, so
+//!   gradients of gradients work.
+//! - [`group`]`(xyz, feats, centroids, idx [B, M, k]) -> [B * M * k, 3 + C]`: neighbour
+//!   coordinates relative to their centroid (not divided by the radius), then the
+//!   neighbour's features. The shared MLP is `ops::linear` on these rows, the pooling
+//!   `ops::max_mid(rows, B * M, k, C_out)`.
+//!
+//! A [`GatherIndex`] computes its inverse once, lazily (the first backward that needs
+//! it), and shares it between every gather and scatter made with it.
+
+use crate::device::{gpu, grid, Kernel};
+use crate::error::{shape_err, Result};
+use crate::kernel;
+use crate::ops::columns::concat_cols;
+use crate::ops::elementwise::sub;
+use crate::ops::fps::cloud_dims;
+use crate::ops::reduce::expand_mid;
+use crate::tensor::{DType, Tensor};
+use std::cell::OnceCell;
+use std::rc::Rc;
+
+const GATHER: Kernel = kernel!("group.wgsl", "gather");
+const INV_COUNT: Kernel = kernel!("group.wgsl", "inv_count");
+const INV_SCAN: Kernel = kernel!("group.wgsl", "inv_scan");
+const INV_FILL: Kernel = kernel!("group.wgsl", "inv_fill");
+const INV_RANK: Kernel = kernel!("group.wgsl", "inv_rank");
+const SCATTER_ADD: Kernel = kernel!("group.wgsl", "scatter_add");
+
+/// The inverse of a gather index, per cloud: source `s` of cloud `b` was taken by the
+/// entries `entries[b, offsets[b, s] .. offsets[b, s + 1]]` (values `l`, ascending).
+pub struct Inverse {
+    /// u32 `[B, N + 1]`, cloud-local exclusive prefix sums of the per-source counts.
+    pub offsets: Tensor,
+    /// u32 `[B, L]`: entry numbers grouped by source, ascending within each source.
+    pub entries: Tensor,
+}
+
+struct Shared {
+    idx: Tensor,
+    b: usize,
+    n: usize,
+    l: usize,
+    inv: OnceCell<Inverse>,
+}
+
+/// A gather index `idx u32 [B, L]` (any shape `[B, ...]`, flattened after B) into
+/// clouds of `n` points, with its lazily computed [`Inverse`]. Cheap to clone.
+#[derive(Clone)]
+pub struct GatherIndex(Rc<Shared>);
+
+impl GatherIndex {
+    pub fn new(idx: &Tensor, n: usize) -> Result<GatherIndex> {
+        if idx.dtype() != DType::U32 || idx.dims() < 1 {
+            return shape_err("gather index", format!("expects u32 [B, ...], got {:?} {:?}", idx.dtype(), idx.shape()));
+        }
+        let b = idx.dim(0);
+        let l = if b == 0 { 0 } else { idx.numel() / b };
+        Ok(GatherIndex(Rc::new(Shared { idx: idx.clone(), b, n, l, inv: OnceCell::new() })))
+    }
+    pub fn idx(&self) -> &Tensor {
+        &self.0.idx
+    }
+    /// Clouds.
+    pub fn batch(&self) -> usize {
+        self.0.b
+    }
+    /// Source points per cloud.
+    pub fn sources(&self) -> usize {
+        self.0.n
+    }
+    /// Entries per cloud.
+    pub fn entries(&self) -> usize {
+        self.0.l
+    }
+
+    fn params(&self, c: usize) -> [u32; 4] {
+        [self.0.b as u32, self.0.n as u32, c as u32, self.0.l as u32]
+    }
+
+    /// The inverted index, computed on first use (five small dispatches).
+    pub fn inverse(&self) -> Result<&Inverse> {
+        if let Some(inv) = self.0.inv.get() {
+            return Ok(inv);
+        }
+        let (b, n, l) = (self.0.b, self.0.n, self.0.l);
+        let g = gpu()?;
+        let counts = Tensor::empty(&[b, n], DType::U32, "inv_counts")?;
+        let offsets = Tensor::empty(&[b, n + 1], DType::U32, "inv_offsets")?;
+        let unsorted = Tensor::empty(&[b, l], DType::U32, "inv_unsorted")?;
+        let entries = Tensor::empty(&[b, l], DType::U32, "inv_entries")?;
+        let p = self.params(0);
+        let idx = self.0.idx.buffer();
+        g.clear(counts.buffer());
+        g.dispatch(&INV_COUNT, &[], &p, &[(2, idx), (4, counts.buffer())], grid((b * l) as u64, 256))?;
+        g.dispatch(&INV_SCAN, &[], &p, &[(4, counts.buffer()), (5, offsets.buffer())], [b as u32, 1, 1])?;
+        g.dispatch(
+            &INV_FILL,
+            &[],
+            &p,
+            &[(2, idx), (4, counts.buffer()), (5, offsets.buffer()), (6, unsorted.buffer())],
+            grid((b * l) as u64, 256),
+        )?;
+        g.dispatch(
+            &INV_RANK,
+            &[],
+            &p,
+            &[(2, idx), (5, offsets.buffer()), (6, unsorted.buffer()), (7, entries.buffer())],
+            grid((b * l) as u64, 256),
+        )?;
+        let _ = self.0.inv.set(Inverse { offsets, entries });
+        Ok(self.0.inv.get().expect("just set"))
+    }
+}
+
+fn rows_dims(op: &str, x: &Tensor, b: usize, rows: usize) -> Result<usize> {
+    if x.dims() != 3 || x.dim(0) != b || x.dim(1) != rows || x.dtype() != DType::F32 {
+        return shape_err(op, format!("expects f32 [{b}, {rows}, C], got {:?} {:?}", x.dtype(), x.shape()));
+    }
+    Ok(x.dim(2))
+}
+
+/// `out[b, l] = x[b, idx[b, l]]` for `x [B, N, C]`, `idx u32 [B, L]` (or `[B, ...]`):
+/// `[B, L, C]`. Differentiable in `x`.
+pub fn gather_points(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    if x.dims() != 3 {
+        return shape_err("gather_points", format!("expects x [B, N, C], got {:?}", x.shape()));
+    }
+    gather_points_with(x, &GatherIndex::new(idx, x.dim(1))?)
+}
+
+/// [`gather_points`] with a shared index (its inverse is computed once for all users).
+pub fn gather_points_with(x: &Tensor, index: &GatherIndex) -> Result<Tensor> {
+    let (b, n, l) = (index.batch(), index.sources(), index.entries());
+    let c = rows_dims("gather_points", x, b, n)?;
+    let out = Tensor::empty(&[b, l, c], DType::F32, "gather_points")?;
+    gpu()?.dispatch(
+        &GATHER,
+        &[],
+        &index.params(c),
+        &[(1, x.buffer()), (2, index.idx().buffer()), (3, out.buffer())],
+        grid((b * l * c) as u64, 256),
+    )?;
+    let index = index.clone();
+    Ok(out.record("gather_points", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scatter_add(g, &index)?)]))))
+}
+
+/// The adjoint of the gather: `g [B, L, C]` summed into `[B, N, C]` per source, in
+/// ascending entry order (bitwise reproducible). Differentiable in `g`.
+pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
+    let (b, n, l) = (index.batch(), index.sources(), index.entries());
+    let c = rows_dims("scatter_add", g, b, l)?;
+    let inv = index.inverse()?;
+    let out = Tensor::empty(&[b, n, c], DType::F32, "scatter_add")?;
+    gpu()?.dispatch(
+        &SCATTER_ADD,
+        &[],
+        &index.params(c),
+        &[(1, g.buffer()), (3, out.buffer()), (5, inv.offsets.buffer()), (7, inv.entries.buffer())],
+        grid((b * n * c) as u64, 256),
+    )?;
+    let index = index.clone();
+    Ok(out.record("scatter_add", vec![g.clone()], Box::new(move |_, gg| Ok(vec![Some(gather_points_with(gg, &index)?)]))))
+}
+
+/// PointNet++ grouping: `[B * M * k, 3 + C]` rows, row `(b, m, j)` =
+/// `[xyz[b, i] - centroids[b, m], feats[b, i]]` with `i = idx[b, m, j]`
+/// (`xyz [B, N, 3]`, `feats [B, N, C]` or none, `centroids [B, M, 3]`, `idx u32 [B, M, k]`).
+/// Differentiable in `xyz`, `feats` and `centroids`.
+pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    let (b, n) = cloud_dims("group", xyz)?;
+    let (b2, m) = cloud_dims("group", centroids)?;
+    if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32 {
+        return shape_err(
+            "group",
+            format!("xyz {:?}, centroids {:?}, idx {:?} {:?}: expects idx u32 [B, M, k]", xyz.shape(), centroids.shape(), idx.dtype(), idx.shape()),
+        );
+    }
+    let k = idx.dim(2);
+    let rows = b * m * k;
+    let index = GatherIndex::new(&idx.reshape(&[b, m * k])?, n)?;
+    let nb = gather_points_with(xyz, &index)?.reshape(&[rows, 3])?;
+    let cen = expand_mid(&centroids.reshape(&[b * m, 3])?, b * m, k, 3)?.reshape(&[rows, 3])?;
+    let rel = sub(&nb, &cen)?;
+    match feats {
+        None => Ok(rel),
+        Some(f) => {
+            let c = rows_dims("group", f, b, n)?;
+            let gf = gather_points_with(f, &index)?.reshape(&[rows, c])?;
+            concat_cols(&[&rel, &gf])
+        }
+    }
+}
+
+/// CPU reference of [`gather_points`] (`x [b, n, c]`, `idx [b, l]`): `[b, l, c]`.
+pub fn gather_points_cpu(x: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f32> {
+    let mut out = vec![0f32; b * l * c];
+    for bb in 0..b {
+        for e in 0..l {
+            let s = idx[bb * l + e] as usize;
+            if s < n {
+                out[(bb * l + e) * c..(bb * l + e + 1) * c].copy_from_slice(&x[(bb * n + s) * c..(bb * n + s + 1) * c]);
+            }
+        }
+    }
+    out
+}
+
+/// CPU reference of [`scatter_add`] (`g [b, l, c]`, `idx [b, l]`): `[b, n, c]`, each
+/// source summed in f32 in ascending entry order, as the GPU does (bitwise equal).
+pub fn scatter_add_cpu(g: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f32> {
+    let mut out = vec![0f32; b * n * c];
+    for bb in 0..b {
+        for e in 0..l {
+            let s = idx[bb * l + e] as usize;
+            if s < n {
+                for ch in 0..c {
+                    out[(bb * n + s) * c + ch] += g[(bb * l + e) * c + ch];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// CPU reference of [`group`]: `[b * m * k, 3 + c]` (`c = 0` without features).
+#[allow(clippy::too_many_arguments)]
+pub fn group_cpu(xyz: &[f32], feats: Option<&[f32]>, centroids: &[f32], idx: &[u32], b: usize, n: usize, m: usize, k: usize, c: usize) -> Vec<f32> {
+    let w = 3 + c;
+    let mut out = vec![0f32; b * m * k * w];
+    for bb in 0..b {
+        for cm in 0..m {
+            for j in 0..k {
+                let r = (bb * m + cm) * k + j;
+                let s = idx[r] as usize;
+                let row = &mut out[r * w..(r + 1) * w];
+                for d in 0..3 {
+                    let v = if s < n { xyz[(bb * n + s) * 3 + d] } else { 0.0 };
+                    row[d] = v - centroids[(bb * m + cm) * 3 + d];
+                }
+                if let (Some(f), true) = (feats, s < n) {
+                    row[3..].copy_from_slice(&f[(bb * n + s) * c..(bb * n + s + 1) * c]);
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,45 @@
+//! The networks of LOGAN, named as in the paper.
+//!
+//! - [`autoencoder`]: `Encoder` (four PointNet++ set-abstraction branches, each with a
+//!   head to a 64-d sub-code), `Decoder` (an MLP to `points x 3`), and the
+//!   overcomplete reconstruction loss.
+//! - [`translator`]: `Translator` and `Critic` MLPs on latent codes and the WGAN-GP,
+//!   feature-preservation and cycle losses.
+
+pub mod autoencoder;
+pub mod translator;
+
+use logan_engine::nn::{BatchNorm, Linear, Param};
+use logan_engine::{ops, Result, Tensor};
+
+/// Linear -> batch norm -> ReLU (-> dropout), the hidden layer of heads, translators
+/// and critics.
+pub struct BnLayer {
+    pub fc: Linear,
+    pub bn: BatchNorm,
+}
+
+impl BnLayer {
+    pub fn new(name: &str, fan_in: usize, fan_out: usize, rng: &mut impl rand::Rng) -> Result<BnLayer> {
+        Ok(BnLayer { fc: Linear::new(&format!("{name}.fc"), fan_in, fan_out, rng)?, bn: BatchNorm::new(&format!("{name}.bn"), fan_out)? })
+    }
+
+    /// `dropout`: (probability, seed) when training with dropout.
+    pub fn forward(&self, x: &Tensor, training: bool, dropout: Option<(f32, u32)>) -> Result<Tensor> {
+        let h = ops::relu(&self.bn.forward(&self.fc.forward(x, false)?, training)?)?;
+        match dropout {
+            Some((p, seed)) if training && p > 0.0 => ops::dropout(&h, p, seed),
+            _ => Ok(h),
+        }
+    }
+
+    pub fn params(&self) -> Vec<Param> {
+        let mut p = self.fc.params();
+        p.extend(self.bn.params());
+        p
+    }
+
+    pub fn buffers(&self) -> Vec<Param> {
+        self.bn.buffers()
+    }
+}

@@ -1,0 +1,212 @@
+//! Stage 1 driver: train the autoencoder, encode every shape, reconstruct.
+
+use crate::checkpoint::Checkpoint;
+use crate::config::{diff_configs, AeConfig, AeTrainConfig};
+use crate::data::pairs::{data_hash, load_clouds, Domain, PairLayout, Split};
+use crate::error::{Error, Result};
+use crate::model::autoencoder::Autoencoder;
+use crate::run::{self, JsonLog, AE_CKPT};
+use logan_engine::ops::emd::AuctionParams;
+use logan_engine::optim::{Adam, AdamConfig};
+use logan_engine::{grad, Tensor};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct AeOptions {
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub model: AeConfig,
+    pub train: AeTrainConfig,
+    pub resume: bool,
+    pub force: bool,
+    pub skip_bad: bool,
+}
+
+/// Both domains' training clouds, mixed, with the files they came from.
+pub struct TrainSet {
+    pub clouds: Vec<Vec<[f32; 3]>>,
+    pub files: Vec<PathBuf>,
+}
+
+pub fn load_train_set(data: &Path, points: usize, skip_bad: bool, seed: u64) -> Result<TrainSet> {
+    let layout = PairLayout::open(data)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed);
+    let mut clouds = Vec::new();
+    let mut files = Vec::new();
+    for d in [Domain::A, Domain::B] {
+        let f = layout.files(d, Split::Train)?;
+        let (c, used, _) = load_clouds(&f, points, skip_bad, &mut rng)?;
+        clouds.extend(c);
+        files.extend(used);
+    }
+    Ok(TrainSet { clouds, files })
+}
+
+pub fn emd_params(train: &AeTrainConfig) -> AuctionParams {
+    AuctionParams { eps_final: train.emd_eps, max_rounds: train.emd_rounds, ..AuctionParams::default() }
+}
+
+fn flatten(clouds: &[&Vec<[f32; 3]>]) -> Vec<f32> {
+    clouds.iter().flat_map(|c| c.iter().flatten().copied()).collect()
+}
+
+/// Saves the autoencoder (weights, batch-norm statistics, Adam state) at `epoch` done.
+fn save(ae: &Autoencoder, adam: &Adam, opts: &AeOptions, epoch: usize, hash: u64) -> Result<()> {
+    let mut ck = Checkpoint::new();
+    ck.meta.insert("kind".into(), "logan-autoencoder".into());
+    ck.meta.insert("config".into(), serde_json::to_string(&ae.cfg).unwrap_or_default());
+    ck.meta.insert("train".into(), serde_json::to_string(&opts.train).unwrap_or_default());
+    ck.meta.insert("epoch".into(), epoch.to_string());
+    ck.meta.insert("adam_step".into(), adam.step.to_string());
+    ck.meta.insert("data_hash".into(), format!("{hash:016x}"));
+    ck.add_params("", &ae.params())?;
+    ck.add_params("", &ae.buffers())?;
+    let moments: Vec<_> = adam.params.iter().zip(adam.m.iter().zip(&adam.v)).collect();
+    for (p, (m, v)) in moments {
+        ck.tensors.insert(format!("adam.m.{}", p.name), (m.shape().to_vec(), m.to_vec_f32()?));
+        ck.tensors.insert(format!("adam.v.{}", p.name), (v.shape().to_vec(), v.to_vec_f32()?));
+    }
+    ck.save(&opts.out.join(AE_CKPT))
+}
+
+/// Loads an autoencoder checkpoint, refusing one of another kind or configuration.
+pub fn load_ae(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Autoencoder, Checkpoint)> {
+    let path = run_dir.join(AE_CKPT);
+    if !path.exists() {
+        return Err(Error::new(format!("{}: no autoencoder checkpoint (run `logan-gpu train-ae` first)", path.display())));
+    }
+    let ck = Checkpoint::load(&path)?;
+    if ck.get("kind", &path)? != "logan-autoencoder" {
+        return Err(Error::new(format!("{}: not an autoencoder checkpoint", path.display())));
+    }
+    let cfg: AeConfig = serde_json::from_str(ck.get("config", &path)?)
+        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
+    if let Some(want) = expect {
+        let d = diff_configs(want, &cfg);
+        if !d.is_empty() {
+            return Err(Error::new(format!("{}: checkpoint was made with another model config ({})", path.display(), d.join("; "))));
+        }
+    }
+    let ae = Autoencoder::new(&cfg, 0)?;
+    ck.restore_params("", &ae.params(), &path)?;
+    ck.restore_params("", &ae.buffers(), &path)?;
+    Ok((ae, ck))
+}
+
+/// Trains the autoencoder; returns the per-epoch losses of this call.
+pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
+    opts.model.validate().map_err(|e| Error::new(format!("model config: {e}")))?;
+    if opts.train.batch == 0 || opts.train.epochs == 0 {
+        return Err(Error::new("batch and epochs must be positive"));
+    }
+    run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
+    let set = load_train_set(&opts.data, opts.model.points, opts.skip_bad, opts.train.seed)?;
+    let hash = data_hash(&set.files)?;
+    let ae = Autoencoder::new(&opts.model, opts.train.seed)?;
+    let mut adam = Adam::new(ae.params(), AdamConfig { lr: opts.train.lr, ..AdamConfig::default() })?;
+    let mut start = 0;
+    let ck_path = opts.out.join(AE_CKPT);
+    if opts.resume && ck_path.exists() {
+        let (loaded, ck) = load_ae(&opts.out, Some(&opts.model))?;
+        let train: AeTrainConfig = serde_json::from_str(ck.get("train", &ck_path)?).map_err(|e| Error::new(e.to_string()))?;
+        let d = diff_configs(&opts.train, &train);
+        if !d.is_empty() {
+            return Err(Error::new(format!("{}: checkpoint was trained with other settings ({})", ck_path.display(), d.join("; "))));
+        }
+        if ck.get("data_hash", &ck_path)? != format!("{hash:016x}") {
+            return Err(Error::new(format!("{}: checkpoint was trained on other data than {}", ck_path.display(), opts.data.display())));
+        }
+        for (dst, src) in ae.params().iter().chain(&ae.buffers()).zip(loaded.params().iter().chain(&loaded.buffers())) {
+            logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
+        }
+        ck.restore_params("adam.m.", &adam.params.iter().zip(&adam.m).map(|(p, m)| logan_engine::nn::Param { name: p.name.clone(), tensor: m.clone() }).collect::<Vec<_>>(), &ck_path)?;
+        ck.restore_params("adam.v.", &adam.params.iter().zip(&adam.v).map(|(p, v)| logan_engine::nn::Param { name: p.name.clone(), tensor: v.clone() }).collect::<Vec<_>>(), &ck_path)?;
+        adam.step = ck.get("adam_step", &ck_path)?.parse().unwrap_or(0);
+        start = ck.get("epoch", &ck_path)?.parse().unwrap_or(0);
+        eprintln!("resuming autoencoder training at epoch {start}");
+    }
+    run::write_json(
+        &opts.out.join("run.json"),
+        &json!({"data": opts.data, "ae": opts.model, "ae_train": opts.train}),
+    )?;
+    let log = JsonLog::open(opts.out.join("ae_log.jsonl"), Some(start))?;
+    let batch = opts.train.batch.min(set.clouds.len());
+    let steps = set.clouds.len() / batch;
+    let emd = emd_params(&opts.train);
+    let params: Vec<Tensor> = ae.params().into_iter().map(|p| p.tensor).collect();
+    let n = opts.model.points;
+    eprintln!(
+        "training autoencoder on {} shapes ({} points), batch {batch}, {steps} steps/epoch, epochs {start}..{} on {}",
+        set.clouds.len(),
+        n,
+        opts.train.epochs,
+        logan_engine::gpu()?.info.name
+    );
+    let mut losses = Vec::new();
+    for epoch in start..opts.train.epochs {
+        let t0 = Instant::now();
+        // The shuffle depends only on (seed, epoch), so a resumed run sees the same batches.
+        let mut order: Vec<usize> = (0..set.clouds.len()).collect();
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(opts.train.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64)));
+        let bar = run::progress(steps as u64, format!("ae epoch {}/{}", epoch + 1, opts.train.epochs));
+        // Batches are assembled on another thread while the device runs the previous step.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<f32>>(2);
+        let clouds = &set.clouds;
+        let order = &order;
+        let mut total: Option<Tensor> = None;
+        std::thread::scope(|s| -> Result<()> {
+            s.spawn(move || {
+                for step in 0..steps {
+                    let refs: Vec<&Vec<[f32; 3]>> = order[step * batch..(step + 1) * batch].iter().map(|&i| &clouds[i]).collect();
+                    if tx.send(flatten(&refs)).is_err() {
+                        break;
+                    }
+                }
+            });
+            for _ in 0..steps {
+                let data = rx.recv().map_err(|_| Error::new("data loader stopped"))?;
+                let x = Tensor::from_f32(&data, &[batch, n, 3])?;
+                let out = ae.loss(&x, &emd)?;
+                let refs: Vec<&Tensor> = params.iter().collect();
+                let grads = grad(&out.loss, &refs, false)?;
+                adam.step(&grads)?;
+                let l = out.loss.detach();
+                total = Some(match total.take() {
+                    Some(t) => logan_engine::ops::add(&t, &l)?,
+                    None => l,
+                });
+                bar.inc(batch as u64);
+                bar.set_position(bar.position());
+            }
+            Ok(())
+        })?;
+        bar.finish_and_clear();
+        let loss = match &total {
+            Some(t) => t.item()? / steps as f32,
+            None => f32::NAN,
+        };
+        if !loss.is_finite() {
+            return Err(Error::new(format!("autoencoder loss became {loss} at epoch {} (try a lower --lr)", epoch + 1)));
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        eprintln!(
+            "ae epoch {}/{}: loss {loss:.4} (EMD/n of D(z) ~ {:.4}), {:.1} shapes/s",
+            epoch + 1,
+            opts.train.epochs,
+            loss / (1.0 + 4.0 * opts.model.lambda1) / n as f32,
+            (steps * batch) as f64 / secs
+        );
+        log.append(&json!({"epoch": epoch, "loss": loss, "seconds": secs}))?;
+        losses.push(loss);
+        let done = epoch + 1;
+        if done % opts.train.checkpoint_every.max(1) == 0 || done == opts.train.epochs {
+            save(&ae, &adam, opts, done, hash)?;
+        }
+    }
+    let curve = log.column("loss");
+    crate::render::plot_curves(&[("autoencoder loss", &curve)], "autoencoder loss per epoch", &opts.out.join("ae_loss.png"))?;
+    Ok(losses)
+}

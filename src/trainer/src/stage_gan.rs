@@ -1,0 +1,223 @@
+//! Stage 2 driver: train the latent translators on the codes, and translate shapes.
+
+use crate::checkpoint::Checkpoint;
+use crate::config::{diff_configs, TranslatorConfig};
+use crate::data::pairs::{Domain, Split};
+use crate::error::{Error, Result};
+use crate::model::translator::{critic_loss, cycle, feature_preservation, LatentGan, Mlp};
+use crate::run::{self, JsonLog, GAN_CKPT};
+use crate::stage_encode::load_codes;
+use logan_engine::nn::Param;
+use logan_engine::optim::{Adam, AdamConfig};
+use logan_engine::{grad, ops, Tensor};
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use std::path::Path;
+use std::time::Instant;
+
+pub struct GanOptions {
+    pub cfg: TranslatorConfig,
+    pub resume: bool,
+    pub force: bool,
+}
+
+fn adam_state(prefix: &str, adam: &Adam, ck: &mut Checkpoint) -> Result<()> {
+    for (p, (m, v)) in adam.params.iter().zip(adam.m.iter().zip(&adam.v)) {
+        ck.tensors.insert(format!("{prefix}.m.{}", p.name), (m.shape().to_vec(), m.to_vec_f32()?));
+        ck.tensors.insert(format!("{prefix}.v.{}", p.name), (v.shape().to_vec(), v.to_vec_f32()?));
+    }
+    ck.meta.insert(format!("{prefix}.step"), adam.step.to_string());
+    Ok(())
+}
+
+fn restore_adam(prefix: &str, adam: &mut Adam, ck: &Checkpoint, path: &Path) -> Result<()> {
+    let named = |ts: &[Tensor]| -> Vec<Param> {
+        adam.params.iter().zip(ts).map(|(p, t)| Param { name: p.name.clone(), tensor: t.clone() }).collect()
+    };
+    ck.restore_params(&format!("{prefix}.m."), &named(&adam.m), path)?;
+    ck.restore_params(&format!("{prefix}.v."), &named(&adam.v), path)?;
+    adam.step = ck.get(&format!("{prefix}.step"), path)?.parse().unwrap_or(0);
+    Ok(())
+}
+
+fn all_nets(g: &LatentGan) -> [&Mlp; 4] {
+    [&g.t_ab, &g.t_ba, &g.f_a, &g.f_b]
+}
+
+fn net_state(g: &LatentGan) -> Vec<Param> {
+    all_nets(g).iter().flat_map(|n| n.params().into_iter().chain(n.buffers())).collect()
+}
+
+/// Loads the translators, refusing a checkpoint of another kind (or config, if given).
+pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(LatentGan, Checkpoint)> {
+    let path = run_dir.join(GAN_CKPT);
+    if !path.exists() {
+        return Err(Error::new(format!("{}: no translator checkpoint (run `logan-gpu train-translator` first)", path.display())));
+    }
+    let ck = Checkpoint::load(&path)?;
+    if ck.get("kind", &path)? != "logan-translator" {
+        return Err(Error::new(format!("{}: not a translator checkpoint", path.display())));
+    }
+    let cfg: TranslatorConfig = serde_json::from_str(ck.get("config", &path)?)
+        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
+    if let Some(want) = expect {
+        let d = diff_configs(want, &cfg);
+        if !d.is_empty() {
+            return Err(Error::new(format!("{}: checkpoint was made with other settings ({})", path.display(), d.join("; "))));
+        }
+    }
+    let gan = LatentGan::new(&cfg)?;
+    ck.restore_params("", &net_state(&gan), &path)?;
+    Ok((gan, ck))
+}
+
+/// Random rows of a code set, as a `[batch, dim]` tensor.
+fn sample(codes: &[f32], dim: usize, batch: usize, rng: &mut impl Rng) -> Result<Tensor> {
+    let n = codes.len() / dim;
+    let mut data = Vec::with_capacity(batch * dim);
+    for i in rand::seq::index::sample(rng, n, batch.min(n)).into_iter().chain(std::iter::repeat_with(|| 0).take(batch.saturating_sub(n))) {
+        data.extend_from_slice(&codes[i * dim..(i + 1) * dim]);
+    }
+    Ok(Tensor::from_f32(&data, &[batch, dim])?)
+}
+
+fn accumulate(acc: &mut Option<Tensor>, v: &Tensor) -> Result<()> {
+    let v = v.detach();
+    *acc = Some(match acc.take() {
+        Some(a) => ops::add(&a, &v)?,
+        None => v,
+    });
+    Ok(())
+}
+
+/// Trains both translators and critics on `<run>/codes.safetensors`.
+pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
+    let codes = load_codes(run_dir)?;
+    let mut cfg = opts.cfg.clone();
+    cfg.code_dim = codes.dim;
+    if cfg.batch == 0 || cfg.epochs == 0 {
+        return Err(Error::new("batch and epochs must be positive"));
+    }
+    let ckpt = run_dir.join(GAN_CKPT);
+    if ckpt.exists() && !opts.resume && !opts.force {
+        return Err(Error::new(format!("{}: translators already trained; use --resume or --force", ckpt.display())));
+    }
+    let (xa, _) = codes.get(Domain::A, Split::Train)?;
+    let (xb, _) = codes.get(Domain::B, Split::Train)?;
+    let d = codes.dim;
+    let (na, nb) = (xa.len() / d, xb.len() / d);
+    // Batch norm needs at least two rows; a tiny set trains with the whole set per batch.
+    let batch = cfg.batch.min(na).min(nb).max(2);
+    let iters = cfg.iterations_per_epoch(na, nb).max(1);
+    let gan = LatentGan::new(&cfg)?;
+    let adam = |p: Vec<Param>| Adam::new(p, AdamConfig { lr: cfg.lr, beta1: cfg.beta1, ..AdamConfig::default() });
+    let mut opt_fa = adam(gan.f_a.params())?;
+    let mut opt_fb = adam(gan.f_b.params())?;
+    let mut opt_t = adam(gan.translator_params())?;
+    let mut start = 0;
+    if opts.resume && ckpt.exists() {
+        let (loaded, ck) = load_gan(run_dir, Some(&cfg))?;
+        for (dst, src) in net_state(&gan).iter().zip(net_state(&loaded).iter()) {
+            logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
+        }
+        restore_adam("adam_fa", &mut opt_fa, &ck, &ckpt)?;
+        restore_adam("adam_fb", &mut opt_fb, &ck, &ckpt)?;
+        restore_adam("adam_t", &mut opt_t, &ck, &ckpt)?;
+        start = ck.get("epoch", &ckpt)?.parse().unwrap_or(0);
+        eprintln!("resuming translator training at epoch {start}");
+    }
+    let log = JsonLog::open(run_dir.join("gan_log.jsonl"), Some(start))?;
+    let fa_params: Vec<Tensor> = gan.f_a.params().into_iter().map(|p| p.tensor).collect();
+    let fb_params: Vec<Tensor> = gan.f_b.params().into_iter().map(|p| p.tensor).collect();
+    let t_params: Vec<Tensor> = gan.translator_params().into_iter().map(|p| p.tensor).collect();
+    eprintln!(
+        "training translators {}<->{} on {na} + {nb} codes, batch {batch}, {iters} iterations/epoch, epochs {start}..{}",
+        codes.a, codes.b, cfg.epochs
+    );
+    for epoch in start..cfg.epochs {
+        let t0 = Instant::now();
+        let lr = cfg.lr_at(epoch);
+        for o in [&mut opt_fa, &mut opt_fb, &mut opt_t] {
+            o.cfg.lr = lr;
+        }
+        let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
+        let (mut c_sum, mut t_sum, mut w_sum) = (None, None, None);
+        let bar = run::progress(iters as u64, format!("translator epoch {}/{}", epoch + 1, cfg.epochs));
+        for it in 0..iters {
+            let seed = ((epoch * iters + it) as u32).wrapping_mul(977);
+            for c in 0..cfg.critic_steps {
+                let s = seed.wrapping_add(c as u32 * 101);
+                let (ra, rb) = (sample(xa, d, batch, &mut rng)?, sample(xb, d, batch, &mut rng)?);
+                let fake_b = logan_engine::no_grad(|| gan.t_ab.forward(&ra, true, s))?;
+                let fake_a = logan_engine::no_grad(|| gan.t_ba.forward(&rb, true, s + 1))?;
+                let alpha_b: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
+                let alpha_a: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
+                let (lb, wb) = critic_loss(&gan.f_b, &rb, &fake_b, &alpha_b, cfg.lambda2, s + 2)?;
+                let (la, wa) = critic_loss(&gan.f_a, &ra, &fake_a, &alpha_a, cfg.lambda2, s + 5)?;
+                opt_fb.step(&grad(&lb, &fb_params.iter().collect::<Vec<_>>(), false)?)?;
+                opt_fa.step(&grad(&la, &fa_params.iter().collect::<Vec<_>>(), false)?)?;
+                if c == cfg.critic_steps - 1 {
+                    accumulate(&mut c_sum, &ops::add(&la, &lb)?)?;
+                    accumulate(&mut w_sum, &ops::add(&wa, &wb)?)?;
+                }
+            }
+            let (ra, rb) = (sample(xa, d, batch, &mut rng)?, sample(xb, d, batch, &mut rng)?);
+            let s = seed.wrapping_add(50_000);
+            let fake_b = gan.t_ab.forward(&ra, true, s)?;
+            let fake_a = gan.t_ba.forward(&rb, true, s + 1)?;
+            let adv = ops::scale(
+                &ops::add(&ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?, &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?)?,
+                -1.0,
+            )?;
+            let mut total = adv;
+            if cfg.feature_loss {
+                let fp = ops::add(&feature_preservation(&gan.t_ab, &rb, s + 4)?, &feature_preservation(&gan.t_ba, &ra, s + 5)?)?;
+                total = ops::add(&total, &ops::scale(&fp, cfg.alpha)?)?;
+            }
+            if cfg.cycle_loss {
+                let cy = ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
+                total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
+            }
+            opt_t.step(&grad(&total, &t_params.iter().collect::<Vec<_>>(), false)?)?;
+            accumulate(&mut t_sum, &total)?;
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let mean = |t: &Option<Tensor>| -> Result<f32> { Ok(t.as_ref().map(|t| t.item()).transpose()?.unwrap_or(f32::NAN) / iters as f32) };
+        let (cl, tl, wd) = (mean(&c_sum)?, mean(&t_sum)?, mean(&w_sum)?);
+        if !cl.is_finite() || !tl.is_finite() {
+            return Err(Error::new(format!("translator losses became non-finite at epoch {} (try a lower --lr)", epoch + 1)));
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        if (epoch + 1) % 10 == 0 || epoch == start || epoch + 1 == cfg.epochs {
+            eprintln!("translator epoch {}/{}: critic {cl:.4}, translator {tl:.4}, Wasserstein {wd:.4}, lr {lr}, {secs:.2}s", epoch + 1, cfg.epochs);
+        }
+        log.append(&json!({"epoch": epoch, "critic_loss": cl, "translator_loss": tl, "wasserstein": wd, "lr": lr, "seconds": secs}))?;
+        let done = epoch + 1;
+        if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.epochs {
+            let mut ck = Checkpoint::new();
+            ck.meta.insert("kind".into(), "logan-translator".into());
+            ck.meta.insert("config".into(), serde_json::to_string(&cfg).unwrap_or_default());
+            ck.meta.insert("epoch".into(), done.to_string());
+            ck.add_params("", &net_state(&gan))?;
+            adam_state("adam_fa", &opt_fa, &mut ck)?;
+            adam_state("adam_fb", &opt_fb, &mut ck)?;
+            adam_state("adam_t", &opt_t, &mut ck)?;
+            ck.save(&ckpt)?;
+        }
+    }
+    let (c, t, w) = (log.column("critic_loss"), log.column("translator_loss"), log.column("wasserstein"));
+    crate::render::plot_curves(&[("critic", &c), ("translator", &t), ("Wasserstein", &w)], "translator training", &run_dir.join("gan_loss.png"))?;
+    Ok(())
+}
+
+/// Translates codes `[n, dim]` with T_AB (`to_b`) or T_BA, in inference mode.
+pub fn translate_codes(gan: &LatentGan, codes: &[f32], dim: usize, to_b: bool) -> Result<Vec<f32>> {
+    let t = if to_b { &gan.t_ab } else { &gan.t_ba };
+    let mut out = Vec::with_capacity(codes.len());
+    for chunk in codes.chunks(128 * dim) {
+        let z = Tensor::from_f32(chunk, &[chunk.len() / dim, dim])?;
+        out.extend(logan_engine::no_grad(|| t.forward(&z, false, 0))?.to_vec_f32()?);
+    }
+    Ok(out)
+}

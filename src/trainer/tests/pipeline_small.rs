@@ -1,0 +1,136 @@
+//! End-to-end at tiny sizes on whatever adapter is present (lavapipe in CI): the
+//! autoencoder's loss falls and its reconstructions resemble their inputs; the
+//! translators move codes of A into B's distribution and leave B's codes nearly alone.
+
+use logan_gpu::checkpoint::Checkpoint;
+use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig};
+use logan_gpu::data::pairs::PairLayout;
+use logan_gpu::io::ply::write_ply;
+use logan_gpu::{stage_ae, stage_encode, stage_gan};
+use rand::{Rng, SeedableRng};
+use std::path::Path;
+
+/// A ring (A) or a filled square (B) in the xy plane, randomly scaled and shifted.
+fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+    let s = rng.random_range(0.25f32..0.45);
+    let (cx, cy) = (rng.random_range(-0.05f32..0.05), rng.random_range(-0.05f32..0.05));
+    (0..n)
+        .map(|_| {
+            if kind == 0 {
+                let t = rng.random_range(0.0..std::f32::consts::TAU);
+                let r = s * rng.random_range(0.85f32..1.0);
+                [cx + r * t.cos(), cy + r * t.sin(), 0.0]
+            } else {
+                [cx + rng.random_range(-s..s), cy + rng.random_range(-s..s), 0.0]
+            }
+        })
+        .collect()
+}
+
+fn make_pair(root: &Path, per_split: usize, n: usize) -> std::path::PathBuf {
+    let layout = PairLayout::create(root, "ring", "square").unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for (d, kind) in [(logan_gpu::data::pairs::Domain::A, 0), (logan_gpu::data::pairs::Domain::B, 1)] {
+        for split in [logan_gpu::data::pairs::Split::Train, logan_gpu::data::pairs::Split::Test] {
+            let dir = layout.dir(d, split);
+            let count = if split == logan_gpu::data::pairs::Split::Train { per_split } else { 4 };
+            for i in 0..count {
+                write_ply(&dir.join(format!("s{i:03}.ply")), &shape(kind, n, &mut rng)).unwrap();
+            }
+        }
+    }
+    layout.root.clone()
+}
+
+fn tiny_model(points: usize) -> AeConfig {
+    let mut c = AeConfig::small(points, 8);
+    c.sa[0].npoint = 32;
+    c.sa[1].npoint = 16;
+    c.sa[2].npoint = 8;
+    c.sa[3].npoint = 4;
+    for s in &mut c.sa {
+        s.nsample = 8;
+        s.radius *= 2.0;
+    }
+    c.decoder = vec![64, 64, 128];
+    c
+}
+
+#[test]
+fn autoencoder_learns_and_translators_move_codes() {
+    let tmp = std::env::temp_dir().join(format!("logan-pipeline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let data = make_pair(&tmp, 24, 128);
+    let run = tmp.join("run");
+    let train = AeTrainConfig { epochs: 8, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 4, ..AeTrainConfig::default() };
+    let opts = stage_ae::AeOptions { data: data.clone(), out: run.clone(), model: tiny_model(128), train: train.clone(), resume: false, force: false, skip_bad: false };
+    let losses = stage_ae::train_ae(&opts).unwrap();
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    // A clear margin, not a timing: the loss must fall by at least a quarter.
+    assert!(last < 0.75 * first, "autoencoder loss did not fall enough: {losses:?}");
+    assert!(run.join("ae_loss.png").exists() && run.join("ae_log.jsonl").exists());
+
+    // A run directory is never overwritten without --force.
+    assert!(stage_ae::train_ae(&opts).is_err());
+
+    let metrics = stage_encode::encode(&run, &data, false, &stage_ae::emd_params(&train)).unwrap();
+    let ring = metrics["ring_test"]["emd_per_point_mean"].as_f64().unwrap();
+    let square = metrics["square_test"]["emd_per_point_mean"].as_f64().unwrap();
+    // Shapes here span about 0.7; a reconstruction that resembles its input is much closer
+    // than the other class is (ring vs square EMD/n is about 0.1).
+    assert!(ring < 0.06 && square < 0.06, "reconstruction EMD/n too high: ring {ring}, square {square}");
+
+    let cfg = TranslatorConfig { epochs: 30, batch: 16, seed: 2, checkpoint_every: 10, ..TranslatorConfig::default() };
+    stage_gan::train_translator(&run, &stage_gan::GanOptions { cfg, resume: false, force: false }).unwrap();
+    assert!(run.join("gan.safetensors").exists() && run.join("gan_loss.png").exists());
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// Two clusters of codes: T_AB must carry A's cluster to B's and keep B's codes.
+#[test]
+fn translator_maps_cluster_a_onto_cluster_b() {
+    let tmp = std::env::temp_dir().join(format!("logan-clusters-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    let dim = 16;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let centre = |sign: f32| -> Vec<f32> { (0..dim).map(|k| if k < 4 { sign } else { 0.2 }).collect() };
+    let (ca, cb) = (centre(1.0), centre(-1.0));
+    let mut set = |c: &Vec<f32>, n: usize| -> Vec<f32> { (0..n).flat_map(|_| c.iter().map(|v| v + rng.random_range(-0.15f32..0.15)).collect::<Vec<_>>()).collect() };
+    let mut ck = Checkpoint::new();
+    ck.meta.insert("kind".into(), "logan-codes".into());
+    ck.meta.insert("a".into(), "A".into());
+    ck.meta.insert("b".into(), "B".into());
+    for (name, c, n) in [("A_train", &ca, 256), ("A_test", &ca, 32), ("B_train", &cb, 256), ("B_test", &cb, 32)] {
+        ck.tensors.insert(name.into(), (vec![n, dim], set(c, n)));
+        let files: Vec<String> = (0..n).map(|i| format!("{name}{i}")).collect();
+        ck.meta.insert(format!("files.{name}"), serde_json::to_string(&files).unwrap());
+    }
+    ck.save(&tmp.join(logan_gpu::run::CODES)).unwrap();
+    let cfg = TranslatorConfig {
+        translator_hidden: vec![32; 4],
+        critic_hidden: vec![32; 3],
+        epochs: 60,
+        batch: 64,
+        seed: 4,
+        checkpoint_every: 30,
+        ..TranslatorConfig::default()
+    };
+    stage_gan::train_translator(&tmp, &stage_gan::GanOptions { cfg, resume: false, force: false }).unwrap();
+    let (gan, _) = stage_gan::load_gan(&tmp, None).unwrap();
+    let codes = stage_encode::load_codes(&tmp).unwrap();
+    let (a_test, _) = codes.get(logan_gpu::data::pairs::Domain::A, logan_gpu::data::pairs::Split::Test).unwrap();
+    let (b_test, _) = codes.get(logan_gpu::data::pairs::Domain::B, logan_gpu::data::pairs::Split::Test).unwrap();
+    let moved = stage_gan::translate_codes(&gan, a_test, dim, true).unwrap();
+    let kept = stage_gan::translate_codes(&gan, b_test, dim, true).unwrap();
+    let mean_dist = |x: &[f32], c: &[f32]| -> f32 {
+        x.chunks(dim).map(|r| r.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt()).sum::<f32>() / (x.len() / dim) as f32
+    };
+    let to_b = mean_dist(&moved, &cb);
+    let to_a = mean_dist(&moved, &ca);
+    // The clusters are 4 apart; translated A codes must end far nearer B's centre.
+    assert!(to_b < 1.0 && to_b < 0.4 * to_a, "A codes not moved to B: dist to B {to_b}, to A {to_a}");
+    let change: f32 = kept.iter().zip(b_test).map(|(a, b)| (a - b).abs()).sum::<f32>() / kept.len() as f32;
+    assert!(change < 0.25, "feature preservation: B codes changed by {change} on average");
+    let _ = std::fs::remove_dir_all(&tmp);
+}
