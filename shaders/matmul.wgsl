@@ -1,7 +1,24 @@
 // C[M, N] = op(A) op(B) (+ bias[N]) (then ReLU), row-major f32.
 // op(A) is A [M, K] or, with TA, A^T for A stored [K, M]; likewise B [K, N] or [N, K].
-// Each invocation owns a 4 x 4 block of C kept in registers (llvmpipe rewards register
-// blocking over shared-memory tiles); a workgroup of 8 x 8 covers 32 x 32.
+//
+// Each invocation owns a TM x (4 TQ) block of C in registers (TM = 4, 8, 12 or 16 rows,
+// TQ = 1 or 2 vec4 column groups): per step of 4 k it loads TM vec4 of A and 4 TQ vec4 of
+// B and does 16 TM TQ FMAs. WG invocations of a workgroup sit side by side along the
+// columns (or, with LANES_ON_ROWS, along the rows, for narrow outputs).
+//
+// Why this shape (llvmpipe, where it was tuned): every storage-buffer load is emulated lane
+// by lane, so a loaded element costs about as much as 8 to 10 vector FMAs; big register
+// blocks and vec4 loads are all that pays, shared memory and barriers do not. The host
+// picks smaller blocks and wider workgroups for real GPUs (ops/matmul.rs).
+//
+// The hot loop has no branches: row and column indices are clamped into the matrices
+// (rows or columns past the edge compute garbage that is never stored), and the k tail
+// (K % 4 != 0) runs the same step once more with clamped k and zeroed A values.
+//
+// A and B are bound twice, as f32 and as vec4<f32> (a4, b4); the vec4 view is used where
+// the 4 consecutive values it reads are aligned: VA (A along k for !TA, K % 4 == 0; A
+// along rows for TA, M % 4 == 0) and VB (B along columns for !TB, N % 4 == 0; along k for
+// TB, K % 4 == 0).
 
 struct Params {
     m: u32,
@@ -14,51 +31,266 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
 
 override TA: bool = false;
 override TB: bool = false;
+override VA: bool = false;
+override VB: bool = false;
 override BIAS: bool = false;
 override RELU: bool = false;
+// Rows per invocation: 4, 8, 12 or 16.
+override TM: u32 = 16u;
+// vec4 column groups per invocation: 1 or 2.
+override TQ: u32 = 2u;
+// Invocations per workgroup.
+override WG: u32 = 8u;
+// Invocations of a workgroup split the rows instead of the columns.
+override LANES_ON_ROWS: bool = false;
 
-fn load_a(row: u32, kk: u32) -> f32 {
-    if row >= p.m { return 0.0; }
-    if TA { return a[kk * p.m + row]; }
-    return a[row * p.k + kk];
-}
-
-fn load_b(kk: u32, col: u32) -> f32 {
-    if col >= p.n { return 0.0; }
-    if TB { return b[col * p.k + kk]; }
-    return b[kk * p.n + col];
-}
-
-@compute @workgroup_size(8, 8)
-fn matmul(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let row0 = gid.y * 4u;
-    let col0 = gid.x * 4u;
-    if row0 >= p.m || col0 >= p.n { return; }
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
-    for (var kk = 0u; kk < p.k; kk++) {
-        let bv = vec4<f32>(load_b(kk, col0), load_b(kk, col0 + 1u), load_b(kk, col0 + 2u), load_b(kk, col0 + 3u));
-        acc0 += load_a(row0, kk) * bv;
-        acc1 += load_a(row0 + 1u, kk) * bv;
-        acc2 += load_a(row0 + 2u, kk) * bv;
-        acc3 += load_a(row0 + 3u, kk) * bv;
-    }
-    var accs = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
-    for (var r = 0u; r < 4u; r++) {
-        let row = row0 + r;
-        if row >= p.m { break; }
-        for (var j = 0u; j < 4u; j++) {
-            let col = col0 + j;
-            if col >= p.n { break; }
-            var v = accs[r][j];
-            if BIAS { v += bias[col]; }
-            if RELU { v = max(v, 0.0); }
-            c[row * p.n + col] = v;
+// B for 4 consecutive k at k0 (kq = k0 / 4) and the invocation's columns: [kk * 2 + q].
+fn load_b(k0: u32, kq: u32, col0: u32, tail: bool) -> array<vec4<f32>, 8> {
+    let n = p.n;
+    let kmax = p.k - 1u;
+    var bt: array<vec4<f32>, 8>;
+    if VB && !TB {
+        let c0 = min(col0, n - 4u) / 4u;
+        let c1 = min(col0 + 4u, n - 4u) / 4u;
+        let r0 = select(k0, min(k0, kmax), tail) * (n / 4u);
+        let r1 = select(k0 + 1u, min(k0 + 1u, kmax), tail) * (n / 4u);
+        let r2 = select(k0 + 2u, min(k0 + 2u, kmax), tail) * (n / 4u);
+        let r3 = select(k0 + 3u, min(k0 + 3u, kmax), tail) * (n / 4u);
+        bt[0] = b4[r0 + c0];
+        bt[2] = b4[r1 + c0];
+        bt[4] = b4[r2 + c0];
+        bt[6] = b4[r3 + c0];
+        if TQ > 1u {
+            bt[1] = b4[r0 + c1];
+            bt[3] = b4[r1 + c1];
+            bt[5] = b4[r2 + c1];
+            bt[7] = b4[r3 + c1];
+        }
+    } else if VB && TB {
+        // Columns are rows of the stored B^T: one vec4 covers the 4 k of one column.
+        let kq4 = p.k / 4u;
+        var u: array<vec4<f32>, 8>;
+        u[0] = b4[min(col0, n - 1u) * kq4 + kq];
+        u[1] = b4[min(col0 + 1u, n - 1u) * kq4 + kq];
+        u[2] = b4[min(col0 + 2u, n - 1u) * kq4 + kq];
+        u[3] = b4[min(col0 + 3u, n - 1u) * kq4 + kq];
+        bt[0] = vec4<f32>(u[0].x, u[1].x, u[2].x, u[3].x);
+        bt[2] = vec4<f32>(u[0].y, u[1].y, u[2].y, u[3].y);
+        bt[4] = vec4<f32>(u[0].z, u[1].z, u[2].z, u[3].z);
+        bt[6] = vec4<f32>(u[0].w, u[1].w, u[2].w, u[3].w);
+        if TQ > 1u {
+            u[4] = b4[min(col0 + 4u, n - 1u) * kq4 + kq];
+            u[5] = b4[min(col0 + 5u, n - 1u) * kq4 + kq];
+            u[6] = b4[min(col0 + 6u, n - 1u) * kq4 + kq];
+            u[7] = b4[min(col0 + 7u, n - 1u) * kq4 + kq];
+            bt[1] = vec4<f32>(u[4].x, u[5].x, u[6].x, u[7].x);
+            bt[3] = vec4<f32>(u[4].y, u[5].y, u[6].y, u[7].y);
+            bt[5] = vec4<f32>(u[4].z, u[5].z, u[6].z, u[7].z);
+            bt[7] = vec4<f32>(u[4].w, u[5].w, u[6].w, u[7].w);
+        }
+    } else {
+        bt[0] = load_b_scalar(k0, col0, tail);
+        bt[2] = load_b_scalar(k0 + 1u, col0, tail);
+        bt[4] = load_b_scalar(k0 + 2u, col0, tail);
+        bt[6] = load_b_scalar(k0 + 3u, col0, tail);
+        if TQ > 1u {
+            bt[1] = load_b_scalar(k0, col0 + 4u, tail);
+            bt[3] = load_b_scalar(k0 + 1u, col0 + 4u, tail);
+            bt[5] = load_b_scalar(k0 + 2u, col0 + 4u, tail);
+            bt[7] = load_b_scalar(k0 + 3u, col0 + 4u, tail);
         }
     }
+    if tail {
+        // Rows of B past K are zero too, so 0 * inf cannot make a NaN.
+        let z = vec4<f32>(0.0);
+        let live = vec4<u32>(k0, k0 + 1u, k0 + 2u, k0 + 3u) < vec4<u32>(p.k);
+        bt[0] = select(z, bt[0], live.x);
+        bt[1] = select(z, bt[1], live.x);
+        bt[2] = select(z, bt[2], live.y);
+        bt[3] = select(z, bt[3], live.y);
+        bt[4] = select(z, bt[4], live.z);
+        bt[5] = select(z, bt[5], live.z);
+        bt[6] = select(z, bt[6], live.w);
+        bt[7] = select(z, bt[7], live.w);
+    }
+    return bt;
+}
+
+// B[k, c0 .. c0 + 4] one value at a time (unaligned shapes), indices clamped.
+fn load_b_scalar(k_: u32, c0: u32, tail: bool) -> vec4<f32> {
+    let n = p.n;
+    let k = select(k_, min(k_, p.k - 1u), tail);
+    let j0 = min(c0, n - 1u);
+    let j1 = min(c0 + 1u, n - 1u);
+    let j2 = min(c0 + 2u, n - 1u);
+    let j3 = min(c0 + 3u, n - 1u);
+    if TB {
+        return vec4<f32>(b[j0 * p.k + k], b[j1 * p.k + k], b[j2 * p.k + k], b[j3 * p.k + k]);
+    }
+    return vec4<f32>(b[k * n + j0], b[k * n + j1], b[k * n + j2], b[k * n + j3]);
+}
+
+// A for rows r0 .. r0 + 4 at 4 consecutive k from k0: [row] = vec4 over k.
+fn load_a(k0: u32, kq: u32, r0: u32, tail: bool) -> array<vec4<f32>, 4> {
+    let m = p.m;
+    let kk = p.k;
+    var at: array<vec4<f32>, 4>;
+    if VA && !TA {
+        let kq4 = kk / 4u;
+        at[0] = a4[min(r0, m - 1u) * kq4 + kq];
+        at[1] = a4[min(r0 + 1u, m - 1u) * kq4 + kq];
+        at[2] = a4[min(r0 + 2u, m - 1u) * kq4 + kq];
+        at[3] = a4[min(r0 + 3u, m - 1u) * kq4 + kq];
+    } else if VA && TA {
+        // Stored A^T [K, M]: one vec4 covers 4 rows at one k.
+        let rg = min(r0, m - 4u) / 4u;
+        let m4 = m / 4u;
+        let u0 = a4[select(k0, min(k0, kk - 1u), tail) * m4 + rg];
+        let u1 = a4[select(k0 + 1u, min(k0 + 1u, kk - 1u), tail) * m4 + rg];
+        let u2 = a4[select(k0 + 2u, min(k0 + 2u, kk - 1u), tail) * m4 + rg];
+        let u3 = a4[select(k0 + 3u, min(k0 + 3u, kk - 1u), tail) * m4 + rg];
+        at[0] = vec4<f32>(u0.x, u1.x, u2.x, u3.x);
+        at[1] = vec4<f32>(u0.y, u1.y, u2.y, u3.y);
+        at[2] = vec4<f32>(u0.z, u1.z, u2.z, u3.z);
+        at[3] = vec4<f32>(u0.w, u1.w, u2.w, u3.w);
+    } else {
+        at[0] = load_a_scalar(k0, r0, tail);
+        at[1] = load_a_scalar(k0, r0 + 1u, tail);
+        at[2] = load_a_scalar(k0, r0 + 2u, tail);
+        at[3] = load_a_scalar(k0, r0 + 3u, tail);
+    }
+    if tail {
+        // k past the end contributes nothing (select, not multiply: the clamped
+        // duplicates may be inf).
+        let live = vec4<u32>(k0, k0 + 1u, k0 + 2u, k0 + 3u) < vec4<u32>(kk);
+        at[0] = select(vec4<f32>(0.0), at[0], live);
+        at[1] = select(vec4<f32>(0.0), at[1], live);
+        at[2] = select(vec4<f32>(0.0), at[2], live);
+        at[3] = select(vec4<f32>(0.0), at[3], live);
+    }
+    return at;
+}
+
+// A[row, k0 .. k0 + 4] one value at a time, indices clamped.
+fn load_a_scalar(k0: u32, row: u32, tail: bool) -> vec4<f32> {
+    let m = p.m;
+    let kk = p.k;
+    let r = min(row, m - 1u);
+    let k1 = select(k0 + 1u, min(k0 + 1u, kk - 1u), tail);
+    let k2 = select(k0 + 2u, min(k0 + 2u, kk - 1u), tail);
+    let k3 = select(k0 + 3u, min(k0 + 3u, kk - 1u), tail);
+    if TA {
+        return vec4<f32>(a[k0 * m + r], a[k1 * m + r], a[k2 * m + r], a[k3 * m + r]);
+    }
+    return vec4<f32>(a[r * kk + k0], a[r * kk + k1], a[r * kk + k2], a[r * kk + k3]);
+}
+
+// One row of the block: acc0 (columns 0..4) and acc1 (4..8) += x (4 k) * bt (4 k x 8).
+fn fma_row(acc0: ptr<function, vec4<f32>>, acc1: ptr<function, vec4<f32>>, x: vec4<f32>, bt: array<vec4<f32>, 8>) {
+    var s0 = *acc0;
+    s0 = fma(vec4<f32>(x.x), bt[0], s0);
+    s0 = fma(vec4<f32>(x.y), bt[2], s0);
+    s0 = fma(vec4<f32>(x.z), bt[4], s0);
+    s0 = fma(vec4<f32>(x.w), bt[6], s0);
+    *acc0 = s0;
+    if TQ > 1u {
+        var s1 = *acc1;
+        s1 = fma(vec4<f32>(x.x), bt[1], s1);
+        s1 = fma(vec4<f32>(x.y), bt[3], s1);
+        s1 = fma(vec4<f32>(x.z), bt[5], s1);
+        s1 = fma(vec4<f32>(x.w), bt[7], s1);
+        *acc1 = s1;
+    }
+}
+
+// Four rows (r0 = row0 + 4 g) of the block for one step of 4 k.
+fn fma_group(acc: ptr<function, array<vec4<f32>, 32>>, g: u32, k0: u32, kq: u32, r0: u32, bt: array<vec4<f32>, 8>, tail: bool) {
+    let at = load_a(k0, kq, r0, tail);
+    fma_row(&(*acc)[8u * g], &(*acc)[8u * g + 1u], at[0], bt);
+    fma_row(&(*acc)[8u * g + 2u], &(*acc)[8u * g + 3u], at[1], bt);
+    fma_row(&(*acc)[8u * g + 4u], &(*acc)[8u * g + 5u], at[2], bt);
+    fma_row(&(*acc)[8u * g + 6u], &(*acc)[8u * g + 7u], at[3], bt);
+}
+
+fn step(acc: ptr<function, array<vec4<f32>, 32>>, kq: u32, row0: u32, col0: u32, tail: bool) {
+    let k0 = kq * 4u;
+    let bt = load_b(k0, kq, col0, tail);
+    fma_group(acc, 0u, k0, kq, row0, bt, tail);
+    if TM > 4u { fma_group(acc, 1u, k0, kq, row0 + 4u, bt, tail); }
+    if TM > 8u { fma_group(acc, 2u, k0, kq, row0 + 8u, bt, tail); }
+    if TM > 12u { fma_group(acc, 3u, k0, kq, row0 + 12u, bt, tail); }
+}
+
+fn store4(row: u32, col: u32, v_: vec4<f32>, bq: vec4<f32>) {
+    let m = p.m;
+    let n = p.n;
+    if row >= m { return; }
+    var v = v_ + bq;
+    if RELU { v = max(v, vec4<f32>(0.0)); }
+    let o = row * n + col;
+    if col + 3u < n {
+        c[o] = v.x;
+        c[o + 1u] = v.y;
+        c[o + 2u] = v.z;
+        c[o + 3u] = v.w;
+    } else {
+        if col < n { c[o] = v.x; }
+        if col + 1u < n { c[o + 1u] = v.y; }
+        if col + 2u < n { c[o + 2u] = v.z; }
+    }
+}
+
+fn store_group(acc: ptr<function, array<vec4<f32>, 32>>, g: u32, row0: u32, col0: u32, b0: vec4<f32>, b1: vec4<f32>) {
+    let r = row0 + 4u * g;
+    store4(r, col0, (*acc)[8u * g], b0);
+    store4(r + 1u, col0, (*acc)[8u * g + 2u], b0);
+    store4(r + 2u, col0, (*acc)[8u * g + 4u], b0);
+    store4(r + 3u, col0, (*acc)[8u * g + 6u], b0);
+    if TQ > 1u {
+        store4(r, col0 + 4u, (*acc)[8u * g + 1u], b1);
+        store4(r + 1u, col0 + 4u, (*acc)[8u * g + 3u], b1);
+        store4(r + 2u, col0 + 4u, (*acc)[8u * g + 5u], b1);
+        store4(r + 3u, col0 + 4u, (*acc)[8u * g + 7u], b1);
+    }
+}
+
+fn bias4(col: u32) -> vec4<f32> {
+    if !BIAS { return vec4<f32>(0.0); }
+    let n1 = p.n - 1u;
+    return vec4<f32>(bias[min(col, n1)], bias[min(col + 1u, n1)], bias[min(col + 2u, n1)], bias[min(col + 3u, n1)]);
+}
+
+@compute @workgroup_size(WG)
+fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    // Workgroups: x over column blocks, y (and z past 65,535) over row blocks.
+    let wy = wid.y + wid.z * nwg.y;
+    var row0: u32;
+    var col0: u32;
+    if LANES_ON_ROWS {
+        row0 = (wy * WG + lid.x) * TM;
+        col0 = wid.x * 4u * TQ;
+    } else {
+        row0 = wy * TM;
+        col0 = (wid.x * WG + lid.x) * 4u * TQ;
+    }
+    // acc[8 g + 2 i + q]: row 4 g + i, column group q.
+    var acc: array<vec4<f32>, 32>;
+    let k4 = p.k / 4u;
+    for (var kq = 0u; kq < k4; kq++) {
+        step(&acc, kq, row0, col0, false);
+    }
+    if p.k % 4u != 0u {
+        step(&acc, k4, row0, col0, true);
+    }
+    let b0 = bias4(col0);
+    let b1 = bias4(col0 + 4u);
+    store_group(&acc, 0u, row0, col0, b0, b1);
+    if TM > 4u { store_group(&acc, 1u, row0, col0, b0, b1); }
+    if TM > 8u { store_group(&acc, 2u, row0, col0, b0, b1); }
+    if TM > 12u { store_group(&acc, 3u, row0, col0, b0, b1); }
 }

@@ -88,3 +88,57 @@ pub fn check_gradient(
         assert_close_f64(&format!("{what}: d/d input {i}"), &g.to_vec_f32().unwrap(), n, tol_abs, tol_rel);
     }
 }
+
+/// Moves every value at least `margin` away from 0 (keeping its sign): for ops with a
+/// kink at 0 (relu, abs), so central differences never straddle it.
+pub fn away_from_zero(v: &[f32], margin: f32) -> Vec<f32> {
+    v.iter().map(|&x| if x < 0.0 { x - margin } else { x + margin }).collect()
+}
+
+/// The largest |got - want| and the largest |got - want| / max(|want|, 1e-30), for
+/// reporting how much room a tolerance leaves.
+pub fn max_errors_f64(got: &[f32], want: &[f64]) -> (f64, f64) {
+    let mut ea: f64 = 0.0;
+    let mut er: f64 = 0.0;
+    for (g, w) in got.iter().zip(want) {
+        let d = (*g as f64 - w).abs();
+        ea = ea.max(d);
+        er = er.max(d / w.abs().max(1e-30));
+    }
+    (ea, er)
+}
+
+/// Like [`check_gradient`], with the input values given (`inputs[i]` has shape
+/// `shapes[i]`) instead of drawn from `randn`: for ops that need inputs away from a kink,
+/// positive, distinct, etc. The contraction weights are `randn(out.numel(), seed + 100)`
+/// and the finite-difference step is `h`.
+#[allow(clippy::too_many_arguments)]
+pub fn check_gradient_data(
+    what: &str,
+    shapes: &[Vec<usize>],
+    inputs: &[Vec<f32>],
+    seed: u64,
+    gpu_f: &dyn Fn(&[Tensor]) -> logan_engine::Result<Tensor>,
+    cpu_f: &dyn Fn(&[Vec<f64>]) -> Vec<f64>,
+    h: f64,
+    tol_abs: f64,
+    tol_rel: f64,
+) {
+    device();
+    assert_eq!(shapes.len(), inputs.len(), "{what}: one shape per input");
+    let params: Vec<Tensor> = inputs.iter().zip(shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
+    let out = gpu_f(&params).unwrap();
+    let w = randn(out.numel(), seed + 100);
+    let wt = Tensor::from_f32(&w, out.shape()).unwrap();
+    let loss = logan_engine::ops::sum_all(&logan_engine::ops::mul(&out, &wt).unwrap()).unwrap();
+    let refs: Vec<&Tensor> = params.iter().collect();
+    let grads = logan_engine::grad(&loss, &refs, false).unwrap();
+    let inputs64: Vec<Vec<f64>> = inputs.iter().map(|d| d.iter().map(|&v| v as f64).collect()).collect();
+    let out64 = cpu_f(&inputs64);
+    assert_eq!(out64.len(), out.numel(), "{what}: CPU reference output length");
+    let w64: Vec<f64> = w.iter().map(|&v| v as f64).collect();
+    let num = fd_grad(cpu_f, &inputs64, &w64, h);
+    for (i, (g, n)) in grads.iter().zip(&num).enumerate() {
+        assert_close_f64(&format!("{what}: d/d input {i}"), &g.to_vec_f32().unwrap(), n, tol_abs, tol_rel);
+    }
+}

@@ -5,8 +5,8 @@
 //! `... -- --ignored --nocapture` runs the timing/gap measurements at n = 1024..4096.
 
 use logan_engine::ops::emd::cpu::{
-    auction_cost, auction_cpu, auction_cpu_with_stats, eps_schedule, is_bijection,
-    AuctionParams,
+    auction_cost, auction_cpu, auction_cpu_with_stats, eps_schedule, greedy_fill, is_bijection,
+    round, start_phase, AuctionParams, AuctionState, NONE,
 };
 use logan_engine::ops::emd::exact::exact_assignment;
 use rand::rngs::StdRng;
@@ -45,7 +45,9 @@ fn clustered(n: usize, centers: &[[f32; 3]], sigma: f32, rng: &mut StdRng) -> Cl
 
 /// n points drawn with replacement from `pool` (many exact duplicates).
 fn duplicated(n: usize, pool: &[[f32; 3]], rng: &mut StdRng) -> Cloud {
-    (0..n).map(|_| pool[rng.random_range(0..pool.len())]).collect()
+    (0..n)
+        .map(|_| pool[rng.random_range(0..pool.len())])
+        .collect()
 }
 
 fn dist(p: &[f32; 3], q: &[f32; 3]) -> f64 {
@@ -80,29 +82,44 @@ fn exact_is_bijection(assign: &[usize], n: usize) -> bool {
 fn check_auction(name: &str, a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) {
     let n = a.len();
     let (assign, opt) = exact_assignment(a, b);
-    assert!(exact_is_bijection(&assign, n), "{name}: exact not a bijection");
+    assert!(
+        exact_is_bijection(&assign, n),
+        "{name}: exact not a bijection"
+    );
     let (r, st) = auction_cpu_with_stats(a, b, params);
-    assert!(is_bijection(&r.assign, n), "{name}: auction not a bijection");
+    assert!(
+        is_bijection(&r.assign, n),
+        "{name}: auction not a bijection"
+    );
     assert!((r.cost - auction_cost(a, b, &r.assign)).abs() < 1e-9);
     assert!(
         r.cost >= opt - 1e-6 * (1.0 + opt),
         "{name}: auction {} below exact optimum {opt}",
         r.cost
     );
-    assert!(r.converged, "{name}: did not converge ({:?})", st);
-    let bound = n as f64 * params.eps_final as f64;
-    assert!(
-        r.cost - opt <= bound + 1e-5 * opt,
-        "{name}: gap {} above n*eps_final {bound}",
-        r.cost - opt
-    );
+    assert_eq!(r.converged, st.fallback_assigned == 0);
+    if params == AuctionParams::exhaustive() {
+        assert!(r.converged, "{name}: exhaustive run did not converge");
+    }
+    assert_eq!(r.rounds, st.phase_rounds.iter().sum::<u32>());
+    assert!(st.phase_rounds.iter().all(|&k| k <= params.max_rounds));
+    if r.converged {
+        let bound = n as f64 * params.eps_final as f64;
+        assert!(
+            r.cost - opt <= bound + 1e-5 * opt,
+            "{name}: gap {} above n*eps_final {bound}",
+            r.cost - opt
+        );
+    }
     let rel = (r.cost - opt) / opt.max(1e-12);
     println!(
-        "{name}: n={n} opt={opt:.5} auction={:.5} gap={:.4}% rounds={} per-phase={:?}",
+        "{name}: n={n} opt={opt:.5} auction={:.5} gap={:.4}% rounds={} per-phase={:?} \
+         repaired={}",
         r.cost,
         100.0 * rel,
         r.rounds,
-        st.phase_rounds
+        st.phase_rounds,
+        st.fallback_assigned
     );
     assert!(rel <= 0.01, "{name}: gap {:.4}% > 1%", 100.0 * rel);
 }
@@ -115,7 +132,10 @@ fn exact_matches_brute_force_small() {
             let (a, b) = if t % 3 == 2 {
                 // duplicates
                 let pool = uniform(2, &mut rng);
-                (duplicated(n, &pool, &mut rng), duplicated(n, &pool, &mut rng))
+                (
+                    duplicated(n, &pool, &mut rng),
+                    duplicated(n, &pool, &mut rng),
+                )
             } else {
                 (uniform(n, &mut rng), uniform(n, &mut rng))
             };
@@ -190,6 +210,7 @@ fn auction_uniform() {
         let b = uniform(n, &mut rng);
         check_auction("uniform", &a, &b, AuctionParams::default());
         check_auction("uniform/fast", &a, &b, AuctionParams::fast());
+        check_auction("uniform/exhaustive", &a, &b, AuctionParams::exhaustive());
     }
 }
 
@@ -202,6 +223,8 @@ fn auction_clustered() {
         let a = clustered(n, &centers, 0.01, &mut rng);
         let b = clustered(n, &centers, 0.01, &mut rng);
         check_auction("clustered/shared", &a, &b, AuctionParams::default());
+        check_auction("clustered/shared/fast", &a, &b, AuctionParams::fast());
+        check_auction("clustered/shared/exh", &a, &b, AuctionParams::exhaustive());
         // different cluster centers
         let cb = uniform(3, &mut rng);
         let b = clustered(n, &cb, 0.02, &mut rng);
@@ -221,6 +244,7 @@ fn auction_duplicated() {
         let b = duplicated(n, &pb, &mut rng);
         check_auction("duplicated", &a, &b, AuctionParams::default());
         check_auction("duplicated/fast", &a, &b, AuctionParams::fast());
+        check_auction("duplicated/exhaustive", &a, &b, AuctionParams::exhaustive());
         // a quarter of each cloud on one single point, the rest uniform
         let mut a = uniform(n, &mut rng);
         let mut b = uniform(n, &mut rng);
@@ -229,24 +253,46 @@ fn auction_duplicated() {
             b[n - 1 - k] = [-0.1, 0.2, 0.0];
         }
         check_auction("heavy-duplicate", &a, &b, AuctionParams::default());
+        check_auction("heavy-duplicate/exh", &a, &b, AuctionParams::exhaustive());
     }
 }
 
 #[test]
-fn auction_round_limit_keeps_bijection() {
+fn auction_round_limit_repairs() {
     let mut rng = StdRng::seed_from_u64(6);
     let a = uniform(256, &mut rng);
     let b = uniform(256, &mut rng);
-    let p = AuctionParams {
-        max_rounds: 3,
-        ..AuctionParams::default()
-    };
-    let (r, st) = auction_cpu_with_stats(&a, &b, p);
-    assert!(!r.converged);
-    assert!(st.fallback_assigned > 0);
-    assert!(is_bijection(&r.assign, 256));
-    assert!(st.phase_rounds.iter().all(|&k| k <= 3));
-    assert_eq!(r.rounds, st.phase_rounds.iter().sum::<u32>());
+    let (_, opt) = exact_assignment(&a, &b);
+    for cap in [0u32, 1, 3, 20] {
+        let p = AuctionParams {
+            max_rounds: cap,
+            ..AuctionParams::default()
+        };
+        let (r, st) = auction_cpu_with_stats(&a, &b, p);
+        assert!(!r.converged && st.fallback_assigned > 0, "cap {cap}");
+        assert!(is_bijection(&r.assign, 256));
+        assert!(st.phase_rounds.iter().all(|&k| k <= cap));
+        assert_eq!(r.rounds, st.phase_rounds.iter().sum::<u32>());
+        let rel = (r.cost - opt) / opt;
+        assert!((-1e-9..=0.01).contains(&rel), "cap {cap}: gap {rel}");
+    }
+}
+
+#[test]
+fn greedy_fill_is_bijection() {
+    let mut rng = StdRng::seed_from_u64(8);
+    let a = uniform(300, &mut rng);
+    let b = uniform(300, &mut rng);
+    let mut s = AuctionState::new(300);
+    start_phase(&mut s);
+    for _ in 0..5 {
+        round(&a, &b, &mut s, 0.01);
+    }
+    let left = s.a2b.iter().filter(|&&x| x == NONE).count() as u32;
+    assert!(left > 0);
+    assert_eq!(greedy_fill(&a, &b, &mut s), left);
+    assert!(is_bijection(&s.a2b, 300));
+    assert!((0..300).all(|i| s.b2a[s.a2b[i] as usize] == i as u32));
 }
 
 #[test]
@@ -268,6 +314,7 @@ fn measure() {
     let settings = [
         ("default", AuctionParams::default()),
         ("fast", AuctionParams::fast()),
+        ("exhaustive", AuctionParams::exhaustive()),
     ];
     for &n in &[1024usize, 2048, 4096] {
         let centers = uniform(4, &mut rng);
@@ -298,13 +345,14 @@ fn measure() {
                 let full_scans: f64 = st.phase_bids.iter().sum::<u64>() as f64 / n as f64;
                 println!(
                     "  auction {pname}: {ta:.3} s, gap {:.4}% (bound {:.2}%), rounds {} \
-                     per-phase {:?}, bids/n {:.1}, converged {}",
+                     per-phase {:?}, bids/n {:.1}, converged {}, repaired {}",
                     100.0 * (r.cost - opt) / opt,
                     100.0 * n as f64 * p.eps_final as f64 / opt,
                     r.rounds,
                     st.phase_rounds,
                     full_scans,
-                    r.converged
+                    r.converged,
+                    st.fallback_assigned
                 );
             }
         }

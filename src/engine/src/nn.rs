@@ -1,7 +1,7 @@
 //! Layers with parameters: the fully connected layer and batch norm, Xavier init.
 
 use crate::error::Result;
-use crate::ops::elementwise::{add_row, affine, mul, mul_row, rsqrt, sub_row};
+use crate::ops::elementwise::{add, add_row, affine, mul, mul_row, relu, rsqrt, sub, sub_row, unary_raw, Unary};
 use crate::ops::matmul::linear;
 use crate::ops::reduce::mean_rows;
 use crate::tensor::{no_grad, Tensor};
@@ -61,6 +61,9 @@ pub struct BatchNorm {
     pub beta: Tensor,
     pub running_mean: Tensor,
     pub running_var: Tensor,
+    /// Batches seen so far (`[1]`): the running averages are plain means of the batch
+    /// statistics until `1 / momentum` batches, so short runs get usable statistics.
+    pub batches_seen: Tensor,
     pub momentum: f32,
     pub eps: f32,
     pub name: String,
@@ -73,6 +76,7 @@ impl BatchNorm {
             beta: Tensor::param(&vec![0.0; features], &[features])?,
             running_mean: Tensor::from_f32(&vec![0.0; features], &[features])?,
             running_var: Tensor::from_f32(&vec![1.0; features], &[features])?,
+            batches_seen: Tensor::from_f32(&[0.0], &[1])?,
             momentum: 0.1,
             eps: 1e-5,
             name: name.to_string(),
@@ -99,12 +103,19 @@ impl BatchNorm {
         let y = add_row(&mul_row(&mul_row(&xc, &inv)?, &self.gamma)?, &self.beta)?;
         if update {
             no_grad(|| -> Result<()> {
-                let m = self.momentum;
+                // m = 1 / min(batches + 1, 1 / momentum), with min(v, c) = c - relu(c - v).
+                let cap = 1.0 / self.momentum;
+                let seen = affine(&self.batches_seen, 1.0, 1.0)?;
+                let capped = affine(&relu(&affine(&seen, -1.0, cap)?)?, -1.0, cap)?;
+                let m = unary_raw(&capped, Unary::Recip, 0.0, 0.0)?;
                 let unbiased = rows as f32 / (rows.max(2) - 1) as f32;
-                let rm = crate::ops::add(&affine(&self.running_mean, 1.0 - m, 0.0)?, &affine(&mean.detach(), m, 0.0)?)?;
-                let rv = crate::ops::add(&affine(&self.running_var, 1.0 - m, 0.0)?, &affine(&var.detach(), m * unbiased, 0.0)?)?;
-                copy_into(&rm, &self.running_mean)?;
-                copy_into(&rv, &self.running_var)
+                let step = |running: &Tensor, batch: &Tensor, scale: f32| -> Result<()> {
+                    let delta = sub(&affine(batch, scale, 0.0)?, running)?;
+                    copy_into(&add(running, &mul(&delta, &m)?)?, running)
+                };
+                step(&self.running_mean, &mean.detach(), 1.0)?;
+                step(&self.running_var, &var.detach(), unbiased)?;
+                copy_into(&seen, &self.batches_seen)
             })?;
         }
         Ok(y)
@@ -122,6 +133,7 @@ impl BatchNorm {
         vec![
             Param { name: format!("{}.running_mean", self.name), tensor: self.running_mean.clone() },
             Param { name: format!("{}.running_var", self.name), tensor: self.running_var.clone() },
+            Param { name: format!("{}.batches_seen", self.name), tensor: self.batches_seen.clone() },
         ]
     }
 }

@@ -25,6 +25,19 @@
 
 /// The paper's pixel radius for the neighbourhood hulls.
 pub const HULL_RADIUS: f32 = 10.0;
+/// The neighbourhood radius that keeps the paper's density for clouds of `n` points:
+/// `10 * sqrt(2048 / n)` pixels (20 for 512 points), so a neighbourhood holds about as many
+/// points as the paper's r = 10 did at 2,048 points.
+///
+/// Why it matters: on the bundled G-R set (512 points a shape), the ground-truth R clouds
+/// themselves score IOU 0.52 / MSE 0.18 against their rendered glyphs at r = 10 (the hulls
+/// of sparse neighbourhoods leave holes), but IOU 0.83 / MSE 0.05 at r = 20; at 2,048
+/// points and r = 10 they score about 0.9. Report which radius was used; only 2,048 points
+/// with r = 10 is comparable to the paper's Table 2.
+pub fn hull_radius_for_points(n: usize) -> f32 {
+    HULL_RADIUS * (2048.0 / n.max(1) as f32).sqrt()
+}
+
 /// The paper's image size.
 pub const IMAGE_SIZE: usize = 256;
 /// The longest bounding-box edge of a rendered glyph in a 256-pixel frame.

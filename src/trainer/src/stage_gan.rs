@@ -211,13 +211,14 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
     Ok(())
 }
 
-/// Translates codes `[n, dim]` with T_AB (`to_b`) or T_BA, in inference mode.
+/// Translates codes `[n, dim]` with T_AB (`to_b`) or T_BA, in batches of up to 128
+/// normalised by their own statistics (see [`Mlp::infer`]).
 pub fn translate_codes(gan: &LatentGan, codes: &[f32], dim: usize, to_b: bool) -> Result<Vec<f32>> {
     let t = if to_b { &gan.t_ab } else { &gan.t_ba };
     let mut out = Vec::with_capacity(codes.len());
     for chunk in codes.chunks(128 * dim) {
         let z = Tensor::from_f32(chunk, &[chunk.len() / dim, dim])?;
-        out.extend(logan_engine::no_grad(|| t.forward(&z, false, 0))?.to_vec_f32()?);
+        out.extend(logan_engine::no_grad(|| t.infer(&z))?.to_vec_f32()?);
     }
     Ok(out)
 }

@@ -230,7 +230,7 @@ fn content_pair_layout_and_ground_truth() {
         progress: false,
         ..ScanOptions::default()
     };
-    let (faces, _) = scan_faces_with(&[p.clone()], &opts);
+    let (faces, _) = scan_faces_with(std::slice::from_ref(&p), &opts);
     assert_eq!(faces.len(), 1);
     let kind = PairKind::Content('G', 'R');
     // Everything in test (fraction 0.99 of one face rounds to one).
@@ -313,4 +313,20 @@ fn command_argument_errors() {
     };
     assert!(run_fonts_command(&bad).is_err());
     std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn slow_faces_are_skipped_by_the_time_budget() {
+    let p = need_font!();
+    // Checking a face takes milliseconds (load + 9 renders); a 1 us budget cannot be met.
+    let opts = ScanOptions {
+        face_timeout: std::time::Duration::from_micros(1),
+        progress: false,
+        ..ScanOptions::default()
+    };
+    let t = std::time::Instant::now();
+    let (faces, rep) = scan_faces_with(std::slice::from_ref(&p), &opts);
+    assert!(faces.is_empty(), "{rep:?}");
+    assert_eq!(rep.rejected.get("timeout"), Some(&1), "{rep:?}");
+    assert!(t.elapsed().as_secs() < 5);
 }

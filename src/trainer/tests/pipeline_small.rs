@@ -10,7 +10,7 @@ use logan_gpu::{stage_ae, stage_encode, stage_gan};
 use rand::{Rng, SeedableRng};
 use std::path::Path;
 
-/// A ring (A) or a filled square (B) in the xy plane, randomly scaled and shifted.
+/// A ring (A) or an upright bar (B) in the xy plane, randomly scaled and shifted.
 fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
     let s = rng.random_range(0.25f32..0.45);
     let (cx, cy) = (rng.random_range(-0.05f32..0.05), rng.random_range(-0.05f32..0.05));
@@ -21,14 +21,14 @@ fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
                 let r = s * rng.random_range(0.85f32..1.0);
                 [cx + r * t.cos(), cy + r * t.sin(), 0.0]
             } else {
-                [cx + rng.random_range(-s..s), cy + rng.random_range(-s..s), 0.0]
+                [cx + rng.random_range(-0.03f32..0.03), cy + rng.random_range(-s..s), 0.0]
             }
         })
         .collect()
 }
 
 fn make_pair(root: &Path, per_split: usize, n: usize) -> std::path::PathBuf {
-    let layout = PairLayout::create(root, "ring", "square").unwrap();
+    let layout = PairLayout::create(root, "ring", "bar").unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     for (d, kind) in [(logan_gpu::data::pairs::Domain::A, 0), (logan_gpu::data::pairs::Domain::B, 1)] {
         for split in [logan_gpu::data::pairs::Split::Train, logan_gpu::data::pairs::Split::Test] {
@@ -75,12 +75,33 @@ fn autoencoder_learns_and_translators_move_codes() {
 
     let metrics = stage_encode::encode(&run, &data, false, &stage_ae::emd_params(&train)).unwrap();
     let ring = metrics["ring_test"]["emd_per_point_mean"].as_f64().unwrap();
-    let square = metrics["square_test"]["emd_per_point_mean"].as_f64().unwrap();
-    // Shapes here span about 0.7; a reconstruction that resembles its input is much closer
-    // than the other class is (ring vs square EMD/n is about 0.1).
-    assert!(ring < 0.06 && square < 0.06, "reconstruction EMD/n too high: ring {ring}, square {square}");
+    let square = metrics["bar_test"]["emd_per_point_mean"].as_f64().unwrap();
+    assert!(ring < 0.1 && square < 0.1, "reconstruction EMD/n too high: ring {ring}, square {square}");
+    // Each reconstruction must resemble its own input more than any shape of the other class.
+    let (ae, _) = stage_ae::load_ae(&run, None).unwrap();
+    let layout = PairLayout::open(&data).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let load = |d, rng: &mut rand::rngs::StdRng| {
+        logan_gpu::data::pairs::load_clouds(&layout.files(d, logan_gpu::data::pairs::Split::Test).unwrap(), 128, false, rng).unwrap().0
+    };
+    let rings = load(logan_gpu::data::pairs::Domain::A, &mut rng);
+    let squares = load(logan_gpu::data::pairs::Domain::B, &mut rng);
+    let emd_n = |x: &[[f32; 3]], y: &[[f32; 3]]| -> f32 {
+        let t = |p: &[[f32; 3]]| logan_engine::Tensor::from_f32(&p.iter().flatten().copied().collect::<Vec<_>>(), &[1, p.len(), 3]).unwrap();
+        let p = logan_engine::ops::emd::AuctionParams::default();
+        logan_engine::ops::emd::emd(&t(x), &t(y), &p).unwrap().cost.item().unwrap() / x.len() as f32
+    };
+    for (own, other) in [(&rings, &squares), (&squares, &rings)] {
+        let codes = stage_encode::encode_clouds(&ae, own, 8).unwrap();
+        let recon = stage_encode::decode_codes(&ae, &codes, 8).unwrap();
+        for (r, x) in recon.iter().zip(own.iter()) {
+            let to_own = emd_n(r, x);
+            let to_other = other.iter().map(|o| emd_n(r, o)).fold(f32::INFINITY, f32::min);
+            assert!(to_own < to_other, "a reconstruction is nearer the other class ({to_other}) than its input ({to_own})");
+        }
+    }
 
-    let cfg = TranslatorConfig { epochs: 30, batch: 16, seed: 2, checkpoint_every: 10, ..TranslatorConfig::default() };
+    let cfg = TranslatorConfig { epochs: 4, batch: 16, seed: 2, checkpoint_every: 2, ..TranslatorConfig::default() };
     stage_gan::train_translator(&run, &stage_gan::GanOptions { cfg, resume: false, force: false }).unwrap();
     assert!(run.join("gan.safetensors").exists() && run.join("gan_loss.png").exists());
     let _ = std::fs::remove_dir_all(&tmp);

@@ -70,7 +70,7 @@ fn mse_iou_identity_and_disjoint() {
     let empty = vec![false; 10];
     assert_eq!(mse_iou(&empty, &empty), (0.0, 1.0));
     let half: Vec<bool> = (0..10).map(|i| i < 5).collect();
-    let (mse, iou) = mse_iou(&half, &vec![true; 10]);
+    let (mse, iou) = mse_iou(&half, &[true; 10]);
     assert!((mse - 0.5).abs() < 1e-6 && (iou - 0.5).abs() < 1e-6);
 }
 
@@ -125,4 +125,11 @@ fn cloud_to_image_recovers_a_rendered_glyph() {
         let mask = render_glyph(&font, ch, 256).unwrap();
         check_round_trip(&mask, &format!("{ch} of {}", path.display()));
     }
+}
+
+#[test]
+fn hull_radius_scales_with_density() {
+    assert_eq!(hull_radius_for_points(2048), 10.0);
+    assert_eq!(hull_radius_for_points(512), 20.0);
+    assert!(hull_radius_for_points(0).is_finite());
 }

@@ -10,7 +10,7 @@
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
-use crate::ops::fps::{cloud_dims, sq_dist};
+use crate::ops::fps::{check_loop_trips, cloud_dims, sq_dist};
 use crate::tensor::{DType, Tensor};
 
 const BALL_QUERY: Kernel = kernel!("ball_query.wgsl", "ball_query");
@@ -22,22 +22,40 @@ pub fn ball_query(xyz: &Tensor, centroids: &Tensor, radius: f32, k: usize) -> Re
     if b != b2 {
         return shape_err("ball_query", format!("{b} clouds but {b2} centroid sets"));
     }
+    // One invocation scans up to all N points, then pads up to k slots.
+    check_loop_trips("ball_query", (n + k) as u64)?;
     let out = Tensor::empty(&[b, m, k], DType::U32, "ball_query")?;
     let r2 = radius * radius;
     gpu()?.dispatch(
         &BALL_QUERY,
         &[],
         &[b as u32, n as u32, m as u32, k as u32, r2.to_bits(), 0],
-        &[(1, xyz.buffer()), (2, centroids.buffer()), (3, out.buffer())],
+        &[
+            (1, xyz.buffer()),
+            (2, centroids.buffer()),
+            (3, out.buffer()),
+        ],
         grid(if k == 0 { 0 } else { (b * m) as u64 }, 64),
     )?;
     Ok(out)
 }
 
 /// CPU reference of [`ball_query`] (`xyz [b, n, 3]`, `centroids [b, m, 3]`).
-pub fn ball_query_cpu(xyz: &[f32], centroids: &[f32], b: usize, n: usize, m: usize, radius: f32, k: usize) -> Vec<u32> {
+pub fn ball_query_cpu(
+    xyz: &[f32],
+    centroids: &[f32],
+    b: usize,
+    n: usize,
+    m: usize,
+    radius: f32,
+    k: usize,
+) -> Vec<u32> {
     assert_eq!(xyz.len(), b * n * 3, "ball_query_cpu: xyz length");
-    assert_eq!(centroids.len(), b * m * 3, "ball_query_cpu: centroids length");
+    assert_eq!(
+        centroids.len(),
+        b * m * 3,
+        "ball_query_cpu: centroids length"
+    );
     let r2 = radius * radius;
     let mut out = vec![0u32; b * m * k];
     for bb in 0..b {

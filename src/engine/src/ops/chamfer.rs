@@ -13,7 +13,7 @@ use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::{add, scale, square, sub};
-use crate::ops::fps::{cloud_dims, sq_dist};
+use crate::ops::fps::{check_loop_trips, cloud_dims, sq_dist};
 use crate::ops::group::gather_points;
 use crate::ops::reduce::sum_mid;
 use crate::tensor::{DType, Tensor};
@@ -36,6 +36,7 @@ fn pair_dims(op: &str, a: &Tensor, b: &Tensor) -> Result<(usize, usize, usize)> 
 /// [`sq_dist`], lowest index on ties) in the same cloud of `b [B, M, 3]`: u32 `[B, N]`.
 pub fn nn_index(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let (bsz, n, m) = pair_dims("nn_index", a, b)?;
+    check_loop_trips("nn_index", m as u64)?;
     let out = Tensor::empty(&[bsz, n], DType::U32, "nn_index")?;
     gpu()?.dispatch(
         &NN_INDEX,
@@ -56,7 +57,10 @@ pub fn chamfer(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let term = |p: &Tensor, q: &Tensor, cnt: usize| -> Result<Tensor> {
         let nn = nn_index(p, q)?;
         let d = square(&sub(p, &gather_points(q, &nn)?)?)?;
-        scale(&sum_mid(&d, bsz, cnt * 3, 1)?.reshape(&[bsz])?, 1.0 / cnt as f32)
+        scale(
+            &sum_mid(&d, bsz, cnt * 3, 1)?.reshape(&[bsz])?,
+            1.0 / cnt as f32,
+        )
     };
     add(&term(a, b, n)?, &term(b, a, m)?)
 }
@@ -90,11 +94,22 @@ pub fn chamfer_cpu(a: &[f32], b: &[f32], bsz: usize, n: usize, m: usize) -> Vec<
 
 /// CPU reference of the loss and, given the upstream gradient `g [bsz]`, its gradients
 /// with respect to `a [bsz, n, 3]` and `b [bsz, m, 3]` (empty when `g` is `None`).
-pub fn chamfer_with_grad_cpu(a: &[f32], b: &[f32], bsz: usize, n: usize, m: usize, g: Option<&[f32]>) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+pub fn chamfer_with_grad_cpu(
+    a: &[f32],
+    b: &[f32],
+    bsz: usize,
+    n: usize,
+    m: usize,
+    g: Option<&[f32]>,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let ab = nn_index_cpu(a, b, bsz, n, m);
     let ba = nn_index_cpu(b, a, bsz, m, n);
     let mut loss = vec![0f32; bsz];
-    let (mut ga, mut gb) = if g.is_some() { (vec![0f32; a.len()], vec![0f32; b.len()]) } else { (Vec::new(), Vec::new()) };
+    let (mut ga, mut gb) = if g.is_some() {
+        (vec![0f32; a.len()], vec![0f32; b.len()])
+    } else {
+        (Vec::new(), Vec::new())
+    };
     for c in 0..bsz {
         let mut s1 = 0f64;
         for i in 0..n {

@@ -10,8 +10,10 @@
 //! rounded (the shaders stop drivers from contracting them into fmas), on the GPU and in
 //! the CPU reference ([`sq_dist`]), so both pick the same points bit for bit.
 //!
-//! The whole loop for one cloud is one workgroup of 256 invocations in one dispatch;
-//! up to 4,096 points per cloud live in registers, more use a global scratch buffer.
+//! The whole loop for one cloud is one workgroup (256 invocations on GPUs) in one
+//! dispatch; up to 16 points per invocation live in registers (N <= 4,096), larger
+//! clouds keep their distances in a global scratch buffer. On lavapipe the loop is split over several dispatches where it would
+//! pass llvmpipe's limit on loop trips per invocation ([`loop_trip_limit`]).
 
 use crate::device::{gpu, Kernel};
 use crate::error::{shape_err, Result};
@@ -20,13 +22,41 @@ use crate::tensor::{DType, Tensor};
 
 const FPS: Kernel = kernel!("fps.wgsl", "fps");
 const FPS_GLOBAL: Kernel = kernel!("fps.wgsl", "fps_global");
-/// Largest N the register kernel handles (256 invocations x 16 points).
-const REG_POINTS: usize = 256 * 16;
+/// Points per invocation the register kernel holds (`PT` in the shader).
+const REG_PER_INVOCATION: usize = 16;
+/// Workgroup size on GPUs (see [`workgroup_size`] for CPU adapters).
+const GPU_WG: u32 = 256;
+
+/// Loop trips one invocation may make on this adapter before the driver silently ends
+/// its loops: llvmpipe (lavapipe) stops every loop of a shader invocation once all its
+/// loops together made 65,535 trips (Mesa gallivm `LP_MAX_TGSI_LOOP_ITERATIONS`).
+/// `None`: no such limit known. CPU adapters are all treated as llvmpipe.
+pub fn loop_trip_limit() -> Result<Option<u64>> {
+    Ok((gpu()?.info.device_type == wgpu::DeviceType::Cpu).then_some(65_535))
+}
+
+/// Errors when a kernel's invocations would loop more often than [`loop_trip_limit`].
+pub fn check_loop_trips(op: &str, trips: u64) -> Result<()> {
+    match loop_trip_limit()? {
+        Some(limit) if trips >= limit => shape_err(
+            op,
+            format!("needs {trips} loop trips per invocation; this adapter (llvmpipe) silently stops loops after {limit}"),
+        ),
+        _ => Ok(()),
+    }
+}
 
 /// `(B, N)` of an f32 point cloud tensor `[B, N, 3]`.
 pub(crate) fn cloud_dims(op: &str, t: &Tensor) -> Result<(usize, usize)> {
     if t.dims() != 3 || t.dim(2) != 3 || t.dtype() != DType::F32 {
-        return shape_err(op, format!("expects f32 points [B, N, 3], got {:?} {:?}", t.dtype(), t.shape()));
+        return shape_err(
+            op,
+            format!(
+                "expects f32 points [B, N, 3], got {:?} {:?}",
+                t.dtype(),
+                t.shape()
+            ),
+        );
     }
     Ok((t.dim(0), t.dim(1)))
 }
@@ -44,16 +74,36 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 /// Farthest-point sampling: u32 `[B, m]` indices into each cloud of `xyz [B, N, 3]`.
 /// Errors when `m > N` (or `N == 0` with `m > 0`).
 pub fn farthest_point_sample(xyz: &Tensor, m: usize) -> Result<Tensor> {
-    fps_impl(xyz, m, false)
+    fps_impl(xyz, m, false, None)
 }
 
-/// The same through the any-N kernel (distances in global memory); for tests.
+/// For tests: [`farthest_point_sample`] through the any-N kernel (distances in global
+/// memory) when `global`, with at most `max_steps` steps per dispatch when given.
 #[doc(hidden)]
-pub fn farthest_point_sample_global(xyz: &Tensor, m: usize) -> Result<Tensor> {
-    fps_impl(xyz, m, true)
+pub fn farthest_point_sample_with(xyz: &Tensor, m: usize, global: bool, max_steps: Option<usize>) -> Result<Tensor> {
+    fps_impl(xyz, m, global, max_steps)
 }
 
-fn fps_impl(xyz: &Tensor, m: usize, force_global: bool) -> Result<Tensor> {
+/// Invocations per workgroup for clouds of `n` points (`LOGAN_FPS_WG` overrides it, for
+/// tuning: a multiple of 16 up to 256). GPUs: 256. CPU adapters (lavapipe runs a
+/// workgroup on one thread, 8 lanes at a time, and every barrier switches between those
+/// groups of lanes): the fewest that still hold the cloud in registers, measured there
+/// 2.4x (N = 2,048) to 20x (N = 128) faster than 256.
+fn workgroup_size(n: usize) -> Result<u32> {
+    if let Some(v) = std::env::var("LOGAN_FPS_WG").ok().and_then(|v| v.parse().ok()) {
+        return Ok(v);
+    }
+    if gpu()?.info.device_type != wgpu::DeviceType::Cpu {
+        return Ok(GPU_WG);
+    }
+    let mut wg = 16u32;
+    while wg < 256 && n > wg as usize * REG_PER_INVOCATION {
+        wg *= 2;
+    }
+    Ok(wg)
+}
+
+fn fps_impl(xyz: &Tensor, m: usize, force_global: bool, max_steps: Option<usize>) -> Result<Tensor> {
     let (b, n) = cloud_dims("farthest_point_sample", xyz)?;
     if m > n {
         return shape_err("farthest_point_sample", format!("{m} samples from clouds of {n} points"));
@@ -62,18 +112,32 @@ fn fps_impl(xyz: &Tensor, m: usize, force_global: bool) -> Result<Tensor> {
     if m == 0 || b == 0 {
         return Ok(out);
     }
-    let params = [b as u32, n as u32, m as u32, 0];
-    if n <= REG_POINTS && !force_global {
-        gpu()?.dispatch(&FPS, &[], &params, &[(1, xyz.buffer()), (2, out.buffer())], [b as u32, 1, 1])?;
-    } else {
-        let scratch = Tensor::empty(&[b, n], DType::F32, "fps_scratch")?;
+    let wg = workgroup_size(n)?;
+    let consts = [("WG", wg as f64)];
+    let regs = n <= wg as usize * REG_PER_INVOCATION && !force_global;
+    let kernel = if regs { &FPS } else { &FPS_GLOBAL };
+    // Loop trips per invocation: the owned points once per step (and twice more to load
+    // and store them), the two argmax loops and the step loop itself.
+    let owned = if regs { REG_PER_INVOCATION } else { n.div_ceil(wg as usize) } as u64;
+    let per_step = owned + 15 + wg as u64 / 16 + 2;
+    check_loop_trips("farthest_point_sample", 2 * owned + per_step + 64)?;
+    let steps = match loop_trip_limit()? {
+        Some(limit) => ((limit - 2 * owned - 64) / per_step).max(1) as usize,
+        None => m,
+    }
+    .min(max_steps.unwrap_or(m).max(1));
+    let scratch = Tensor::empty(&[b, n], DType::F32, "fps_scratch")?;
+    let mut s0 = 0;
+    while s0 < m {
+        let s1 = (s0 + steps).min(m);
         gpu()?.dispatch(
-            &FPS_GLOBAL,
-            &[],
-            &params,
+            kernel,
+            &consts,
+            &[b as u32, n as u32, m as u32, 0, s0 as u32, s1 as u32],
             &[(1, xyz.buffer()), (2, out.buffer()), (3, scratch.buffer())],
             [b as u32, 1, 1],
         )?;
+        s0 = s1;
     }
     Ok(out)
 }

@@ -7,7 +7,7 @@
 //! 2. [`scan_faces`]: load every face with `ab_glyph` (collections by index), read its names
 //!    from the raw 'name' table, drop duplicates (same PostScript name, or identical 64x64
 //!    letters), keep faces whose A-Z all have outlines and whose letters pass a shape check
-//!    (connected ink pieces and holes of O B D I L T), and measure style statistics. Broken
+//!    (connected ink pieces and holes of O B D I L T P Q), and measure style statistics. Broken
 //!    or slow faces are skipped with a warning: every face runs in its own thread, under
 //!    `catch_unwind`, with a time budget.
 //! 3. [`render_glyph`]: a letter as in the paper, 256 x 256, longest bounding-box edge =
@@ -38,13 +38,21 @@ pub const GLYPH_SIZE: usize = 256;
 /// Longest bounding-box edge of a rendered letter at 256 px (the paper's 248).
 pub const GLYPH_EXTENT: f32 = 248.0;
 /// Letters whose connected ink pieces and holes are checked: (letter, pieces, holes).
-pub const SHAPE_CHECKS: [(char, usize, usize); 6] = [
+/// P and Q also catch Symbol-encoded fonts that put Greek letters on A-Z (P -> Pi,
+/// Q -> Theta). At most one of these may fail.
+pub const SHAPE_CHECKS: [(char, usize, usize); 8] = [
     ('O', 1, 1),
     ('B', 1, 2),
     ('D', 1, 1),
     ('I', 1, 0),
     ('L', 1, 0),
     ('T', 1, 0),
+    ('P', 1, 1),
+    ('Q', 1, 1),
+];
+/// Faces whose family or PostScript name contains one of these (any case) are not letters.
+pub const NON_TEXT_NAMES: [&str; 6] = [
+    "symbol", "dingbat", "wingding", "webding", "ornament", "emoji",
 ];
 /// Letters the style statistics (stroke width) and look-alike grouping are measured on.
 pub const STAT_LETTERS: &str = "BDEHILNOT";
@@ -358,8 +366,9 @@ pub fn face_names(data: &[u8], index: u32) -> FaceNames {
                 (1, 0) => (0, bytes.iter().map(|&b| b as char).collect()),
                 _ => continue,
             };
-            let text = text.trim_matches(char::from(0)).trim().to_string();
-            if text.is_empty() {
+            let text: String = text.chars().filter(|c| !c.is_control()).collect();
+            let text = text.trim().to_string();
+            if !text.chars().any(|c| c.is_alphanumeric()) {
                 continue;
             }
             if best.get(&nid).is_none_or(|(r0, _)| rank > *r0) {
@@ -759,11 +768,13 @@ pub fn check_letter_shape(
     }
 }
 
-/// Checks one face fully: outlines of A-Z, distinct glyphs, the shape check (at most one of
+/// Checks one face fully: outlines of A-Z, distinct glyphs, no lower-case-height capitals
+/// (unicase fonts), the shape check (at most one of
 /// [`SHAPE_CHECKS`] may fail), style statistics and look-alike thumbnails.
 pub fn analyse_face<F: Font>(font: &F) -> std::result::Result<(StyleStats, Vec<Vec<u64>>), Reject> {
     let mut ids: HashSet<GlyphId> = HashSet::new();
     let (mut wr, mut nwr) = (0.0f32, 0usize);
+    let mut heights: Vec<(char, f32)> = Vec::with_capacity(26);
     for ch in 'A'..='Z' {
         let id = font.glyph_id(ch);
         if id.0 == 0 {
@@ -778,6 +789,7 @@ pub fn analyse_face<F: Font>(font: &F) -> std::result::Result<(StyleStats, Vec<V
         ids.insert(id);
         let w = o.bounds.max.x - o.bounds.min.x;
         let h = o.bounds.min.y - o.bounds.max.y;
+        heights.push((ch, h));
         if w > 0.0 && h > 0.0 && (w / h).is_finite() {
             wr += w / h;
             nwr += 1;
@@ -785,6 +797,20 @@ pub fn analyse_face<F: Font>(font: &F) -> std::result::Result<(StyleStats, Vec<V
     }
     if ids.len() < 26 {
         return Err(Reject::DuplicateGlyphs);
+    }
+    // Unicase fonts draw some capitals as lower case (x-height 'r', 'a'): every capital but
+    // J and Q (which may descend) must be at least 3/4 of the median capital height.
+    let mut sorted = heights.clone();
+    sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let median = sorted[sorted.len() / 2].1;
+    if let Some((c, h)) = heights
+        .iter()
+        .find(|(c, h)| !matches!(c, 'J' | 'Q') && *h < 0.75 * median)
+    {
+        return Err(Reject::Shape(format!(
+            "'{c}' is {:.0} % of the capital height (lower-case form?)",
+            100.0 * h / median
+        )));
     }
     let mut masks: HashMap<char, GlyphMask> = HashMap::new();
     for ch in STAT_LETTERS.chars() {
@@ -919,6 +945,21 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
             });
             if !seen_names.insert(ps.clone()) {
                 rep.duplicate_names += 1;
+                continue;
+            }
+            let lower = format!(
+                "{} {}",
+                ps.to_lowercase(),
+                names.family.as_deref().unwrap_or("").to_lowercase()
+            );
+            if let Some(w) = NON_TEXT_NAMES.iter().find(|w| lower.contains(*w)) {
+                *rep.rejected.entry("non-text name".into()).or_default() += 1;
+                rep.rejects.push((
+                    path.clone(),
+                    index,
+                    ps.clone(),
+                    format!("name contains {w:?}"),
+                ));
                 continue;
             }
             let mut names = names;
@@ -1096,8 +1137,8 @@ fn assign_groups(faces: &mut [Face]) {
         }
     };
     let mut by_family: HashMap<String, usize> = HashMap::new();
-    for i in 0..n {
-        let key = faces[i].family.trim().to_lowercase();
+    for (i, f) in faces.iter().enumerate() {
+        let key = f.family.trim().to_lowercase();
         match by_family.get(&key) {
             Some(&j) => union(&mut parent, i, j),
             None => {
@@ -1115,8 +1156,8 @@ fn assign_groups(faces: &mut [Face]) {
             }
         }
     }
-    for i in 0..n {
-        faces[i].group = find(&mut parent, i);
+    for (i, f) in faces.iter_mut().enumerate() {
+        f.group = find(&mut parent, i);
     }
 }
 
@@ -1343,10 +1384,17 @@ fn split_groups(faces: &[&Face], test_fraction: f32, seed: u64) -> HashSet<usize
     let target = (faces.len() as f32 * test_fraction.clamp(0.0, 1.0)).round() as usize;
     let mut test = HashSet::new();
     let mut n = 0;
-    for (g, k) in order {
+    for &(g, k) in &order {
         if n + k <= target {
             test.insert(g);
             n += k;
+        }
+    }
+    // Every group larger than the target: still hold out the smallest one (if it leaves a
+    // training set).
+    if test.is_empty() && test_fraction > 0.0 && order.len() > 1 {
+        if let Some(&(g, _)) = order.iter().min_by_key(|(_, k)| *k) {
+            test.insert(g);
         }
     }
     test
@@ -1737,7 +1785,11 @@ pub fn run_fonts_command(args: &FontsArgs) -> Result<Report> {
             t0.elapsed().as_secs_f64()
         ));
         let pkgs = read_package_list(list)?;
-        dirs.extend(pkgs.iter().map(|p| args.work_dir.join("fonts").join(p)));
+        dirs.extend(
+            pkgs.iter()
+                .map(|p| args.work_dir.join("fonts").join(p))
+                .filter(|d| d.is_dir()),
+        );
     }
     if dirs.is_empty() {
         return Err(Error::new(

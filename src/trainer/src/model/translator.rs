@@ -40,6 +40,22 @@ impl Mlp {
         self.out.forward(&h, false)
     }
 
+    /// Inference on a batch normalised with its own statistics (no dropout, no update of
+    /// the running averages). Translators are trained on single-domain batches (A batches
+    /// for the adversarial and cycle terms, B batches for feature preservation), so their
+    /// running averages mix both domains; normalising a batch by itself is what training
+    /// did. A single code falls back to the running averages.
+    pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dim(0) < 2 {
+            return self.forward(x, false, 0);
+        }
+        let mut h = x.clone();
+        for l in &self.hidden {
+            h = ops::relu(&l.bn.forward_train(&l.fc.forward(&h, false)?, false)?)?;
+        }
+        self.out.forward(&h, false)
+    }
+
     pub fn params(&self) -> Vec<Param> {
         let mut p: Vec<Param> = self.hidden.iter().flat_map(|l| l.params()).collect();
         p.extend(self.out.params());

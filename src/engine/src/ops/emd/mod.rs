@@ -45,6 +45,8 @@ pub struct EmdStats {
     pub rounds: Vec<u32>,
     /// Points per cloud the final phase left unassigned (completed on the host).
     pub repaired: Vec<u32>,
+    /// Auction kernel dispatches the call recorded.
+    pub dispatches: u32,
 }
 
 /// EMD of each cloud pair of `a`, `b` (`[B, n, 3]`, same shape): see the module doc.
@@ -57,7 +59,7 @@ pub fn emd_with_stats(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<
     let (batch, n) = gpu::pair_dims(a, b)?;
     let run = crate::tensor::no_grad(|| gpu::auction_gpu(a, b, params))?;
     let cost = matching_cost(a, b, &run.assign, batch, n)?;
-    Ok((EmdOutput { cost, assign: run.assign }, EmdStats { rounds: run.rounds, repaired: run.repaired }))
+    Ok((EmdOutput { cost, assign: run.assign }, EmdStats { rounds: run.rounds, repaired: run.repaired, dispatches: run.dispatches }))
 }
 
 /// `sum_i ||a[c, i] - b[c, assign[c, i]]||` per cloud, `[B]`, differentiable in `a` and

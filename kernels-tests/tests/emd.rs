@@ -1,0 +1,511 @@
+//! The GPU EMD (`ops::emd::emd`): bijection, gap to the exact optimum, agreement with the
+//! CPU reference auction, determinism, the host completion when rounds run out, the
+//! gradient through the fixed assignment, and edge cases (n = 0, mismatched shapes, bad
+//! parameters). Small clouds only (lavapipe): the whole file runs in well under a minute
+//! in release.
+//!
+//! `cargo test --release -p kernels-tests --test emd -- --nocapture` prints the measured
+//! gaps and round counts.
+
+use kernels_tests::*;
+use logan_engine::ops::emd::cpu::{auction_cost, auction_cpu, is_bijection};
+use logan_engine::ops::emd::exact::exact_assignment;
+use logan_engine::ops::emd::gpu::{auction_gpu, auction_gpu_with, largest_step, Launch};
+use logan_engine::ops::emd::{emd, emd_cpu, emd_with_stats, AuctionParams};
+use logan_engine::{gpu, EngineError, Tensor};
+use rand::rngs::StdRng;
+use rand::Rng;
+
+type Cloud = Vec<[f32; 3]>;
+
+fn uniform(n: usize, r: &mut StdRng) -> Cloud {
+    (0..n).map(|_| [r.random::<f32>() - 0.5, r.random::<f32>() - 0.5, r.random::<f32>() - 0.5]).collect()
+}
+
+/// Gaussian-ish blobs around a few random centres (cluster sizes differ between clouds).
+fn clustered(n: usize, r: &mut StdRng) -> Cloud {
+    let centres = uniform(4, r);
+    (0..n)
+        .map(|_| {
+            let mut p = centres[r.random_range(0..centres.len())];
+            for x in p.iter_mut() {
+                *x += 0.05 * (0..4).map(|_| r.random::<f32>() - 0.5).sum::<f32>();
+            }
+            p
+        })
+        .collect()
+}
+
+/// Points drawn with replacement from a small pool: many exact duplicates in both clouds.
+fn duplicated(n: usize, r: &mut StdRng) -> Cloud {
+    let pool = uniform(n.div_ceil(8).max(1), r);
+    (0..n).map(|_| pool[r.random_range(0..pool.len())]).collect()
+}
+
+const KINDS: &[(&str, fn(usize, &mut StdRng) -> Cloud)] =
+    &[("uniform", uniform), ("clustered", clustered), ("duplicated", duplicated)];
+
+fn tensor(clouds: &[Cloud]) -> Tensor {
+    let n = clouds.first().map_or(0, |c| c.len());
+    let flat: Vec<f32> = clouds.iter().flatten().flatten().copied().collect();
+    Tensor::from_f32(&flat, &[clouds.len(), n, 3]).unwrap()
+}
+
+/// Runs the GPU EMD on `B` cloud pairs and checks, per cloud: bijection, GPU cost equal
+/// to the CPU cost of the GPU assignment, gap to the exact optimum below `max_gap`.
+/// Returns the largest relative gap.
+fn check_pairs(what: &str, a: &[Cloud], b: &[Cloud], params: &AuctionParams, max_gap: f64) -> f64 {
+    let n = a[0].len();
+    let (out, stats) = emd_with_stats(&tensor(a), &tensor(b), params).unwrap();
+    assert_eq!(out.assign.shape(), &[a.len(), n], "{what}: assign shape");
+    assert_eq!(out.cost.shape(), &[a.len()], "{what}: cost shape");
+    let assign = out.assign.to_vec_u32().unwrap();
+    let cost = out.cost.to_vec_f32().unwrap();
+    let mut worst: f64 = 0.0;
+    for c in 0..a.len() {
+        let asg = &assign[c * n..(c + 1) * n];
+        assert!(is_bijection(asg, n), "{what}: cloud {c}: not a bijection: {asg:?}");
+        let host = auction_cost(&a[c], &b[c], asg);
+        assert!(
+            (cost[c] as f64 - host).abs() <= 1e-5 + 1e-5 * host,
+            "{what}: cloud {c}: GPU cost {} vs CPU cost of the GPU assignment {host}",
+            cost[c]
+        );
+        let (_, opt) = exact_assignment(&a[c], &b[c]);
+        let gap = if opt > 0.0 { (host - opt) / opt } else { host };
+        assert!(gap <= max_gap && host >= opt - 1e-6 * opt.max(1.0), "{what}: cloud {c}: cost {host}, optimum {opt}, gap {gap}");
+        worst = worst.max(gap);
+    }
+    println!("{what}: worst gap {:.2e}, rounds {:?}, repaired {:?}, dispatches {}", worst, stats.rounds, stats.repaired, stats.dispatches);
+    worst
+}
+
+#[test]
+fn bijection_and_gap_on_random_clustered_and_duplicated_clouds() {
+    device();
+    let params = AuctionParams::default();
+    for (k, (kind, gen)) in KINDS.iter().enumerate() {
+        for (s, &n) in [1usize, 2, 7, 100, 300, 512].iter().enumerate() {
+            let batch = 2 + (s + k) % 2;
+            let mut r = rng(1000 + 10 * k as u64 + s as u64);
+            let a: Vec<Cloud> = (0..batch).map(|_| gen(n, &mut r)).collect();
+            let b: Vec<Cloud> = (0..batch).map(|_| gen(n, &mut r)).collect();
+            check_pairs(&format!("{kind} n={n} B={batch}"), &a, &b, &params, 0.01);
+        }
+    }
+}
+
+#[test]
+fn fast_params_and_training_params_stay_within_one_percent() {
+    device();
+    let training = AuctionParams { eps_final: 0.005, max_rounds: 2000, ..AuctionParams::default() };
+    for (name, params) in [("fast", AuctionParams::fast()), ("training", training)] {
+        let mut r = rng(77);
+        let a: Vec<Cloud> = (0..2).map(|_| clustered(300, &mut r)).collect();
+        let b: Vec<Cloud> = (0..2).map(|_| uniform(300, &mut r)).collect();
+        check_pairs(&format!("{name} n=300"), &a, &b, &params, 0.01);
+    }
+}
+
+/// Identical clouds, and b a permutation of a: cost 0 (the optimum), still a bijection.
+#[test]
+fn identical_and_permuted_clouds_cost_zero() {
+    device();
+    let mut r = rng(5);
+    let a = uniform(257, &mut r);
+    let mut b = a.clone();
+    for i in (1..b.len()).rev() {
+        let j = r.random_range(0..=i);
+        b.swap(i, j);
+    }
+    let out = emd(&tensor(&[a.clone(), a.clone()]), &tensor(&[a.clone(), b.clone()]), &AuctionParams::default()).unwrap();
+    let cost = out.cost.to_vec_f32().unwrap();
+    let assign = out.assign.to_vec_u32().unwrap();
+    for c in 0..2 {
+        assert!(is_bijection(&assign[c * 257..(c + 1) * 257], 257));
+        assert!(cost[c].abs() < 1e-6, "cloud {c}: cost {}", cost[c]);
+    }
+    for i in 0..257 {
+        assert_eq!(b[assign[257 + i] as usize], a[i]);
+    }
+}
+
+/// On a CPU adapter (lavapipe: correctly rounded sqrt, products kept unfused) the GPU
+/// reproduces the CPU reference auction bit for bit, repairs included. On other devices
+/// sqrt may differ in the last bit; there only the cost is compared.
+#[test]
+fn matches_the_cpu_reference_auction() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let cases = [
+        ("default", AuctionParams::default()),
+        ("fast", AuctionParams::fast()),
+        ("capped", AuctionParams { max_rounds: 20, ..AuctionParams::default() }),
+    ];
+    for (name, params) in cases {
+        let mut r = rng(31);
+        let a: Vec<Cloud> = vec![clustered(200, &mut r), duplicated(200, &mut r), uniform(200, &mut r)];
+        let b: Vec<Cloud> = vec![uniform(200, &mut r), duplicated(200, &mut r), clustered(200, &mut r)];
+        let (ta, tb) = (tensor(&a), tensor(&b));
+        let (out, stats) = emd_with_stats(&ta, &tb, &params).unwrap();
+        let assign = out.assign.to_vec_u32().unwrap();
+        let refs = emd_cpu(&ta, &tb, &params).unwrap();
+        for c in 0..3 {
+            let got = &assign[c * 200..(c + 1) * 200];
+            let want = &refs[c];
+            let gpu_cost = auction_cost(&a[c], &b[c], got);
+            println!(
+                "{name} cloud {c}: gpu rounds {} cost {gpu_cost:.6} | cpu rounds {} cost {:.6}, same assignment {}",
+                stats.rounds[c],
+                want.rounds,
+                want.cost,
+                got == want.assign.as_slice()
+            );
+            assert!((gpu_cost - want.cost).abs() <= 1e-3 * want.cost, "{name} cloud {c}");
+            if exact_device {
+                assert_eq!(got, want.assign.as_slice(), "{name} cloud {c}: assignment differs from the CPU reference");
+                assert_eq!(stats.rounds[c], want.rounds, "{name} cloud {c}: rounds");
+                assert_eq!(stats.repaired[c] == 0, want.converged, "{name} cloud {c}: converged");
+            }
+        }
+    }
+}
+
+/// Other workgroup sizes (several 8-lane chunks per workgroup, as on GPUs, so barriers
+/// and the cooperative scan with up to 256 lanes per bidder are exercised) and tiny loop
+/// budgets (dispatches that stop between bid batches and before the resolve pass,
+/// hundreds of dispatches per call) give the same result as the default launch.
+#[test]
+fn launch_shapes_and_budgets_give_the_same_result() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let n = 300;
+    let mut r = rng(17);
+    let a: Vec<Cloud> = vec![clustered(n, &mut r), duplicated(n, &mut r)];
+    let b: Vec<Cloud> = vec![duplicated(n, &mut r), clustered(n, &mut r)];
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    let small = largest_step(n as u32, 8) as u32 + 50;
+    let small64 = largest_step(n as u32, 64) as u32 + 50;
+    for params in [AuctionParams::default(), AuctionParams { max_rounds: 40, ..AuctionParams::default() }] {
+        let base = auction_gpu(&ta, &tb, &params).unwrap();
+        let want = base.assign.to_vec_u32().unwrap();
+        let refs = emd_cpu(&ta, &tb, &params).unwrap();
+        if exact_device {
+            for c in 0..2 {
+                assert_eq!(&want[c * n..(c + 1) * n], refs[c].assign.as_slice(), "default launch vs CPU reference, cloud {c}");
+            }
+        }
+        for launch in [
+            Launch { workgroup: Some(64), budget: None },
+            Launch { workgroup: Some(256), budget: None },
+            Launch { workgroup: Some(8), budget: Some(small) },
+            Launch { workgroup: Some(64), budget: Some(small64) },
+        ] {
+            let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
+            println!("{launch:?} max_rounds {}: {} dispatches (default launch {})", params.max_rounds, got.dispatches, base.dispatches);
+            assert_eq!(got.rounds, base.rounds, "{launch:?}: rounds");
+            assert_eq!(got.repaired, base.repaired, "{launch:?}: leftovers");
+            assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
+        }
+    }
+    let too_small = Launch { workgroup: Some(8), budget: Some(small - 100) };
+    assert!(matches!(auction_gpu_with(&ta, &tb, &AuctionParams::default(), &too_small), Err(EngineError::Shape { .. })));
+}
+
+#[test]
+fn deterministic() {
+    device();
+    let mut r = rng(9);
+    let a: Vec<Cloud> = vec![duplicated(300, &mut r), clustered(300, &mut r), uniform(300, &mut r)];
+    let b: Vec<Cloud> = vec![duplicated(300, &mut r), uniform(300, &mut r), clustered(300, &mut r)];
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    for params in [AuctionParams::default(), AuctionParams { max_rounds: 15, ..AuctionParams::default() }] {
+        let first = emd(&ta, &tb, &params).unwrap();
+        let second = emd(&ta, &tb, &params).unwrap();
+        assert_eq!(first.assign.to_vec_u32().unwrap(), second.assign.to_vec_u32().unwrap());
+        let (c1, c2) = (first.cost.to_vec_f32().unwrap(), second.cost.to_vec_f32().unwrap());
+        assert_eq!(c1.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), c2.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+    }
+}
+
+/// A round cap that no final phase can meet (and 0 rounds: nothing but the host
+/// completion) still gives a bijection close to the optimum.
+#[test]
+fn round_cap_is_completed_on_the_host() {
+    device();
+    let mut r = rng(12);
+    let a: Vec<Cloud> = (0..2).map(|_| clustered(300, &mut r)).collect();
+    let b: Vec<Cloud> = (0..2).map(|_| clustered(300, &mut r)).collect();
+    for rounds in [0u32, 3, 30] {
+        let params = AuctionParams { max_rounds: rounds, ..AuctionParams::default() };
+        let (out, stats) = emd_with_stats(&tensor(&a), &tensor(&b), &params).unwrap();
+        assert!(stats.repaired.iter().all(|&k| k > 0), "max_rounds {rounds}: expected leftovers, got {:?}", stats.repaired);
+        if rounds == 0 {
+            assert_eq!(stats.repaired, vec![300, 300]);
+        }
+        let assign = out.assign.to_vec_u32().unwrap();
+        for c in 0..2 {
+            let asg = &assign[c * 300..(c + 1) * 300];
+            assert!(is_bijection(asg, 300), "max_rounds {rounds}: cloud {c}");
+            let (_, opt) = exact_assignment(&a[c], &b[c]);
+            let host = auction_cost(&a[c], &b[c], asg);
+            assert!((host - opt) / opt <= 0.01, "max_rounds {rounds}: cloud {c}: cost {host} optimum {opt}");
+        }
+        check_pairs(&format!("capped at {rounds}"), &a, &b, &params, 0.01);
+    }
+}
+
+/// Gradient of sum_c w_c cost_c with respect to both clouds, the assignment held fixed:
+/// autodiff on the device vs the analytic (x - y) / ||x - y|| in f64 vs central finite
+/// differences of the f64 cost. Points well separated so the assignment is stable and no
+/// distance is near 0.
+#[test]
+fn gradient_through_the_fixed_assignment() {
+    device();
+    let (batch, n) = (2usize, 6usize);
+    let mut r = rng(21);
+    let grid_pts = |r: &mut StdRng| -> Cloud {
+        let mut pts: Cloud = Vec::new();
+        while pts.len() < n {
+            let p = [r.random::<f32>() - 0.5, r.random::<f32>() - 0.5, r.random::<f32>() - 0.5];
+            let far = pts.iter().all(|q| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f32>() > 0.1);
+            if far {
+                pts.push(p);
+            }
+        }
+        pts
+    };
+    let a: Vec<Cloud> = (0..batch).map(|_| grid_pts(&mut r)).collect();
+    let b: Vec<Cloud> = (0..batch).map(|_| grid_pts(&mut r)).collect();
+    let flat = |c: &[Cloud]| -> Vec<f32> { c.iter().flatten().flatten().copied().collect() };
+    let pa = Tensor::param(&flat(&a), &[batch, n, 3]).unwrap();
+    let pb = Tensor::param(&flat(&b), &[batch, n, 3]).unwrap();
+    let out = emd(&pa, &pb, &AuctionParams::default()).unwrap();
+    let assign = out.assign.to_vec_u32().unwrap();
+    let w = [0.7f32, -1.3];
+    let wt = Tensor::from_f32(&w, &[batch]).unwrap();
+    let loss = logan_engine::ops::sum_all(&logan_engine::ops::mul(&out.cost, &wt).unwrap()).unwrap();
+    let g = logan_engine::grad(&loss, &[&pa, &pb], false).unwrap();
+    let (ga, gb) = (g[0].to_vec_f32().unwrap(), g[1].to_vec_f32().unwrap());
+
+    // Analytic, f64.
+    let (mut wa, mut wb) = (vec![0f64; batch * n * 3], vec![0f64; batch * n * 3]);
+    for c in 0..batch {
+        for i in 0..n {
+            let j = assign[c * n + i] as usize;
+            let d: Vec<f64> = (0..3).map(|k| a[c][i][k] as f64 - b[c][j][k] as f64).collect();
+            let len = d.iter().map(|x| x * x).sum::<f64>().sqrt();
+            for k in 0..3 {
+                wa[(c * n + i) * 3 + k] += w[c] as f64 * d[k] / len;
+                wb[(c * n + j) * 3 + k] -= w[c] as f64 * d[k] / len;
+            }
+        }
+    }
+    assert_close_f64("d/da vs analytic", &ga, &wa, 1e-5, 1e-4);
+    assert_close_f64("d/db vs analytic", &gb, &wb, 1e-5, 1e-4);
+
+    // Finite differences of the f64 cost with the assignment fixed.
+    let asg = assign.clone();
+    let cost64 = move |x: &[Vec<f64>]| -> Vec<f64> {
+        (0..batch)
+            .map(|c| {
+                (0..n)
+                    .map(|i| {
+                        let j = asg[c * n + i] as usize;
+                        (0..3).map(|k| (x[0][(c * n + i) * 3 + k] - x[1][(c * n + j) * 3 + k]).powi(2)).sum::<f64>().sqrt()
+                    })
+                    .sum()
+            })
+            .collect()
+    };
+    let inputs = vec![flat(&a).iter().map(|&v| v as f64).collect(), flat(&b).iter().map(|&v| v as f64).collect()];
+    let num = fd_grad(&cost64, &inputs, &[w[0] as f64, w[1] as f64], 1e-5);
+    assert_close_f64("d/da vs finite differences", &ga, &num[0], 1e-4, 1e-3);
+    assert_close_f64("d/db vs finite differences", &gb, &num[1], 1e-4, 1e-3);
+}
+
+/// Where matched points coincide the gradient is 0, not NaN.
+#[test]
+fn gradient_is_zero_where_points_coincide() {
+    device();
+    let mut r = rng(3);
+    let a = uniform(10, &mut r);
+    let flat: Vec<f32> = a.iter().flatten().copied().collect();
+    let pa = Tensor::param(&flat, &[1, 10, 3]).unwrap();
+    let pb = Tensor::param(&flat, &[1, 10, 3]).unwrap();
+    let out = emd(&pa, &pb, &AuctionParams::default()).unwrap();
+    let loss = logan_engine::ops::sum_all(&out.cost).unwrap();
+    let g = logan_engine::grad(&loss, &[&pa, &pb], false).unwrap();
+    for t in &g {
+        assert!(t.to_vec_f32().unwrap().iter().all(|&v| v == 0.0));
+    }
+}
+
+/// n = 0 gives cost 0 per cloud and an empty [B, 0] assignment; B = 0 an empty cost.
+#[test]
+fn empty_clouds() {
+    device();
+    let z = Tensor::from_f32(&[], &[3, 0, 3]).unwrap();
+    let out = emd(&z, &z, &AuctionParams::default()).unwrap();
+    assert_eq!(out.cost.shape(), &[3]);
+    assert_eq!(out.cost.to_vec_f32().unwrap(), vec![0.0; 3]);
+    assert_eq!(out.assign.shape(), &[3, 0]);
+    let e = Tensor::from_f32(&[], &[0, 5, 3]).unwrap();
+    let out = emd(&e, &e, &AuctionParams::default()).unwrap();
+    assert_eq!(out.cost.shape(), &[0]);
+    assert_eq!(out.assign.shape(), &[0, 5]);
+}
+
+#[test]
+fn mismatched_shapes_and_bad_params_are_errors() {
+    device();
+    let a = Tensor::from_f32(&[0.0; 30], &[2, 5, 3]).unwrap();
+    let b = Tensor::from_f32(&[0.0; 36], &[2, 6, 3]).unwrap();
+    let c = Tensor::from_f32(&[0.0; 30], &[2, 15]).unwrap();
+    for (x, y) in [(&a, &b), (&b, &a), (&a, &c)] {
+        match emd(x, y, &AuctionParams::default()) {
+            Err(EngineError::Shape { op, msg }) => {
+                assert_eq!(op, "emd");
+                let (sx, sy) = (format!("{:?}", x.shape()), format!("{:?}", y.shape()));
+                assert!(msg.contains(&sx) && msg.contains(&sy), "message names both shapes: {msg}");
+            }
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("mismatched shapes {:?} {:?} accepted", x.shape(), y.shape()),
+        }
+    }
+    for bad in [
+        AuctionParams { eps_final: 0.0, ..AuctionParams::default() },
+        AuctionParams { eps_factor: 1.0, ..AuctionParams::default() },
+        AuctionParams { eps_start: f32::NAN, ..AuctionParams::default() },
+    ] {
+        assert!(matches!(emd(&a, &a, &bad), Err(EngineError::Shape { .. })), "{bad:?} accepted");
+    }
+}
+
+/// The CPU reference agrees with itself through the convenience wrapper (sanity of the
+/// test helpers: same cost as auction_cpu on the host data).
+#[test]
+fn emd_cpu_wrapper_matches_auction_cpu() {
+    device();
+    let mut r = rng(44);
+    let a = vec![uniform(50, &mut r)];
+    let b = vec![uniform(50, &mut r)];
+    let got = emd_cpu(&tensor(&a), &tensor(&b), &AuctionParams::default()).unwrap();
+    let want = auction_cpu(&a[0], &b[0], AuctionParams::default());
+    assert_eq!(got[0], want);
+}
+
+fn cpu_ms() -> f64 {
+    let st = std::fs::read_to_string("/proc/self/stat").unwrap();
+    let f: Vec<&str> = st.rsplit(')').next().unwrap().split_whitespace().collect();
+    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) * 10.0
+}
+
+#[test]
+#[ignore]
+fn zz_debug() {
+    use logan_engine::device::Kernel;
+    use logan_engine::DType;
+    device();
+    let path = std::env::var("SRC").unwrap_or("../shaders/emd_auction.wgsl".into());
+    let src: &'static str = Box::leak(std::fs::read_to_string(&path).unwrap().into_boxed_str());
+    let k = Kernel { name: "dbgx.wgsl::auction", source: src, entry: "auction" };
+    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
+    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let wg: u32 = std::env::var("WG").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
+    let rounds: u32 = std::env::var("R").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let mut r = rng(5);
+    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    let m = batch * n;
+    let e = |s: &[usize], d| Tensor::empty(s, d, "x").unwrap();
+    let bp = e(&[m, 4], DType::F32); let a2b = e(&[m], DType::U32); let b2a = e(&[m], DType::U32);
+    let bid = e(&[m, 2], DType::U32); let mb = e(&[m], DType::U32); let w = e(&[m], DType::U32);
+    let lists = e(&[2 * m], DType::U32);
+    let eps = Tensor::from_f32(&[0.1], &[1]).unwrap();
+    let g = gpu().unwrap();
+    for _ in 0..3 {
+        let st = Tensor::from_u32(&vec![0u32; batch * 16], &[batch, 16]).unwrap();
+        g.sync().unwrap();
+        let t = std::time::Instant::now();
+        let c0 = cpu_ms();
+        let p = [n as u32, batch as u32, rounds, 1, 60000, 0];
+        let mut d = 0;
+        loop {
+            for _ in 0..8 {
+                g.dispatch(&k, &[("WG", wg as f64)], &p, &[(1, ta.buffer()), (2, tb.buffer()), (3, bp.buffer()), (4, a2b.buffer()), (5, b2a.buffer()), (6, bid.buffer()), (7, mb.buffer()), (8, w.buffer()), (9, lists.buffer()), (10, st.buffer()), (11, eps.buffer())], [batch as u32, 1, 1]).unwrap();
+            }
+            d += 8;
+            let v = st.to_vec_u32().unwrap();
+            if v.chunks(16).all(|c| c[0] >= 1) { break; }
+        }
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let v = st.to_vec_u32().unwrap();
+        let cms = cpu_ms() - c0;
+        println!("{path} n={n} B={batch} WG={wg} R={rounds}: {ms:.1} ms (cpu {cms:.0} ms), {d} dispatches, status {:?}, per chunk-eval {:.2} ns", &v[..9], ms * 1e6 / (n as f64 * (n as f64 / 8.0) * batch as f64));
+    }
+}
+
+#[test]
+#[ignore]
+fn zz_timing() {
+    device();
+    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
+    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let mut r = rng(5);
+    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    for (name, params) in [("default", AuctionParams::default()), ("fast", AuctionParams::fast())] {
+        for _ in 0..2 {
+            let t = std::time::Instant::now();
+            let c0 = cpu_ms();
+            let (out, stats) = emd_with_stats(&ta, &tb, &params).unwrap();
+            let cost = out.cost.to_vec_f32().unwrap();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let cms = cpu_ms() - c0;
+            println!("{name} n={n} B={batch}: {ms:.1} ms (cpu {cms:.0} ms), cost[0] {} rounds {:?} repaired {:?} dispatches {}", cost[0], &stats.rounds[..batch.min(4)], &stats.repaired[..batch.min(4)], stats.dispatches);
+        }
+        let t = std::time::Instant::now();
+        let c0 = cpu_ms();
+        let cpu = auction_cpu(&a[0], &b[0], params);
+        println!("  cpu auction one cloud (cpu {:.0} ms) {:.1} ms rounds {} cost {}", cpu_ms() - c0, t.elapsed().as_secs_f64() * 1e3, cpu.rounds, cpu.cost);
+    }
+}
+
+#[test]
+#[ignore]
+fn zz_cpu_stats() {
+    use logan_engine::ops::emd::cpu::auction_cpu_with_stats;
+    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
+    let mut r = rng(5);
+    let a = uniform(n, &mut r);
+    let b = uniform(n, &mut r);
+    for params in [AuctionParams::default(), AuctionParams::fast()] {
+        let (res, st) = auction_cpu_with_stats(&a, &b, params);
+        println!("rounds {} bids {:?} total {} rounds {:?}", res.rounds, st.phase_bids, st.phase_bids.iter().sum::<u64>(), st.phase_rounds);
+    }
+}
+
+#[test]
+#[ignore]
+fn zz_one_round() {
+    device();
+    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
+    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let mut r = rng(5);
+    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    let params = AuctionParams { eps_start: 0.1, eps_final: 0.1, eps_factor: 0.5, max_rounds: 1 };
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        let (_out, stats) = logan_engine::no_grad(|| emd_with_stats(&ta, &tb, &AuctionParams { max_rounds: 0, ..params })).unwrap();
+        let t0 = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
+        let (_out, stats1) = logan_engine::no_grad(|| emd_with_stats(&ta, &tb, &params)).unwrap();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        println!("n={n} B={batch}: 0 rounds {t0:.1} ms ({} disp), 1 round {ms:.1} ms ({} disp), per eval {:.2} ns", stats.dispatches, stats1.dispatches, (ms - t0) * 1e6 / (n * n * batch) as f64);
+    }
+}

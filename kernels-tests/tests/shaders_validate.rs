@@ -1,0 +1,195 @@
+//! Every WGSL file in `shaders/` parses with naga's WGSL front end and validates with
+//! `ValidationFlags::all()`. Needs no device.
+//!
+//! naga 30 validates modules that still contain `override` declarations
+//! (`Validator::validate` treats them as unresolved), so each file is validated as
+//! written. In addition, every entry point is specialised with the override values the
+//! engine actually passes (`naga::back::pipeline_constants::process_overrides`, which is
+//! what wgpu does before code generation) and the result validated again with
+//! `validate_resolved_overrides`, so a `switch` on an override or a dead branch cannot
+//! hide an error that only shows for one pipeline.
+
+use naga::valid::{Capabilities, ValidationFlags, Validator};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// The engine requests no device feature that adds a shader capability (only
+/// TIMESTAMP_QUERY, which WGSL compute code does not use), so shaders must validate
+/// with none.
+const CAPS: Capabilities = Capabilities::empty();
+
+/// Files the engine's kernels are built from; the directory must hold at least these.
+const KNOWN: &[&str] = &[
+    "adam.wgsl",
+    "columns.wgsl",
+    "elementwise.wgsl",
+    "matmul.wgsl",
+    "reduce.wgsl",
+];
+
+fn shader_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("shaders")
+}
+
+fn wgsl_files() -> BTreeMap<String, String> {
+    let dir = shader_dir();
+    let mut out = BTreeMap::new();
+    for entry in
+        std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
+    {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "wgsl") && path.is_file() {
+            let name = path.file_name().unwrap().to_string_lossy().into_owned();
+            let src = std::fs::read_to_string(&path)
+                .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+            out.insert(name, src);
+        }
+    }
+    out
+}
+
+fn parse_and_validate(
+    name: &str,
+    src: &str,
+) -> Result<(naga::Module, naga::valid::ModuleInfo), String> {
+    let module = naga::front::wgsl::parse_str(src).map_err(|e| {
+        format!(
+            "{name}: parse error:\n{}",
+            e.emit_to_string_with_path(src, name)
+        )
+    })?;
+    let info = Validator::new(ValidationFlags::all(), CAPS)
+        .validate(&module)
+        .map_err(|e| {
+            format!(
+                "{name}: validation error:\n{}",
+                e.emit_to_string_with_path(src, name)
+            )
+        })?;
+    Ok((module, info))
+}
+
+#[test]
+fn shader_directory_holds_the_known_files() {
+    let files = wgsl_files();
+    for k in KNOWN {
+        assert!(
+            files.contains_key(*k),
+            "{} has no {k}; found {:?}",
+            shader_dir().display(),
+            files.keys().collect::<Vec<_>>()
+        );
+    }
+}
+
+#[test]
+fn every_shader_parses_and_validates() {
+    let files = wgsl_files();
+    assert!(
+        !files.is_empty(),
+        "no .wgsl files in {}",
+        shader_dir().display()
+    );
+    let mut failures = Vec::new();
+    for (name, src) in &files {
+        match parse_and_validate(name, src) {
+            Ok((module, _)) => assert!(!module.entry_points.is_empty(), "{name}: no entry points"),
+            Err(e) => failures.push(e),
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} shader(s) failed:\n{}",
+        failures.len(),
+        failures.join("\n\n")
+    );
+}
+
+/// The override values the engine uses per file (see src/engine/src/ops/*.rs); every
+/// combination is specialised for every entry point. Files not listed here (or
+/// overrides not named) are specialised with their defaults.
+fn override_sets(file: &str) -> Vec<Vec<(&'static str, f64)>> {
+    let mut sets = Vec::new();
+    match file {
+        "elementwise.wgsl" => {
+            for u in 0..=11 {
+                for b in 0..=3 {
+                    for bc in 0..=3 {
+                        sets.push(vec![
+                            ("UNARY", u as f64),
+                            ("BINARY", b as f64),
+                            ("BROADCAST", bc as f64),
+                        ]);
+                    }
+                }
+            }
+        }
+        "matmul.wgsl" => {
+            for bits in 0..16u32 {
+                sets.push(vec![
+                    ("TA", (bits & 1) as f64),
+                    ("TB", ((bits >> 1) & 1) as f64),
+                    ("BIAS", ((bits >> 2) & 1) as f64),
+                    ("RELU", ((bits >> 3) & 1) as f64),
+                ]);
+            }
+        }
+        _ => sets.push(Vec::new()),
+    }
+    sets
+}
+
+#[test]
+fn every_entry_point_validates_with_overrides_resolved() {
+    let files = wgsl_files();
+    let mut failures = Vec::new();
+    let mut checked = 0;
+    for (name, src) in &files {
+        let Ok((module, info)) = parse_and_validate(name, src) else {
+            continue; // reported by every_shader_parses_and_validates
+        };
+        for set in override_sets(name) {
+            let mut constants = naga::back::PipelineConstants::default();
+            for (k, v) in &set {
+                if module
+                    .overrides
+                    .iter()
+                    .any(|(_, o)| o.name.as_deref() == Some(*k))
+                {
+                    constants.insert(k.to_string(), *v);
+                }
+            }
+            for ep in &module.entry_points {
+                let what = format!("{name}::{} with {set:?}", ep.name);
+                match naga::back::pipeline_constants::process_overrides(
+                    &module,
+                    &info,
+                    Some((ep.stage, &ep.name)),
+                    &constants,
+                ) {
+                    Ok((resolved, _)) => {
+                        if let Err(e) = Validator::new(ValidationFlags::all(), CAPS)
+                            .validate_resolved_overrides(&resolved)
+                        {
+                            failures.push(format!(
+                                "{what}: validation error:\n{}",
+                                e.emit_to_string_with_path(src, name)
+                            ));
+                        }
+                    }
+                    Err(e) => failures.push(format!("{what}: override processing failed: {e}")),
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked > 0, "nothing was checked");
+    assert!(
+        failures.is_empty(),
+        "{} specialisation(s) failed:\n{}",
+        failures.len(),
+        failures.join("\n\n")
+    );
+}

@@ -1,0 +1,60 @@
+// Ball query: one invocation per centroid scans its cloud's points in index order and
+// keeps the first K with squared distance < r2 (strict); a short ball is padded with
+// its first hit, an empty one with 0. Distances as in fps.wgsl (unfused).
+
+struct Params {
+    b: u32,  // clouds
+    n: u32,  // points per cloud
+    m: u32,  // centroids per cloud
+    k: u32,  // neighbours per centroid
+    r2: f32, // radius * radius (rounded to f32 on the host)
+    zero: u32, // always 0 (see sqdist)
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> xyz: array<f32>;       // [B, N, 3]
+@group(0) @binding(2) var<storage, read> centroids: array<f32>; // [B, M, 3]
+@group(0) @binding(3) var<storage, read_write> out_idx: array<u32>; // [B, M, K]
+
+// Squared distance dx*dx + dy*dy + dz*dz with every product rounded on its own: each
+// product passes through an integer OR with a zero only known at run time (p.zero), so
+// no driver can contract it into an fma (Vulkan allows contracting a * b + c, and GPU
+// compilers do; lavapipe was measured to evaluate even WGSL fma() unfused, so an
+// explicit fma is no portable answer). The CPU reference computes the same unfused
+// expression, so both agree bit for bit.
+fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
+    let dx = ax - bx;
+    let dy = ay - by;
+    let dz = az - bz;
+    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
+    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
+    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
+    return xx + yy + zz;
+}
+
+@compute @workgroup_size(64)
+fn ball_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    if t >= p.b * p.m { return; }
+    let b = t / p.m;
+    let cx = centroids[t * 3u];
+    let cy = centroids[t * 3u + 1u];
+    let cz = centroids[t * 3u + 2u];
+    let o = t * p.k;
+    let base = b * p.n;
+    var cnt = 0u;
+    var first = 0u;
+    for (var j = 0u; j < p.n; j++) {
+        let q = (base + j) * 3u;
+        let d = sqdist(xyz[q], xyz[q + 1u], xyz[q + 2u], cx, cy, cz);
+        if d < p.r2 {
+            if cnt == 0u { first = j; }
+            out_idx[o + cnt] = j;
+            cnt++;
+            if cnt == p.k { break; }
+        }
+    }
+    for (var i = cnt; i < p.k; i++) {
+        out_idx[o + i] = first;
+    }
+}

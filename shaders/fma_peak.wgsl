@@ -1,0 +1,44 @@
+// FMA-bound kernel: the device's practical f32 peak. Each invocation keeps 8 independent
+// vec4 accumulators and runs p.iters trips of 4 x 8 vec4 FMAs (256 flops a trip).
+// Multiplier and addend come from the uniform buffer and the starting values from the
+// invocation id, so nothing folds; the sum is written out so nothing is dead.
+
+struct Params {
+    iters: u32,
+    mul_bits: u32,
+    add_bits: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read_write> out: array<f32>;
+
+override WG: u32 = 64u;
+
+@compute @workgroup_size(WG)
+fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    let x = f32(i & 1023u) * 1e-6;
+    let m = vec4<f32>(bitcast<f32>(p.mul_bits));
+    let d = vec4<f32>(bitcast<f32>(p.add_bits));
+    var a0 = vec4<f32>(x, x + 1.0, x + 2.0, x + 3.0);
+    var a1 = a0 + 4.0;
+    var a2 = a0 + 8.0;
+    var a3 = a0 + 12.0;
+    var a4 = a0 + 16.0;
+    var a5 = a0 + 20.0;
+    var a6 = a0 + 24.0;
+    var a7 = a0 + 28.0;
+    for (var it = 0u; it < p.iters; it++) {
+        // Unrolled 4 times: 32 vec4 FMAs (256 flops) per trip.
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+    }
+    let s = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
+    out[i] = s.x + s.y + s.z + s.w;
+}
