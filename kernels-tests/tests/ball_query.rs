@@ -33,10 +33,7 @@ fn matches_cpu_with_fps_centroids() {
         // Every ball contains its centroid (a cloud point), so slot 0 is a real hit.
         for c in 0..b * m {
             let row = &want[c * k..(c + 1) * k];
-            assert!(
-                row.windows(2).all(|w| w[0] < w[1] || w[1] == row[0]),
-                "index order / padding: {row:?}"
-            );
+            assert!(row.windows(2).all(|w| w[0] < w[1] || w[1] == row[0]), "index order / padding: {row:?}");
         }
     }
 }
@@ -46,9 +43,7 @@ fn pads_short_and_empty_balls() {
     device();
     // Points 0..3 on a line at x = 0, 1, 2, 3. Centroid 0 at x = 1.2, r = 1: hits 1 and 2,
     // padded with 1. Centroid 1 far away: no hit, padded with 0.
-    let xyz = [
-        0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 3.0, 0.0, 0.0f32,
-    ];
+    let xyz = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0, 3.0, 0.0, 0.0f32];
     let cen = [1.2, 0.0, 0.0, 10.0, 0.0, 0.0, 1.0, 0.0, 0.0f32];
     let got = run(&xyz, &cen, 1, 4, 3, 1.0, 4);
     // Centroid 2 at x = 1: points 0 and 2 are at squared distance exactly 1 = r^2: excluded.
@@ -66,11 +61,7 @@ fn boundary_roundings_agree() {
     let c = [0.1f32, -0.2, 0.05];
     let mut xyz = Vec::new();
     for _ in 0..n {
-        let (u, v, w) = (
-            r.random_range(-1.0f32..1.0),
-            r.random_range(-1.0f32..1.0),
-            r.random_range(-1.0f32..1.0),
-        );
+        let (u, v, w) = (r.random_range(-1.0f32..1.0), r.random_range(-1.0f32..1.0), r.random_range(-1.0f32..1.0));
         let len = (u * u + v * v + w * w).sqrt().max(1e-3);
         xyz.extend_from_slice(&[c[0] + s * u / len, c[1] + s * v / len, c[2] + s * w / len]);
     }
@@ -87,10 +78,7 @@ fn boundary_roundings_agree() {
             (dz.mul_add(dz, dy.mul_add(dy, dx * dx)) < r2) != (sq_dist(p, &c) < r2)
         })
         .count();
-    assert!(
-        differ > 0,
-        "no point separates the fused from the unfused formula"
-    );
+    assert!(differ > 0, "no point separates the fused from the unfused formula");
     eprintln!("boundary: {differ} of {n} points would flip under fma contraction");
 }
 

@@ -2,33 +2,20 @@
 //! gradients against the CPU reference and finite differences.
 
 use kernels_tests::*;
-use logan_engine::ops::chamfer::{
-    chamfer, chamfer_cpu, chamfer_with_grad_cpu, nn_index, nn_index_cpu,
-};
+use logan_engine::ops::chamfer::{chamfer, chamfer_cpu, chamfer_with_grad_cpu, nn_index, nn_index_cpu};
 use logan_engine::{ops, Tensor};
 use rand::Rng;
 
 #[test]
 fn nn_index_matches_cpu() {
     device();
-    for &(b, n, m, seed) in &[
-        (3usize, 100usize, 70usize, 1u64),
-        (2, 1, 300, 2),
-        (2, 257, 1, 3),
-    ] {
+    for &(b, n, m, seed) in &[(3usize, 100usize, 70usize, 1u64), (2, 1, 300, 2), (2, 257, 1, 3)] {
         let a = randn(b * n * 3, seed);
         let q = randn(b * m * 3, seed + 10);
-        let got = nn_index(
-            &Tensor::from_f32(&a, &[b, n, 3]).unwrap(),
-            &Tensor::from_f32(&q, &[b, m, 3]).unwrap(),
-        )
-        .unwrap();
+        let got =
+            nn_index(&Tensor::from_f32(&a, &[b, n, 3]).unwrap(), &Tensor::from_f32(&q, &[b, m, 3]).unwrap()).unwrap();
         assert_eq!(got.shape(), &[b, n]);
-        assert_eq!(
-            got.to_vec_u32().unwrap(),
-            nn_index_cpu(&a, &q, b, n, m),
-            "B {b} N {n} M {m}"
-        );
+        assert_eq!(got.to_vec_u32().unwrap(), nn_index_cpu(&a, &q, b, n, m), "B {b} N {n} M {m}");
     }
 }
 
@@ -38,22 +25,14 @@ fn nn_index_ties_go_to_the_lowest_index() {
     // Coarse lattices: many equidistant targets, and duplicated targets.
     let mut r = rng(4);
     let (b, n, m) = (2, 200, 150);
-    let a: Vec<f32> = (0..b * n * 3)
-        .map(|_| r.random_range(-2i32..=2) as f32 * 0.5)
-        .collect();
-    let mut q: Vec<f32> = (0..b * m * 3)
-        .map(|_| r.random_range(-2i32..=2) as f32 * 0.5 + 0.25)
-        .collect();
+    let a: Vec<f32> = (0..b * n * 3).map(|_| r.random_range(-2i32..=2) as f32 * 0.5).collect();
+    let mut q: Vec<f32> = (0..b * m * 3).map(|_| r.random_range(-2i32..=2) as f32 * 0.5 + 0.25).collect();
     for j in 0..20 {
         let (src, dst) = (j * 3, (m - 1 - j) * 3);
         let v = [q[src], q[src + 1], q[src + 2]];
         q[dst..dst + 3].copy_from_slice(&v);
     }
-    let got = nn_index(
-        &Tensor::from_f32(&a, &[b, n, 3]).unwrap(),
-        &Tensor::from_f32(&q, &[b, m, 3]).unwrap(),
-    )
-    .unwrap();
+    let got = nn_index(&Tensor::from_f32(&a, &[b, n, 3]).unwrap(), &Tensor::from_f32(&q, &[b, m, 3]).unwrap()).unwrap();
     assert_eq!(got.to_vec_u32().unwrap(), nn_index_cpu(&a, &q, b, n, m));
     let t = Tensor::from_f32(&[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0], &[1, 3, 3]).unwrap();
     let p = Tensor::from_f32(&[0.0, 0.0, 0.0], &[1, 1, 3]).unwrap();
@@ -81,20 +60,8 @@ fn chamfer_values_match_cpu() {
     let total = ops::sum_all(&ops::mul(&loss, &gt).unwrap()).unwrap();
     let grads = logan_engine::grad(&total, &[&at, &qt], false).unwrap();
     let (_, ga, gb) = chamfer_with_grad_cpu(&a, &q, b, n, m, Some(&g));
-    assert_close(
-        "d chamfer / d a",
-        &grads[0].to_vec_f32().unwrap(),
-        &ga,
-        1e-6,
-        1e-4,
-    );
-    assert_close(
-        "d chamfer / d b",
-        &grads[1].to_vec_f32().unwrap(),
-        &gb,
-        1e-6,
-        1e-4,
-    );
+    assert_close("d chamfer / d a", &grads[0].to_vec_f32().unwrap(), &ga, 1e-6, 1e-4);
+    assert_close("d chamfer / d b", &grads[1].to_vec_f32().unwrap(), &gb, 1e-6, 1e-4);
     // Identical clouds: zero.
     let z = chamfer(&at, &at).unwrap().to_vec_f32().unwrap();
     assert!(z.iter().all(|&v| v == 0.0), "{z:?}");
@@ -112,13 +79,9 @@ fn chamfer_gradient() {
             for i in 0..cnt {
                 // Distinct lattice sites per cloud, a fixed offset between the clouds.
                 let site = (i * 7 + bb * 3) % 27;
-                let base = [
-                    (site % 3) as f32,
-                    ((site / 3) % 3) as f32,
-                    (site / 9) as f32,
-                ];
-                for d in 0..3 {
-                    v.push(base[d] + shift + r.random_range(-0.1f32..0.1));
+                let base = [(site % 3) as f32, ((site / 3) % 3) as f32, (site / 9) as f32];
+                for c in base {
+                    v.push(c + shift + r.random_range(-0.1f32..0.1));
                 }
             }
         }
@@ -138,37 +101,19 @@ fn chamfer_gradient() {
             chamfer(&a, &q)
         },
         &|x| {
-            let a: Vec<f64> = ba
-                .iter()
-                .zip(&x[0])
-                .map(|(&o, &p)| o as f64 + s as f64 * p)
-                .collect();
-            let q: Vec<f64> = bb
-                .iter()
-                .zip(&x[1])
-                .map(|(&o, &p)| o as f64 + s as f64 * p)
-                .collect();
+            let a: Vec<f64> = ba.iter().zip(&x[0]).map(|(&o, &p)| o as f64 + s as f64 * p).collect();
+            let q: Vec<f64> = bb.iter().zip(&x[1]).map(|(&o, &p)| o as f64 + s as f64 * p).collect();
             let d = |u: &[f64], v: &[f64]| (0..3).map(|i| (u[i] - v[i]).powi(2)).sum::<f64>();
             (0..b)
                 .map(|c| {
                     let pa = |i: usize| &a[(c * n + i) * 3..(c * n + i) * 3 + 3];
                     let pq = |j: usize| &q[(c * m + j) * 3..(c * m + j) * 3 + 3];
-                    let t1: f64 = (0..n)
-                        .map(|i| {
-                            (0..m)
-                                .map(|j| d(pa(i), pq(j)))
-                                .fold(f64::INFINITY, f64::min)
-                        })
-                        .sum::<f64>()
-                        / n as f64;
-                    let t2: f64 = (0..m)
-                        .map(|j| {
-                            (0..n)
-                                .map(|i| d(pa(i), pq(j)))
-                                .fold(f64::INFINITY, f64::min)
-                        })
-                        .sum::<f64>()
-                        / m as f64;
+                    let t1: f64 =
+                        (0..n).map(|i| (0..m).map(|j| d(pa(i), pq(j))).fold(f64::INFINITY, f64::min)).sum::<f64>()
+                            / n as f64;
+                    let t2: f64 =
+                        (0..m).map(|j| (0..n).map(|i| d(pa(i), pq(j))).fold(f64::INFINITY, f64::min)).sum::<f64>()
+                            / m as f64;
                     t1 + t2
                 })
                 .collect()

@@ -73,10 +73,16 @@ fn check_pairs(what: &str, a: &[Cloud], b: &[Cloud], params: &AuctionParams, max
         );
         let (_, opt) = exact_assignment(&a[c], &b[c]);
         let gap = if opt > 0.0 { (host - opt) / opt } else { host };
-        assert!(gap <= max_gap && host >= opt - 1e-6 * opt.max(1.0), "{what}: cloud {c}: cost {host}, optimum {opt}, gap {gap}");
+        assert!(
+            gap <= max_gap && host >= opt - 1e-6 * opt.max(1.0),
+            "{what}: cloud {c}: cost {host}, optimum {opt}, gap {gap}"
+        );
         worst = worst.max(gap);
     }
-    println!("{what}: worst gap {:.2e}, rounds {:?}, repaired {:?}, dispatches {}", worst, stats.rounds, stats.repaired, stats.dispatches);
+    println!(
+        "{what}: worst gap {:.2e}, rounds {:?}, repaired {:?}, dispatches {}",
+        worst, stats.rounds, stats.repaired, stats.dispatches
+    );
     worst
 }
 
@@ -118,7 +124,8 @@ fn identical_and_permuted_clouds_cost_zero() {
         let j = r.random_range(0..=i);
         b.swap(i, j);
     }
-    let out = emd(&tensor(&[a.clone(), a.clone()]), &tensor(&[a.clone(), b.clone()]), &AuctionParams::default()).unwrap();
+    let out =
+        emd(&tensor(&[a.clone(), a.clone()]), &tensor(&[a.clone(), b.clone()]), &AuctionParams::default()).unwrap();
     let cost = out.cost.to_vec_f32().unwrap();
     let assign = out.assign.to_vec_u32().unwrap();
     for c in 0..2 {
@@ -192,7 +199,11 @@ fn launch_shapes_and_budgets_give_the_same_result() {
         let refs = emd_cpu(&ta, &tb, &params).unwrap();
         if exact_device {
             for c in 0..2 {
-                assert_eq!(&want[c * n..(c + 1) * n], refs[c].assign.as_slice(), "default launch vs CPU reference, cloud {c}");
+                assert_eq!(
+                    &want[c * n..(c + 1) * n],
+                    refs[c].assign.as_slice(),
+                    "default launch vs CPU reference, cloud {c}"
+                );
             }
         }
         for launch in [
@@ -202,14 +213,20 @@ fn launch_shapes_and_budgets_give_the_same_result() {
             Launch { workgroup: Some(64), budget: Some(small64) },
         ] {
             let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
-            println!("{launch:?} max_rounds {}: {} dispatches (default launch {})", params.max_rounds, got.dispatches, base.dispatches);
+            println!(
+                "{launch:?} max_rounds {}: {} dispatches (default launch {})",
+                params.max_rounds, got.dispatches, base.dispatches
+            );
             assert_eq!(got.rounds, base.rounds, "{launch:?}: rounds");
             assert_eq!(got.repaired, base.repaired, "{launch:?}: leftovers");
             assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
         }
     }
     let too_small = Launch { workgroup: Some(8), budget: Some(small - 100) };
-    assert!(matches!(auction_gpu_with(&ta, &tb, &AuctionParams::default(), &too_small), Err(EngineError::Shape { .. })));
+    assert!(matches!(
+        auction_gpu_with(&ta, &tb, &AuctionParams::default(), &too_small),
+        Err(EngineError::Shape { .. })
+    ));
 }
 
 #[test]
@@ -224,7 +241,10 @@ fn deterministic() {
         let second = emd(&ta, &tb, &params).unwrap();
         assert_eq!(first.assign.to_vec_u32().unwrap(), second.assign.to_vec_u32().unwrap());
         let (c1, c2) = (first.cost.to_vec_f32().unwrap(), second.cost.to_vec_f32().unwrap());
-        assert_eq!(c1.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), c2.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            c1.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            c2.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
     }
 }
 
@@ -239,7 +259,11 @@ fn round_cap_is_completed_on_the_host() {
     for rounds in [0u32, 3, 30] {
         let params = AuctionParams { max_rounds: rounds, ..AuctionParams::default() };
         let (out, stats) = emd_with_stats(&tensor(&a), &tensor(&b), &params).unwrap();
-        assert!(stats.repaired.iter().all(|&k| k > 0), "max_rounds {rounds}: expected leftovers, got {:?}", stats.repaired);
+        assert!(
+            stats.repaired.iter().all(|&k| k > 0),
+            "max_rounds {rounds}: expected leftovers, got {:?}",
+            stats.repaired
+        );
         if rounds == 0 {
             assert_eq!(stats.repaired, vec![300, 300]);
         }
@@ -312,7 +336,10 @@ fn gradient_through_the_fixed_assignment() {
                 (0..n)
                     .map(|i| {
                         let j = asg[c * n + i] as usize;
-                        (0..3).map(|k| (x[0][(c * n + i) * 3 + k] - x[1][(c * n + j) * 3 + k]).powi(2)).sum::<f64>().sqrt()
+                        (0..3)
+                            .map(|k| (x[0][(c * n + i) * 3 + k] - x[1][(c * n + j) * 3 + k]).powi(2))
+                            .sum::<f64>()
+                            .sqrt()
                     })
                     .sum()
             })
@@ -393,119 +420,4 @@ fn emd_cpu_wrapper_matches_auction_cpu() {
     let got = emd_cpu(&tensor(&a), &tensor(&b), &AuctionParams::default()).unwrap();
     let want = auction_cpu(&a[0], &b[0], AuctionParams::default());
     assert_eq!(got[0], want);
-}
-
-fn cpu_ms() -> f64 {
-    let st = std::fs::read_to_string("/proc/self/stat").unwrap();
-    let f: Vec<&str> = st.rsplit(')').next().unwrap().split_whitespace().collect();
-    (f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap()) * 10.0
-}
-
-#[test]
-#[ignore]
-fn zz_debug() {
-    use logan_engine::device::Kernel;
-    use logan_engine::DType;
-    device();
-    let path = std::env::var("SRC").unwrap_or("../shaders/emd_auction.wgsl".into());
-    let src: &'static str = Box::leak(std::fs::read_to_string(&path).unwrap().into_boxed_str());
-    let k = Kernel { name: "dbgx.wgsl::auction", source: src, entry: "auction" };
-    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
-    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let wg: u32 = std::env::var("WG").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
-    let rounds: u32 = std::env::var("R").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let mut r = rng(5);
-    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let (ta, tb) = (tensor(&a), tensor(&b));
-    let m = batch * n;
-    let e = |s: &[usize], d| Tensor::empty(s, d, "x").unwrap();
-    let bp = e(&[m, 4], DType::F32); let a2b = e(&[m], DType::U32); let b2a = e(&[m], DType::U32);
-    let bid = e(&[m, 2], DType::U32); let mb = e(&[m], DType::U32); let w = e(&[m], DType::U32);
-    let lists = e(&[2 * m], DType::U32);
-    let eps = Tensor::from_f32(&[0.1], &[1]).unwrap();
-    let g = gpu().unwrap();
-    for _ in 0..3 {
-        let st = Tensor::from_u32(&vec![0u32; batch * 16], &[batch, 16]).unwrap();
-        g.sync().unwrap();
-        let t = std::time::Instant::now();
-        let c0 = cpu_ms();
-        let p = [n as u32, batch as u32, rounds, 1, 60000, 0];
-        let mut d = 0;
-        loop {
-            for _ in 0..8 {
-                g.dispatch(&k, &[("WG", wg as f64)], &p, &[(1, ta.buffer()), (2, tb.buffer()), (3, bp.buffer()), (4, a2b.buffer()), (5, b2a.buffer()), (6, bid.buffer()), (7, mb.buffer()), (8, w.buffer()), (9, lists.buffer()), (10, st.buffer()), (11, eps.buffer())], [batch as u32, 1, 1]).unwrap();
-            }
-            d += 8;
-            let v = st.to_vec_u32().unwrap();
-            if v.chunks(16).all(|c| c[0] >= 1) { break; }
-        }
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        let v = st.to_vec_u32().unwrap();
-        let cms = cpu_ms() - c0;
-        println!("{path} n={n} B={batch} WG={wg} R={rounds}: {ms:.1} ms (cpu {cms:.0} ms), {d} dispatches, status {:?}, per chunk-eval {:.2} ns", &v[..9], ms * 1e6 / (n as f64 * (n as f64 / 8.0) * batch as f64));
-    }
-}
-
-#[test]
-#[ignore]
-fn zz_timing() {
-    device();
-    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
-    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let mut r = rng(5);
-    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let (ta, tb) = (tensor(&a), tensor(&b));
-    for (name, params) in [("default", AuctionParams::default()), ("fast", AuctionParams::fast())] {
-        for _ in 0..2 {
-            let t = std::time::Instant::now();
-            let c0 = cpu_ms();
-            let (out, stats) = emd_with_stats(&ta, &tb, &params).unwrap();
-            let cost = out.cost.to_vec_f32().unwrap();
-            let ms = t.elapsed().as_secs_f64() * 1e3;
-            let cms = cpu_ms() - c0;
-            println!("{name} n={n} B={batch}: {ms:.1} ms (cpu {cms:.0} ms), cost[0] {} rounds {:?} repaired {:?} dispatches {}", cost[0], &stats.rounds[..batch.min(4)], &stats.repaired[..batch.min(4)], stats.dispatches);
-        }
-        let t = std::time::Instant::now();
-        let c0 = cpu_ms();
-        let cpu = auction_cpu(&a[0], &b[0], params);
-        println!("  cpu auction one cloud (cpu {:.0} ms) {:.1} ms rounds {} cost {}", cpu_ms() - c0, t.elapsed().as_secs_f64() * 1e3, cpu.rounds, cpu.cost);
-    }
-}
-
-#[test]
-#[ignore]
-fn zz_cpu_stats() {
-    use logan_engine::ops::emd::cpu::auction_cpu_with_stats;
-    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
-    let mut r = rng(5);
-    let a = uniform(n, &mut r);
-    let b = uniform(n, &mut r);
-    for params in [AuctionParams::default(), AuctionParams::fast()] {
-        let (res, st) = auction_cpu_with_stats(&a, &b, params);
-        println!("rounds {} bids {:?} total {} rounds {:?}", res.rounds, st.phase_bids, st.phase_bids.iter().sum::<u64>(), st.phase_rounds);
-    }
-}
-
-#[test]
-#[ignore]
-fn zz_one_round() {
-    device();
-    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2048);
-    let batch: usize = std::env::var("B").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    let mut r = rng(5);
-    let a: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let b: Vec<Cloud> = (0..batch).map(|_| uniform(n, &mut r)).collect();
-    let (ta, tb) = (tensor(&a), tensor(&b));
-    let params = AuctionParams { eps_start: 0.1, eps_final: 0.1, eps_factor: 0.5, max_rounds: 1 };
-    for _ in 0..3 {
-        let t = std::time::Instant::now();
-        let (_out, stats) = logan_engine::no_grad(|| emd_with_stats(&ta, &tb, &AuctionParams { max_rounds: 0, ..params })).unwrap();
-        let t0 = t.elapsed().as_secs_f64() * 1e3;
-        let t = std::time::Instant::now();
-        let (_out, stats1) = logan_engine::no_grad(|| emd_with_stats(&ta, &tb, &params)).unwrap();
-        let ms = t.elapsed().as_secs_f64() * 1e3;
-        println!("n={n} B={batch}: 0 rounds {t0:.1} ms ({} disp), 1 round {ms:.1} ms ({} disp), per eval {:.2} ns", stats.dispatches, stats1.dispatches, (ms - t0) * 1e6 / (n * n * batch) as f64);
-    }
 }

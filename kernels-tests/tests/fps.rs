@@ -31,7 +31,11 @@ fn check(x: &[f32], b: usize, n: usize, m: usize, what: &str) {
         for global in [false, true] {
             for steps in [None, Some(7)] {
                 let g = farthest_point_sample_with(&t, m, global, steps).unwrap();
-                assert_eq!(g.to_vec_u32().unwrap(), want, "{what} (global {global}, steps {steps:?}): B {b} N {n} m {m}");
+                assert_eq!(
+                    g.to_vec_u32().unwrap(),
+                    want,
+                    "{what} (global {global}, steps {steps:?}): B {b} N {n} m {m}"
+                );
             }
         }
     }
@@ -40,15 +44,7 @@ fn check(x: &[f32], b: usize, n: usize, m: usize, what: &str) {
 #[test]
 fn matches_cpu_on_random_clouds() {
     device();
-    for &(n, m) in &[
-        (300, 1),
-        (300, 64),
-        (300, 300),
-        (1000, 1),
-        (1000, 128),
-        (256, 256),
-        (5, 5),
-    ] {
+    for &(n, m) in &[(300, 1), (300, 64), (300, 300), (1000, 1), (1000, 128), (256, 256), (5, 5)] {
         check(&cloud(3, n, 0, n as u64 + m as u64), 3, n, m, "random");
     }
 }
@@ -61,20 +57,13 @@ fn matches_cpu_with_duplicates_and_ties() {
     check(&cloud(3, 1000, 600, 12), 3, 1000, 200, "duplicates");
     // Integer lattice: many equal distances at every step.
     let mut r = rng(5);
-    let lattice: Vec<f32> = (0..3 * 300 * 3)
-        .map(|_| r.random_range(-2i32..=2) as f32 * 0.25)
-        .collect();
+    let lattice: Vec<f32> = (0..3 * 300 * 3).map(|_| r.random_range(-2i32..=2) as f32 * 0.25).collect();
     check(&lattice, 3, 300, 150, "lattice");
     // All points identical: 0, then 0 again (lowest index among all-zero distances).
     let same = vec![0.5f32; 2 * 300 * 3];
     check(&same, 2, 300, 20, "identical points");
     let t = Tensor::from_f32(&same, &[2, 300, 3]).unwrap();
-    assert!(farthest_point_sample(&t, 3)
-        .unwrap()
-        .to_vec_u32()
-        .unwrap()
-        .iter()
-        .all(|&i| i == 0));
+    assert!(farthest_point_sample(&t, 3).unwrap().to_vec_u32().unwrap().iter().all(|&i| i == 0));
 }
 
 #[test]
@@ -91,15 +80,10 @@ fn large_clouds_and_long_loops() {
 #[test]
 fn starts_at_zero_and_picks_the_farthest() {
     device();
-    let x = [
-        0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 5.0, 0.0, 0.0, 2.0, 0.0, 0.0f32,
-    ];
+    let x = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 5.0, 0.0, 0.0, 2.0, 0.0, 0.0f32];
     let t = Tensor::from_f32(&x, &[1, 4, 3]).unwrap();
     // 0; then 2 (squared distance 25); then 3 (min over {0, 2}: 4) over 1 (min 1).
-    assert_eq!(
-        farthest_point_sample(&t, 3).unwrap().to_vec_u32().unwrap(),
-        vec![0, 2, 3]
-    );
+    assert_eq!(farthest_point_sample(&t, 3).unwrap().to_vec_u32().unwrap(), vec![0, 2, 3]);
 }
 
 #[test]

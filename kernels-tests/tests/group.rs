@@ -92,18 +92,11 @@ fn gather_matches_cpu() {
     assert_eq!(got.to_vec_f32().unwrap(), want);
     assert!(want[3 * c..4 * c].iter().all(|&v| v == 0.0));
     // A [B, M, k] index works too (flattened after B).
-    let idx3: Vec<u32> = idx
-        .iter()
-        .map(|&i| i.min(n as u32 - 1))
-        .take(b * 12)
-        .collect();
+    let idx3: Vec<u32> = idx.iter().map(|&i| i.min(n as u32 - 1)).take(b * 12).collect();
     let it3 = Tensor::from_u32(&idx3, &[b, 3, 4]).unwrap();
     let got3 = gather_points(&xt, &it3).unwrap();
     assert_eq!(got3.shape(), &[b, 12, c]);
-    assert_eq!(
-        got3.to_vec_f32().unwrap(),
-        gather_points_cpu(&x, &idx3, b, n, c, 12)
-    );
+    assert_eq!(got3.to_vec_f32().unwrap(), gather_points_cpu(&x, &idx3, b, n, c, 12));
 }
 
 #[test]
@@ -128,20 +121,10 @@ fn inverse_index_and_scatter_match_cpu_bitwise() {
     for bb in 0..b {
         let mut start = 0;
         for s in 0..n {
-            let want: Vec<u32> = (0..l as u32)
-                .filter(|&e| idx[bb * l + e as usize] == s as u32)
-                .collect();
-            assert_eq!(
-                offsets[bb * (n + 1) + s],
-                start,
-                "offset of cloud {bb} source {s}"
-            );
+            let want: Vec<u32> = (0..l as u32).filter(|&e| idx[bb * l + e as usize] == s as u32).collect();
+            assert_eq!(offsets[bb * (n + 1) + s], start, "offset of cloud {bb} source {s}");
             let end = start as usize + want.len();
-            assert_eq!(
-                &entries[bb * l + start as usize..bb * l + end],
-                &want[..],
-                "entries of cloud {bb} source {s}"
-            );
+            assert_eq!(&entries[bb * l + start as usize..bb * l + end], &want[..], "entries of cloud {bb} source {s}");
             start = end as u32;
         }
         assert_eq!(offsets[bb * (n + 1) + n], start);
@@ -150,11 +133,7 @@ fn inverse_index_and_scatter_match_cpu_bitwise() {
     let want = scatter_add_cpu(&g, &idx, b, n, c, l);
     let got = scatter_add(&gt, &gi).unwrap();
     assert_eq!(got.shape(), &[b, n, c]);
-    assert_eq!(
-        got.to_vec_f32().unwrap(),
-        want,
-        "ascending-order f32 sums agree bitwise"
-    );
+    assert_eq!(got.to_vec_f32().unwrap(), want, "ascending-order f32 sums agree bitwise");
 }
 
 #[test]
@@ -169,21 +148,12 @@ fn scatter_add_is_deterministic() {
         .map(|_| {
             // A fresh index each time: the inverse (with its atomics) is rebuilt.
             let gi = GatherIndex::new(&Tensor::from_u32(&idx, &[b, l]).unwrap(), n).unwrap();
-            scatter_add(&gt, &gi)
-                .unwrap()
-                .to_vec_f32()
-                .unwrap()
-                .iter()
-                .map(|v| v.to_bits())
-                .collect()
+            scatter_add(&gt, &gi).unwrap().to_vec_f32().unwrap().iter().map(|v| v.to_bits()).collect()
         })
         .collect();
     assert_eq!(runs[0], runs[1]);
     assert_eq!(runs[0], runs[2]);
-    let want: Vec<u32> = scatter_add_cpu(&g, &idx, b, n, c, l)
-        .iter()
-        .map(|v| v.to_bits())
-        .collect();
+    let want: Vec<u32> = scatter_add_cpu(&g, &idx, b, n, c, l).iter().map(|v| v.to_bits()).collect();
     assert_eq!(runs[0], want);
 }
 
@@ -206,12 +176,7 @@ fn gather_and_scatter_gradients() {
         "scatter_add",
         &[vec![b, l, c]],
         21,
-        &|p| {
-            scatter_add(
-                &p[0],
-                &GatherIndex::new(&Tensor::from_u32(&i3, &[b, l])?, n)?,
-            )
-        },
+        &|p| scatter_add(&p[0], &GatherIndex::new(&Tensor::from_u32(&i3, &[b, l])?, n)?),
         &|g| scatter64(&g[0], &idx, b, n, c, l),
         1e-4,
         1e-3,
@@ -261,16 +226,10 @@ fn group_matches_cpu() {
     let it = Tensor::from_u32(&idx, &[b, m, k]).unwrap();
     let with = group(&xt, Some(&ft), &ct, &it).unwrap();
     assert_eq!(with.shape(), &[b * m * k, 3 + c]);
-    assert_eq!(
-        with.to_vec_f32().unwrap(),
-        group_cpu(&xyz, Some(&feats), &cen, &idx, b, n, m, k, c)
-    );
+    assert_eq!(with.to_vec_f32().unwrap(), group_cpu(&xyz, Some(&feats), &cen, &idx, b, n, m, k, c));
     let without = group(&xt, None, &ct, &it).unwrap();
     assert_eq!(without.shape(), &[b * m * k, 3]);
-    assert_eq!(
-        without.to_vec_f32().unwrap(),
-        group_cpu(&xyz, None, &cen, &idx, b, n, m, k, 0)
-    );
+    assert_eq!(without.to_vec_f32().unwrap(), group_cpu(&xyz, None, &cen, &idx, b, n, m, k, 0));
 }
 
 #[test]
@@ -282,14 +241,7 @@ fn group_gradient() {
         "group",
         &[vec![b, n, 3], vec![b, n, c], vec![b, m, 3]],
         51,
-        &|p| {
-            group(
-                &p[0],
-                Some(&p[1]),
-                &p[2],
-                &Tensor::from_u32(&i2, &[b, m, k])?,
-            )
-        },
+        &|p| group(&p[0], Some(&p[1]), &p[2], &Tensor::from_u32(&i2, &[b, m, k])?),
         &|x| group64(&x[0], Some(&x[1]), &x[2], &idx, b, n, m, k, c),
         1e-4,
         1e-3,
@@ -304,13 +256,12 @@ fn group_linear_max_chain() {
     let (b, n, m, k, c, h) = (2, 8, 3, 4, 2, 5);
     let cidx = rand_idx(b * m, n, 60);
     let idx = rand_idx(b * m * k, n, 61);
-    let sa =
-        |xyz: &Tensor, f: &Tensor, w: &Tensor, bias: &Tensor| -> logan_engine::Result<Tensor> {
-            let cen = gather_points(xyz, &Tensor::from_u32(&cidx, &[b, m])?)?;
-            let rows = group(xyz, Some(f), &cen, &Tensor::from_u32(&idx, &[b, m, k])?)?;
-            let hdn = linear(&rows, w, bias, true)?;
-            Ok(max_mid(&hdn, b * m, k, h)?.0)
-        };
+    let sa = |xyz: &Tensor, f: &Tensor, w: &Tensor, bias: &Tensor| -> logan_engine::Result<Tensor> {
+        let cen = gather_points(xyz, &Tensor::from_u32(&cidx, &[b, m])?)?;
+        let rows = group(xyz, Some(f), &cen, &Tensor::from_u32(&idx, &[b, m, k])?)?;
+        let hdn = linear(&rows, w, bias, true)?;
+        Ok(max_mid(&hdn, b * m, k, h)?.0)
+    };
     // Values.
     let xyz = randn(b * n * 3, 62);
     let f = randn(b * n * c, 63);
@@ -325,17 +276,7 @@ fn group_linear_max_chain() {
     .unwrap();
     let cen = gather_points_cpu(&xyz, &cidx, b, n, 3, m);
     let rows = group_cpu(&xyz, Some(&f), &cen, &idx, b, n, m, k, c);
-    let hdn = matmul_cpu(
-        &rows,
-        &w,
-        Some(&bias),
-        b * m * k,
-        h,
-        3 + c,
-        false,
-        false,
-        true,
-    );
+    let hdn = matmul_cpu(&rows, &w, Some(&bias), b * m * k, h, 3 + c, false, false, true);
     let (want, _) = max_mid_cpu(&hdn, b * m, k, h);
     assert_close("sa layer", &got.to_vec_f32().unwrap(), &want, 1e-5, 5e-4);
     // Gradients with respect to coordinates, features, weights and bias.

@@ -78,6 +78,66 @@ enum Cmd {
     },
     /// Chamfer distance between two clouds.
     Chamfer { a: PathBuf, b: PathBuf },
+    /// Build data sets from Debian packages (fonts, furniture).
+    #[command(subcommand)]
+    Data(DataCmd),
+    /// Sample a mesh (OBJ, PLY, STL) uniformly by area into a point cloud, normalised to a
+    /// unit bounding-box diagonal.
+    Sample {
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 2048)]
+        points: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum DataCmd {
+    /// Letter pairs from real fonts: content (G-R, A-H, M-N, any two letters) or style
+    /// (Thin-Thick, Regular-Italic, Wide-Narrow).
+    Fonts {
+        /// Debian font package list to download (e.g. shared/data/debian-latin-font-packages.txt).
+        #[arg(long)]
+        list: Option<PathBuf>,
+        /// Font folders or files to scan as well (or instead).
+        #[arg(long = "fonts")]
+        font_dirs: Vec<PathBuf>,
+        #[arg(long, default_value = "G-R")]
+        pair: String,
+        /// Letters for style pairs (default A-Z).
+        #[arg(long, default_value = "")]
+        letters: String,
+        #[arg(long, default_value_t = 2048)]
+        points: usize,
+        #[arg(long)]
+        max_fonts: Option<usize>,
+        #[arg(long, default_value = "data")]
+        out: PathBuf,
+        /// Where downloads and extracted fonts are kept.
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Chair-table and sofa-bed pairs from Debian's Sweet Home 3D furniture.
+    Furniture {
+        #[arg(long, default_value = "data/furniture")]
+        out: PathBuf,
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        #[arg(long, default_value_t = 2048)]
+        points: usize,
+        /// Also write 16,384-point (or this many) dense sets for the upsampler.
+        #[arg(long)]
+        dense_points: Option<usize>,
+        #[arg(long, default_value_t = 0.2)]
+        test_fraction: f32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -179,8 +239,33 @@ fn gan_config(epochs: Option<usize>, batch: Option<usize>, lr: Option<f32>, seed
 }
 
 fn run(cli: Cli) -> Result<()> {
-    logan_engine::init(&logan_engine::DeviceOptions { adapter: cli.adapter.clone() })?;
+    if !matches!(cli.cmd, Cmd::Data(_) | Cmd::Sample { .. }) {
+        logan_engine::init(&logan_engine::DeviceOptions { adapter: cli.adapter.clone() })?;
+    }
     match cli.cmd {
+        Cmd::Data(DataCmd::Fonts { list, font_dirs, pair, letters, points, max_fonts, out, work_dir, seed }) => {
+            let mut args = logan_gpu::data::fonts::FontsArgs { list, font_dirs, pair, letters, points, max_fonts, out, seed, ..Default::default() };
+            if let Some(w) = work_dir {
+                args.work_dir = w;
+            }
+            logan_gpu::data::fonts::run_fonts_command(&args).map(|_| ())
+        }
+        Cmd::Data(DataCmd::Furniture { out, work_dir, points, dense_points, test_fraction, seed }) => {
+            let work = work_dir.unwrap_or_else(|| std::env::temp_dir().join("logan-furniture"));
+            let report = logan_gpu::data::furniture::build_furniture(&out, &work, points, dense_points, test_fraction, seed)?;
+            eprintln!("{report}");
+            Ok(())
+        }
+        Cmd::Sample { mesh, points, out, seed } => {
+            use rand::SeedableRng;
+            let m = logan_gpu::io::mesh::read_mesh(&mesh)?;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            let mut pts = logan_gpu::io::mesh::sample_surface(&m, points, &mut rng).map_err(|e| e.context(mesh.display()))?;
+            logan_gpu::io::mesh::normalize_unit_diagonal(&mut pts);
+            logan_gpu::io::ply::write_ply(&out, &pts)?;
+            eprintln!("wrote {points} points sampled from {} to {}", mesh.display(), out.display());
+            Ok(())
+        }
         Cmd::Info => logan_gpu::info::print_info(),
         Cmd::TrainAe(a) => {
             let (model, train) = ae_configs(&a)?;

@@ -30,32 +30,16 @@ pub fn ball_query(xyz: &Tensor, centroids: &Tensor, radius: f32, k: usize) -> Re
         &BALL_QUERY,
         &[],
         &[b as u32, n as u32, m as u32, k as u32, r2.to_bits(), 0],
-        &[
-            (1, xyz.buffer()),
-            (2, centroids.buffer()),
-            (3, out.buffer()),
-        ],
+        &[(1, xyz.buffer()), (2, centroids.buffer()), (3, out.buffer())],
         grid(if k == 0 { 0 } else { (b * m) as u64 }, 64),
     )?;
     Ok(out)
 }
 
 /// CPU reference of [`ball_query`] (`xyz [b, n, 3]`, `centroids [b, m, 3]`).
-pub fn ball_query_cpu(
-    xyz: &[f32],
-    centroids: &[f32],
-    b: usize,
-    n: usize,
-    m: usize,
-    radius: f32,
-    k: usize,
-) -> Vec<u32> {
+pub fn ball_query_cpu(xyz: &[f32], centroids: &[f32], b: usize, n: usize, m: usize, radius: f32, k: usize) -> Vec<u32> {
     assert_eq!(xyz.len(), b * n * 3, "ball_query_cpu: xyz length");
-    assert_eq!(
-        centroids.len(),
-        b * m * 3,
-        "ball_query_cpu: centroids length"
-    );
+    assert_eq!(centroids.len(), b * m * 3, "ball_query_cpu: centroids length");
     let r2 = radius * radius;
     let mut out = vec![0u32; b * m * k];
     for bb in 0..b {

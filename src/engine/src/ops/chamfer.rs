@@ -57,10 +57,7 @@ pub fn chamfer(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let term = |p: &Tensor, q: &Tensor, cnt: usize| -> Result<Tensor> {
         let nn = nn_index(p, q)?;
         let d = square(&sub(p, &gather_points(q, &nn)?)?)?;
-        scale(
-            &sum_mid(&d, bsz, cnt * 3, 1)?.reshape(&[bsz])?,
-            1.0 / cnt as f32,
-        )
+        scale(&sum_mid(&d, bsz, cnt * 3, 1)?.reshape(&[bsz])?, 1.0 / cnt as f32)
     };
     add(&term(a, b, n)?, &term(b, a, m)?)
 }
@@ -105,11 +102,8 @@ pub fn chamfer_with_grad_cpu(
     let ab = nn_index_cpu(a, b, bsz, n, m);
     let ba = nn_index_cpu(b, a, bsz, m, n);
     let mut loss = vec![0f32; bsz];
-    let (mut ga, mut gb) = if g.is_some() {
-        (vec![0f32; a.len()], vec![0f32; b.len()])
-    } else {
-        (Vec::new(), Vec::new())
-    };
+    let (mut ga, mut gb) =
+        if g.is_some() { (vec![0f32; a.len()], vec![0f32; b.len()]) } else { (Vec::new(), Vec::new()) };
     for c in 0..bsz {
         let mut s1 = 0f64;
         for i in 0..n {

@@ -40,7 +40,9 @@ pub fn check_loop_trips(op: &str, trips: u64) -> Result<()> {
     match loop_trip_limit()? {
         Some(limit) if trips >= limit => shape_err(
             op,
-            format!("needs {trips} loop trips per invocation; this adapter (llvmpipe) silently stops loops after {limit}"),
+            format!(
+                "needs {trips} loop trips per invocation; this adapter (llvmpipe) silently stops loops after {limit}"
+            ),
         ),
         _ => Ok(()),
     }
@@ -49,14 +51,7 @@ pub fn check_loop_trips(op: &str, trips: u64) -> Result<()> {
 /// `(B, N)` of an f32 point cloud tensor `[B, N, 3]`.
 pub(crate) fn cloud_dims(op: &str, t: &Tensor) -> Result<(usize, usize)> {
     if t.dims() != 3 || t.dim(2) != 3 || t.dtype() != DType::F32 {
-        return shape_err(
-            op,
-            format!(
-                "expects f32 points [B, N, 3], got {:?} {:?}",
-                t.dtype(),
-                t.shape()
-            ),
-        );
+        return shape_err(op, format!("expects f32 points [B, N, 3], got {:?} {:?}", t.dtype(), t.shape()));
     }
     Ok((t.dim(0), t.dim(1)))
 }

@@ -62,24 +62,11 @@ pub struct GatherIndex(Rc<Shared>);
 impl GatherIndex {
     pub fn new(idx: &Tensor, n: usize) -> Result<GatherIndex> {
         if idx.dtype() != DType::U32 || idx.dims() < 1 {
-            return shape_err(
-                "gather index",
-                format!(
-                    "expects u32 [B, ...], got {:?} {:?}",
-                    idx.dtype(),
-                    idx.shape()
-                ),
-            );
+            return shape_err("gather index", format!("expects u32 [B, ...], got {:?} {:?}", idx.dtype(), idx.shape()));
         }
         let b = idx.dim(0);
-        let l = if b == 0 { 0 } else { idx.numel() / b };
-        Ok(GatherIndex(Rc::new(Shared {
-            idx: idx.clone(),
-            b,
-            n,
-            l,
-            inv: OnceCell::new(),
-        })))
+        let l = idx.numel().checked_div(b).unwrap_or(0);
+        Ok(GatherIndex(Rc::new(Shared { idx: idx.clone(), b, n, l, inv: OnceCell::new() })))
     }
     pub fn idx(&self) -> &Tensor {
         &self.0.idx
@@ -118,42 +105,20 @@ impl GatherIndex {
         let p = self.params(0);
         let idx = self.0.idx.buffer();
         g.clear(counts.buffer());
-        g.dispatch(
-            &INV_COUNT,
-            &[],
-            &p,
-            &[(2, idx), (4, counts.buffer())],
-            grid((b * l) as u64, 256),
-        )?;
-        g.dispatch(
-            &INV_SCAN,
-            &[],
-            &p,
-            &[(4, counts.buffer()), (5, offsets.buffer())],
-            [b as u32, 1, 1],
-        )?;
+        g.dispatch(&INV_COUNT, &[], &p, &[(2, idx), (4, counts.buffer())], grid((b * l) as u64, 256))?;
+        g.dispatch(&INV_SCAN, &[], &p, &[(4, counts.buffer()), (5, offsets.buffer())], [b as u32, 1, 1])?;
         g.dispatch(
             &INV_FILL,
             &[],
             &p,
-            &[
-                (2, idx),
-                (4, counts.buffer()),
-                (5, offsets.buffer()),
-                (6, unsorted.buffer()),
-            ],
+            &[(2, idx), (4, counts.buffer()), (5, offsets.buffer()), (6, unsorted.buffer())],
             grid((b * l) as u64, 256),
         )?;
         g.dispatch(
             &INV_RANK,
             &[],
             &p,
-            &[
-                (2, idx),
-                (5, offsets.buffer()),
-                (6, unsorted.buffer()),
-                (7, entries.buffer()),
-            ],
+            &[(2, idx), (5, offsets.buffer()), (6, unsorted.buffer()), (7, entries.buffer())],
             grid((b * l) as u64, 256),
         )?;
         let _ = self.0.inv.set(Inverse { offsets, entries });
@@ -163,14 +128,7 @@ impl GatherIndex {
 
 fn rows_dims(op: &str, x: &Tensor, b: usize, rows: usize) -> Result<usize> {
     if x.dims() != 3 || x.dim(0) != b || x.dim(1) != rows || x.dtype() != DType::F32 {
-        return shape_err(
-            op,
-            format!(
-                "expects f32 [{b}, {rows}, C], got {:?} {:?}",
-                x.dtype(),
-                x.shape()
-            ),
-        );
+        return shape_err(op, format!("expects f32 [{b}, {rows}, C], got {:?} {:?}", x.dtype(), x.shape()));
     }
     Ok(x.dim(2))
 }
@@ -179,10 +137,7 @@ fn rows_dims(op: &str, x: &Tensor, b: usize, rows: usize) -> Result<usize> {
 /// `[B, L, C]`. Differentiable in `x`.
 pub fn gather_points(x: &Tensor, idx: &Tensor) -> Result<Tensor> {
     if x.dims() != 3 {
-        return shape_err(
-            "gather_points",
-            format!("expects x [B, N, C], got {:?}", x.shape()),
-        );
+        return shape_err("gather_points", format!("expects x [B, N, C], got {:?}", x.shape()));
     }
     gather_points_with(x, &GatherIndex::new(idx, x.dim(1))?)
 }
@@ -196,19 +151,11 @@ pub fn gather_points_with(x: &Tensor, index: &GatherIndex) -> Result<Tensor> {
         &GATHER,
         &[],
         &index.params(c),
-        &[
-            (1, x.buffer()),
-            (2, index.idx().buffer()),
-            (3, out.buffer()),
-        ],
+        &[(1, x.buffer()), (2, index.idx().buffer()), (3, out.buffer())],
         grid((b * l * c) as u64, 256),
     )?;
     let index = index.clone();
-    Ok(out.record(
-        "gather_points",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(scatter_add(g, &index)?)])),
-    ))
+    Ok(out.record("gather_points", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scatter_add(g, &index)?)]))))
 }
 
 /// The adjoint of the gather: `g [B, L, C]` summed into `[B, N, C]` per source, in
@@ -222,12 +169,7 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
         &SCATTER_ADD,
         &[],
         &index.params(c),
-        &[
-            (1, g.buffer()),
-            (3, out.buffer()),
-            (5, inv.offsets.buffer()),
-            (7, inv.entries.buffer()),
-        ],
+        &[(1, g.buffer()), (3, out.buffer()), (5, inv.offsets.buffer()), (7, inv.entries.buffer())],
         grid((b * n * c) as u64, 256),
     )?;
     let index = index.clone();
@@ -242,16 +184,10 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
 /// `[xyz[b, i] - centroids[b, m], feats[b, i]]` with `i = idx[b, m, j]`
 /// (`xyz [B, N, 3]`, `feats [B, N, C]` or none, `centroids [B, M, 3]`, `idx u32 [B, M, k]`).
 /// Differentiable in `xyz`, `feats` and `centroids`.
-pub fn group(
-    xyz: &Tensor,
-    feats: Option<&Tensor>,
-    centroids: &Tensor,
-    idx: &Tensor,
-) -> Result<Tensor> {
+pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
     let (b, n) = cloud_dims("group", xyz)?;
     let (b2, m) = cloud_dims("group", centroids)?;
-    if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32
-    {
+    if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32 {
         return shape_err(
             "group",
             format!(
@@ -280,21 +216,13 @@ pub fn group(
 }
 
 /// CPU reference of [`gather_points`] (`x [b, n, c]`, `idx [b, l]`): `[b, l, c]`.
-pub fn gather_points_cpu(
-    x: &[f32],
-    idx: &[u32],
-    b: usize,
-    n: usize,
-    c: usize,
-    l: usize,
-) -> Vec<f32> {
+pub fn gather_points_cpu(x: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f32> {
     let mut out = vec![0f32; b * l * c];
     for bb in 0..b {
         for e in 0..l {
             let s = idx[bb * l + e] as usize;
             if s < n {
-                out[(bb * l + e) * c..(bb * l + e + 1) * c]
-                    .copy_from_slice(&x[(bb * n + s) * c..(bb * n + s + 1) * c]);
+                out[(bb * l + e) * c..(bb * l + e + 1) * c].copy_from_slice(&x[(bb * n + s) * c..(bb * n + s + 1) * c]);
             }
         }
     }
@@ -340,11 +268,7 @@ pub fn group_cpu(
                 let s = idx[r] as usize;
                 let row = &mut out[r * w..(r + 1) * w];
                 for d in 0..3 {
-                    let v = if s < n {
-                        xyz[(bb * n + s) * 3 + d]
-                    } else {
-                        0.0
-                    };
+                    let v = if s < n { xyz[(bb * n + s) * 3 + d] } else { 0.0 };
                     row[d] = v - centroids[(bb * m + cm) * 3 + d];
                 }
                 if let (Some(f), true) = (feats, s < n) {

@@ -18,6 +18,7 @@ const SCATTER_MID: Kernel = kernel!("reduce.wgsl", "scatter_mid");
 /// spreads over many invocations. The summation order is fixed: results are deterministic.
 const WIDE: usize = 16384;
 const CHUNK: usize = 64;
+const MAX_LOOP: usize = 16384;
 
 fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     if x.numel() != a * k * i || x.dtype() != DType::F32 {
@@ -31,7 +32,13 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     if k == 0 {
         return Tensor::zeros(&[a, i]);
     }
-    let chunk = if a * i < WIDE && k > CHUNK { CHUNK } else { k };
+    // Long axes are always chunked: llvmpipe stops an invocation's loops after 65,535
+    // trips in all, silently, so no invocation may loop that long.
+    let chunk = if a * i < WIDE && k > CHUNK {
+        CHUNK
+    } else {
+        k.min(MAX_LOOP)
+    };
     let chunks = k.div_ceil(chunk);
     let out = Tensor::empty(&[a, chunks, i], DType::F32, "sum")?;
     gpu()?.dispatch(

@@ -40,20 +40,10 @@ pub const GLYPH_EXTENT: f32 = 248.0;
 /// Letters whose connected ink pieces and holes are checked: (letter, pieces, holes).
 /// P and Q also catch Symbol-encoded fonts that put Greek letters on A-Z (P -> Pi,
 /// Q -> Theta). At most one of these may fail.
-pub const SHAPE_CHECKS: [(char, usize, usize); 8] = [
-    ('O', 1, 1),
-    ('B', 1, 2),
-    ('D', 1, 1),
-    ('I', 1, 0),
-    ('L', 1, 0),
-    ('T', 1, 0),
-    ('P', 1, 1),
-    ('Q', 1, 1),
-];
+pub const SHAPE_CHECKS: [(char, usize, usize); 8] =
+    [('O', 1, 1), ('B', 1, 2), ('D', 1, 1), ('I', 1, 0), ('L', 1, 0), ('T', 1, 0), ('P', 1, 1), ('Q', 1, 1)];
 /// Faces whose family or PostScript name contains one of these (any case) are not letters.
-pub const NON_TEXT_NAMES: [&str; 6] = [
-    "symbol", "dingbat", "wingding", "webding", "ornament", "emoji",
-];
+pub const NON_TEXT_NAMES: [&str; 6] = ["symbol", "dingbat", "wingding", "webding", "ornament", "emoji"];
 /// Letters the style statistics (stroke width) and look-alike grouping are measured on.
 pub const STAT_LETTERS: &str = "BDEHILNOT";
 
@@ -71,10 +61,7 @@ fn info(msg: impl AsRef<str>) {
 
 fn is_font_file(p: &Path) -> bool {
     matches!(
-        p.extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase())
-            .as_deref(),
+        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
         Some("ttf" | "otf" | "ttc" | "otc")
     )
 }
@@ -88,15 +75,8 @@ pub fn read_package_list(list: &Path) -> Result<Vec<String>> {
         if l.is_empty() {
             continue;
         }
-        if !l
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '+' | '.' | ':' | '='))
-        {
-            return Err(Error::new(format!(
-                "{}:{}: not a Debian package name: {l:?}",
-                list.display(),
-                i + 1
-            )));
+        if !l.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '+' | '.' | ':' | '=')) {
+            return Err(Error::new(format!("{}:{}: not a Debian package name: {l:?}", list.display(), i + 1)));
         }
         out.push(l.to_string());
     }
@@ -133,11 +113,7 @@ pub fn fetch_debian_fonts(list: &Path, work_dir: &Path) -> Result<Vec<PathBuf>> 
                     .ctx("apt-get download: cannot run apt-get")?;
                 if !out.status.success() {
                     let msg = String::from_utf8_lossy(&out.stderr);
-                    let last = msg
-                        .lines()
-                        .rev()
-                        .find(|l| l.starts_with("E:"))
-                        .unwrap_or("failed");
+                    let last = msg.lines().rev().find(|l| l.starts_with("E:")).unwrap_or("failed");
                     warn(format!("package {pkg} skipped: apt-get download: {last}"));
                     failed += 1;
                     continue;
@@ -145,9 +121,7 @@ pub fn fetch_debian_fonts(list: &Path, work_dir: &Path) -> Result<Vec<PathBuf>> 
                 match find_deb(&debs, pkg)? {
                     Some(d) => d,
                     None => {
-                        warn(format!(
-                            "package {pkg} skipped: no .deb after apt-get download"
-                        ));
+                        warn(format!("package {pkg} skipped: no .deb after apt-get download"));
                         failed += 1;
                         continue;
                     }
@@ -160,12 +134,7 @@ pub fn fetch_debian_fonts(list: &Path, work_dir: &Path) -> Result<Vec<PathBuf>> 
             continue;
         }
         if (k + 1) % 10 == 0 || k + 1 == pkgs.len() {
-            info(format!(
-                "fetched {}/{} packages ({:.0} s)",
-                k + 1,
-                pkgs.len(),
-                t0.elapsed().as_secs_f64()
-            ));
+            info(format!("fetched {}/{} packages ({:.0} s)", k + 1, pkgs.len(), t0.elapsed().as_secs_f64()));
         }
     }
     if failed > 0 {
@@ -204,19 +173,14 @@ fn extract_fonts(deb: &Path, dest: &Path) -> Result<()> {
         .stderr(Stdio::piped())
         .spawn()
         .ctx(format!("{}: cannot run dpkg-deb", deb.display()))?;
-    let pipe = dpkg
-        .stdout
-        .take()
-        .ok_or_else(|| Error::new(format!("{}: no dpkg-deb output", deb.display())))?;
+    let pipe = dpkg.stdout.take().ok_or_else(|| Error::new(format!("{}: no dpkg-deb output", deb.display())))?;
     let tar = Command::new("tar")
         .arg("-x")
         .arg("-C")
         .arg(&tmp)
         .arg("--wildcards")
         .arg("--no-anchored")
-        .args([
-            "*.ttf", "*.otf", "*.TTF", "*.OTF", "*.ttc", "*.TTC", "*.otc", "*.OTC",
-        ])
+        .args(["*.ttf", "*.otf", "*.TTF", "*.OTF", "*.ttc", "*.TTC", "*.otc", "*.OTC"])
         .stdin(Stdio::from(pipe))
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -224,21 +188,14 @@ fn extract_fonts(deb: &Path, dest: &Path) -> Result<()> {
         .ctx(format!("{}: cannot run tar", deb.display()))?;
     let st = dpkg.wait().ctx(format!("{}: dpkg-deb", deb.display()))?;
     if !st.success() {
-        return Err(Error::new(format!(
-            "{}: dpkg-deb --fsys-tarfile failed ({st})",
-            deb.display()
-        )));
+        return Err(Error::new(format!("{}: dpkg-deb --fsys-tarfile failed ({st})", deb.display())));
     }
     let mut n = Vec::new();
     collect_font_files(&tmp, &mut n);
     if !tar.status.success() && n.is_empty() {
         let msg = String::from_utf8_lossy(&tar.stderr);
         if !msg.contains("Not found in archive") {
-            return Err(Error::new(format!(
-                "{}: tar failed: {}",
-                deb.display(),
-                msg.lines().next().unwrap_or("")
-            )));
+            return Err(Error::new(format!("{}: tar failed: {}", deb.display(), msg.lines().next().unwrap_or(""))));
         }
     }
     if n.is_empty() {
@@ -276,12 +233,7 @@ fn be16(d: &[u8], o: usize) -> Option<u16> {
 }
 
 fn be32(d: &[u8], o: usize) -> Option<u32> {
-    Some(u32::from_be_bytes([
-        *d.get(o)?,
-        *d.get(o + 1)?,
-        *d.get(o + 2)?,
-        *d.get(o + 3)?,
-    ]))
+    Some(u32::from_be_bytes([*d.get(o)?, *d.get(o + 1)?, *d.get(o + 2)?, *d.get(o + 3)?]))
 }
 
 /// Number of faces in a font file: the 'ttcf' header's count for collections, else 1.
@@ -294,11 +246,7 @@ pub fn face_count(data: &[u8]) -> u32 {
 }
 
 fn table<'a>(data: &'a [u8], index: u32, tag: &[u8; 4]) -> Option<&'a [u8]> {
-    let off = if data.get(0..4) == Some(b"ttcf") {
-        be32(data, 12 + 4 * index as usize)? as usize
-    } else {
-        0
-    };
+    let off = if data.get(0..4) == Some(b"ttcf") { be32(data, 12 + 4 * index as usize)? as usize } else { 0 };
     let n = be16(data, off + 4)? as usize;
     for i in 0..n {
         let r = off + 12 + 16 * i;
@@ -331,14 +279,9 @@ pub fn face_names(data: &[u8], index: u32) -> FaceNames {
         let so = be16(t, 4).unwrap_or(0) as usize;
         for i in 0..count {
             let r = 6 + 12 * i;
-            let (Some(pid), Some(eid), Some(lid), Some(nid), Some(len), Some(off)) = (
-                be16(t, r),
-                be16(t, r + 2),
-                be16(t, r + 4),
-                be16(t, r + 6),
-                be16(t, r + 8),
-                be16(t, r + 10),
-            ) else {
+            let (Some(pid), Some(eid), Some(lid), Some(nid), Some(len), Some(off)) =
+                (be16(t, r), be16(t, r + 2), be16(t, r + 4), be16(t, r + 6), be16(t, r + 8), be16(t, r + 10))
+            else {
                 break;
             };
             if !matches!(nid, 1 | 2 | 6 | 16 | 17) {
@@ -350,10 +293,7 @@ pub fn face_names(data: &[u8], index: u32) -> FaceNames {
             };
             let (rank, text) = match (pid, eid) {
                 (3, 0 | 1 | 10) | (0, _) => {
-                    let u: Vec<u16> = bytes
-                        .chunks_exact(2)
-                        .map(|c| u16::from_be_bytes([c[0], c[1]]))
-                        .collect();
+                    let u: Vec<u16> = bytes.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect();
                     let rank = if pid == 3 && lid == 0x409 {
                         3
                     } else if pid == 3 {
@@ -377,11 +317,7 @@ pub fn face_names(data: &[u8], index: u32) -> FaceNames {
         }
     }
     let get = |id: u16| best.get(&id).map(|v| v.1.clone());
-    FaceNames {
-        postscript: get(6),
-        family: get(16).or_else(|| get(1)),
-        subfamily: get(17).or_else(|| get(2)),
-    }
+    FaceNames { postscript: get(6), family: get(16).or_else(|| get(1)), subfamily: get(17).or_else(|| get(2)) }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -397,10 +333,7 @@ pub struct GlyphMask {
 
 impl GlyphMask {
     pub fn new(size: usize) -> GlyphMask {
-        GlyphMask {
-            size,
-            ink: vec![false; size * size],
-        }
+        GlyphMask { size, ink: vec![false; size * size] }
     }
 
     /// Number of inked pixels.
@@ -427,20 +360,13 @@ impl GlyphMask {
     pub fn perimeter(&self) -> usize {
         let s = self.size;
         let at = |c: isize, r: isize| {
-            c >= 0
-                && r >= 0
-                && (c as usize) < s
-                && (r as usize) < s
-                && self.ink[r as usize * s + c as usize]
+            c >= 0 && r >= 0 && (c as usize) < s && (r as usize) < s && self.ink[r as usize * s + c as usize]
         };
         let mut p = 0;
         for r in 0..s as isize {
             for c in 0..s as isize {
                 if at(c, r) {
-                    p += [(1, 0), (-1, 0), (0, 1), (0, -1)]
-                        .iter()
-                        .filter(|(dc, dr)| !at(c + dc, r + dr))
-                        .count();
+                    p += [(1, 0), (-1, 0), (0, 1), (0, -1)].iter().filter(|(dc, dr)| !at(c + dc, r + dr)).count();
                 }
             }
         }
@@ -494,16 +420,7 @@ fn components(img: &[bool], s: usize, value: bool, eight: bool) -> Vec<(usize, b
     let mut out = Vec::new();
     let mut stack = Vec::new();
     let n4: &[(isize, isize)] = &[(1, 0), (-1, 0), (0, 1), (0, -1)];
-    let n8: &[(isize, isize)] = &[
-        (1, 0),
-        (-1, 0),
-        (0, 1),
-        (0, -1),
-        (1, 1),
-        (1, -1),
-        (-1, 1),
-        (-1, -1),
-    ];
+    let n8: &[(isize, isize)] = &[(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)];
     let nb = if eight { n8 } else { n4 };
     for start in 0..img.len() {
         if seen[start] || img[start] != value {
@@ -560,14 +477,7 @@ pub fn render_glyph<F: Font>(font: &F, ch: char, size: usize) -> Option<GlyphMas
     let half = size as f32 * 0.5;
     let pos = ab_glyph::point(half - s * (x0 + x1) * 0.5, half + s * (y0 + y1) * 0.5);
     let glyph = id.with_scale_and_position(s, pos);
-    let og = OutlinedGlyph::new(
-        glyph,
-        outline,
-        PxScaleFactor {
-            horizontal: s,
-            vertical: s,
-        },
-    );
+    let og = OutlinedGlyph::new(glyph, outline, PxScaleFactor { horizontal: s, vertical: s });
     let b = og.px_bounds();
     let mut mask = GlyphMask::new(size);
     let (bx, by) = (b.min.x as i64, b.min.y as i64);
@@ -673,13 +583,8 @@ impl Face {
     /// Loads the face's font.
     pub fn load(&self) -> Result<FontVec> {
         let data = fs::read(&self.path).ctx(self.path.display())?;
-        FontVec::try_from_vec_and_index(data, self.index).map_err(|e| {
-            Error::new(format!(
-                "{} (face {}): {e}",
-                self.path.display(),
-                self.index
-            ))
-        })
+        FontVec::try_from_vec_and_index(data, self.index)
+            .map_err(|e| Error::new(format!("{} (face {}): {e}", self.path.display(), self.index)))
     }
 
     /// A file-name-safe version of the PostScript name.
@@ -691,13 +596,7 @@ impl Face {
 fn safe_name(s: &str) -> String {
     let t: String = s
         .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | '+') {
-                c
-            } else {
-                '_'
-            }
-        })
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | '+') { c } else { '_' })
         .collect();
     let t = t.trim_start_matches('.').to_string();
     if t.is_empty() {
@@ -720,11 +619,7 @@ pub struct ScanOptions {
 
 impl Default for ScanOptions {
     fn default() -> Self {
-        ScanOptions {
-            face_timeout: Duration::from_secs(10),
-            threads: 0,
-            progress: true,
-        }
+        ScanOptions { face_timeout: Duration::from_secs(10), threads: 0, progress: true }
     }
 }
 
@@ -754,11 +649,7 @@ impl std::fmt::Display for Reject {
 
 /// The shape check of one letter: pieces and holes within tolerance (pieces under 1 % of the
 /// ink and holes under 0.3 % of the ink, at least 8 px, are ignored).
-pub fn check_letter_shape(
-    mask: &GlyphMask,
-    pieces: usize,
-    holes: usize,
-) -> std::result::Result<(), String> {
+pub fn check_letter_shape(mask: &GlyphMask, pieces: usize, holes: usize) -> std::result::Result<(), String> {
     let area = mask.area();
     let (p, h) = mask.pieces_and_holes((area / 100).max(4), (area * 3 / 1000).max(8));
     if p == pieces && h == holes {
@@ -803,10 +694,7 @@ pub fn analyse_face<F: Font>(font: &F) -> std::result::Result<(StyleStats, Vec<V
     let mut sorted = heights.clone();
     sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
     let median = sorted[sorted.len() / 2].1;
-    if let Some((c, h)) = heights
-        .iter()
-        .find(|(c, h)| !matches!(c, 'J' | 'Q') && *h < 0.75 * median)
-    {
+    if let Some((c, h)) = heights.iter().find(|(c, h)| !matches!(c, 'J' | 'Q') && *h < 0.75 * median) {
         return Err(Reject::Shape(format!(
             "'{c}' is {:.0} % of the capital height (lower-case form?)",
             100.0 * h / median
@@ -833,21 +721,14 @@ pub fn analyse_face<F: Font>(font: &F) -> std::result::Result<(StyleStats, Vec<V
     if fails.len() > 1 {
         return Err(Reject::Shape(fails.join(", ")));
     }
-    let stroke = STAT_LETTERS
-        .chars()
-        .map(|c| stroke_width(&masks[&c]))
-        .sum::<f32>()
-        / STAT_LETTERS.len() as f32;
+    let stroke = STAT_LETTERS.chars().map(|c| stroke_width(&masks[&c])).sum::<f32>() / STAT_LETTERS.len() as f32;
     let stats = StyleStats {
         stroke,
         slant_deg: slant_degrees(&masks[&'I']),
         post_italic_angle: font.italic_angle(),
         width_ratio: if nwr > 0 { wr / nwr as f32 } else { 0.0 },
     };
-    let thumbs = STAT_LETTERS
-        .chars()
-        .map(|c| masks[&c].thumbnail_bits(64))
-        .collect();
+    let thumbs = STAT_LETTERS.chars().map(|c| masks[&c].thumbnail_bits(64)).collect();
     Ok((stats, thumbs))
 }
 
@@ -933,10 +814,7 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
             rep.faces_seen += 1;
             let names = face_names(&data, index);
             let ps = names.postscript.clone().unwrap_or_else(|| {
-                let stem = path
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().to_string())
-                    .unwrap_or_else(|| "font".into());
+                let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "font".into());
                 if n > 1 {
                     format!("{stem}-{index}")
                 } else {
@@ -947,37 +825,21 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
                 rep.duplicate_names += 1;
                 continue;
             }
-            let lower = format!(
-                "{} {}",
-                ps.to_lowercase(),
-                names.family.as_deref().unwrap_or("").to_lowercase()
-            );
+            let lower = format!("{} {}", ps.to_lowercase(), names.family.as_deref().unwrap_or("").to_lowercase());
             if let Some(w) = NON_TEXT_NAMES.iter().find(|w| lower.contains(*w)) {
                 *rep.rejected.entry("non-text name".into()).or_default() += 1;
-                rep.rejects.push((
-                    path.clone(),
-                    index,
-                    ps.clone(),
-                    format!("name contains {w:?}"),
-                ));
+                rep.rejects.push((path.clone(), index, ps.clone(), format!("name contains {w:?}")));
                 continue;
             }
             let mut names = names;
             names.postscript = Some(ps);
-            jobs.push(Job {
-                path: path.clone(),
-                index,
-                data: data.clone(),
-                names,
-            });
+            jobs.push(Job { path: path.clone(), index, data: data.clone(), names });
         }
     }
 
     // Run the checks, each face in its own thread with a deadline.
     let threads = if opts.threads == 0 {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(2)
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)
     } else {
         opts.threads
     };
@@ -996,28 +858,22 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
             let index = jobs[k].index;
             let tx = tx.clone();
             in_flight.insert(k, Instant::now());
-            let spawned = std::thread::Builder::new()
-                .name(format!("font-{k}"))
-                .spawn(move || {
-                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        let font = FontVec::try_from_vec_and_index((*data).clone(), index)
-                            .map_err(|e| Reject::Load(e.to_string()))?;
-                        analyse_face(&font)
-                    }))
-                    .unwrap_or(Err(Reject::Panic));
-                    let _ = tx.send((k, r));
-                });
+            let spawned = std::thread::Builder::new().name(format!("font-{k}")).spawn(move || {
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    let font = FontVec::try_from_vec_and_index((*data).clone(), index)
+                        .map_err(|e| Reject::Load(e.to_string()))?;
+                    analyse_face(&font)
+                }))
+                .unwrap_or(Err(Reject::Panic));
+                let _ = tx.send((k, r));
+            });
             if spawned.is_err() {
                 in_flight.remove(&k);
                 results[k] = Some(Err(Reject::Load("cannot start a thread".into())));
                 done += 1;
             }
         }
-        let deadline = in_flight
-            .values()
-            .map(|t| *t + opts.face_timeout)
-            .min()
-            .unwrap_or_else(Instant::now);
+        let deadline = in_flight.values().map(|t| *t + opts.face_timeout).min().unwrap_or_else(Instant::now);
         let wait = deadline.saturating_duration_since(Instant::now());
         match rx.recv_timeout(wait.max(Duration::from_millis(1))) {
             Ok((k, r)) => {
@@ -1028,11 +884,8 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
             }
             Err(_) => {
                 let now = Instant::now();
-                let late: Vec<usize> = in_flight
-                    .iter()
-                    .filter(|(_, t)| now >= **t + opts.face_timeout)
-                    .map(|(k, _)| *k)
-                    .collect();
+                let late: Vec<usize> =
+                    in_flight.iter().filter(|(_, t)| now >= **t + opts.face_timeout).map(|(k, _)| *k).collect();
                 for k in late {
                     in_flight.remove(&k);
                     results[k] = Some(Err(Reject::Timeout));
@@ -1042,11 +895,7 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
         }
         if opts.progress && last_report.elapsed() > Duration::from_secs(10) {
             last_report = Instant::now();
-            info(format!(
-                "scanned {done}/{} faces ({:.0} s)",
-                jobs.len(),
-                t0.elapsed().as_secs_f64()
-            ));
+            info(format!("scanned {done}/{} faces ({:.0} s)", jobs.len(), t0.elapsed().as_secs_f64()));
         }
     }
 
@@ -1061,11 +910,8 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
                     rep.duplicate_shapes += 1;
                     continue;
                 }
-                let family = job
-                    .names
-                    .family
-                    .clone()
-                    .unwrap_or_else(|| ps.split('-').next().unwrap_or(&ps).to_string());
+                let family =
+                    job.names.family.clone().unwrap_or_else(|| ps.split('-').next().unwrap_or(&ps).to_string());
                 faces.push(Face {
                     path: job.path,
                     index: job.index,
@@ -1087,25 +933,16 @@ pub fn scan_faces_with(dirs: &[PathBuf], opts: &ScanOptions) -> (Vec<Face>, Scan
                     Reject::Timeout => "timeout",
                 };
                 *rep.rejected.entry(key.into()).or_default() += 1;
-                rep.rejects
-                    .push((job.path.clone(), job.index, ps.clone(), e.to_string()));
+                rep.rejects.push((job.path.clone(), job.index, ps.clone(), e.to_string()));
                 if matches!(e, Reject::Load(_) | Reject::Panic | Reject::Timeout) {
-                    warn(format!(
-                        "{} (face {}, {ps}) skipped: {e}",
-                        job.path.display(),
-                        job.index
-                    ));
+                    warn(format!("{} (face {}, {ps}) skipped: {e}", job.path.display(), job.index));
                 }
             }
         }
     }
     assign_groups(&mut faces);
     rep.kept = faces.len();
-    rep.families = faces
-        .iter()
-        .map(|f| f.family.to_lowercase())
-        .collect::<HashSet<_>>()
-        .len();
+    rep.families = faces.iter().map(|f| f.family.to_lowercase()).collect::<HashSet<_>>().len();
     rep.groups = faces.iter().map(|f| f.group).collect::<HashSet<_>>().len();
     rep.seconds = t0.elapsed().as_secs_f64();
     if opts.progress {
@@ -1222,18 +1059,13 @@ impl PairKind {
                 "pair {pair:?}: expected A-B (two letters) or Thin-Thick, Regular-Italic, Wide-Narrow"
             )));
         }
-        let mut ls: Vec<char> = letters
-            .chars()
-            .filter(|c| !c.is_whitespace() && *c != ',')
-            .collect();
+        let mut ls: Vec<char> = letters.chars().filter(|c| !c.is_whitespace() && *c != ',').collect();
         if ls.is_empty() {
             ls = ('A'..='Z').collect();
         }
         for c in &ls {
             if !c.is_ascii_uppercase() {
-                return Err(Error::new(format!(
-                    "letters {letters:?}: {c:?} is not a capital A-Z"
-                )));
+                return Err(Error::new(format!("letters {letters:?}: {c:?} is not a capital A-Z")));
             }
         }
         let one = |s: &str| {
@@ -1245,9 +1077,7 @@ impl PairKind {
         };
         if let (Some(a), Some(b)) = (one(parts[0]), one(parts[1])) {
             if a == b {
-                return Err(Error::new(format!(
-                    "pair {pair:?}: the two letters must differ"
-                )));
+                return Err(Error::new(format!("pair {pair:?}: the two letters must differ")));
             }
             return Ok(PairKind::Content(a, b));
         }
@@ -1301,11 +1131,7 @@ pub struct Report {
 
 impl std::fmt::Display for Report {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let c: Vec<String> = self
-            .counts
-            .iter()
-            .map(|(k, n)| format!("{k} {n}"))
-            .collect();
+        let c: Vec<String> = self.counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
         write!(
             f,
             "{}: {}; {} faces, {} train / {} test split groups, {:.2} MB, {:.1} s, {} skipped",
@@ -1432,23 +1258,21 @@ pub fn build_pair(
     test_fraction: f32,
     seed: u64,
 ) -> Result<Report> {
-    let t0 = Instant::now();
-    if points == 0 {
-        return Err(Error::new("build_pair: points must be at least 1"));
-    }
-    let (na, nb) = kind.names();
-    let pair_name = format!("{na}-{nb}");
-    // Which faces go to which side, and with which letters.
-    let mut side_a: Vec<&Face> = Vec::new();
-    let mut side_b: Vec<&Face> = Vec::new();
-    let letters: Vec<char>;
+    let (a, b) = classify(faces, kind);
+    build_pair_sides(&a, &b, kind, out_root, points, test_fraction, seed)
+}
+
+/// The two sides of a pair: for content pairs every face on both; for style pairs the
+/// faces below / above the statistic's 40 % / 60 % quantiles (the middle is dropped), or
+/// upright / slanted letter I (see [`style`]). Side A is Thin, Regular or Wide.
+pub fn classify(faces: &[Face], kind: &PairKind) -> (Vec<Face>, Vec<Face>) {
+    let (mut side_a, mut side_b) = (Vec::new(), Vec::new());
     match kind {
         PairKind::Content(_, _) => {
-            side_a = faces.iter().collect();
-            side_b = faces.iter().collect();
-            letters = Vec::new();
+            side_a = faces.to_vec();
+            side_b = faces.to_vec();
         }
-        PairKind::ThinThick(ls) | PairKind::WideNarrow(ls) => {
+        PairKind::ThinThick(_) | PairKind::WideNarrow(_) => {
             let stat = |f: &Face| match kind {
                 PairKind::ThinThick(_) => f.stats.stroke,
                 _ => f.stats.width_ratio,
@@ -1463,35 +1287,59 @@ pub fn build_pair(
                     _ => (x > hi, x < lo),
                 };
                 if is_a {
-                    side_a.push(f);
+                    side_a.push(f.clone());
                 } else if is_b {
-                    side_b.push(f);
+                    side_b.push(f.clone());
                 }
             }
-            letters = ls.clone();
         }
-        PairKind::RegularItalic(ls) => {
+        PairKind::RegularItalic(_) => {
             for f in faces {
                 let s = f.stats.slant_deg;
                 if s.abs() <= style::REGULAR_MAX_DEG {
-                    side_a.push(f);
+                    side_a.push(f.clone());
                 } else if (style::ITALIC_MIN_DEG..=style::ITALIC_MAX_DEG).contains(&s) {
-                    side_b.push(f);
+                    side_b.push(f.clone());
                 }
             }
-            letters = ls.clone();
         }
     }
-    let mut all: Vec<&Face> = side_a.iter().chain(side_b.iter()).copied().collect();
+    (side_a, side_b)
+}
+
+/// [`build_pair`] with the sides already chosen (e.g. by [`classify`], then
+/// [`select_faces`] on each side). For content pairs the faces of `side_a` are used for
+/// both letters and `side_b` is ignored.
+pub fn build_pair_sides(
+    side_a: &[Face],
+    side_b: &[Face],
+    kind: &PairKind,
+    out_root: &Path,
+    points: usize,
+    test_fraction: f32,
+    seed: u64,
+) -> Result<Report> {
+    let t0 = Instant::now();
+    if points == 0 {
+        return Err(Error::new("build_pair: points must be at least 1"));
+    }
+    let (na, nb) = kind.names();
+    let pair_name = format!("{na}-{nb}");
+    let side_b = if let PairKind::Content(..) = kind { side_a } else { side_b };
+    let letters: Vec<char> = match kind {
+        PairKind::Content(..) => Vec::new(),
+        PairKind::ThinThick(l) | PairKind::RegularItalic(l) | PairKind::WideNarrow(l) => l.clone(),
+    };
+    let key = |f: &Face| (f.path.clone(), f.index);
+    let keys_a: HashSet<(PathBuf, u32)> = side_a.iter().map(key).collect();
+    let keys_b: HashSet<(PathBuf, u32)> = side_b.iter().map(key).collect();
+    let mut all: Vec<&Face> = side_a.iter().chain(side_b.iter()).collect();
     all.sort_by(|a, b| (&a.path, a.index).cmp(&(&b.path, b.index)));
     all.dedup_by(|a, b| a.path == b.path && a.index == b.index);
     if side_a.is_empty() || side_b.is_empty() {
-        return Err(Error::new(format!(
-            "pair {pair_name}: a side has no faces ({} / {}) from {} faces",
-            side_a.len(),
-            side_b.len(),
-            faces.len()
-        )));
+        return Err(Error::new(
+            format!("pair {pair_name}: a side has no faces ({} / {})", side_a.len(), side_b.len(),),
+        ));
     }
     let test_groups = split_groups(&all, test_fraction, seed);
 
@@ -1516,11 +1364,7 @@ pub fn build_pair(
         let (mut gtr, mut gte) = (HashSet::new(), HashSet::new());
         let total = all.len();
         for (k, f) in all.iter().enumerate() {
-            let split = if test_groups.contains(&f.group) {
-                "test"
-            } else {
-                "train"
-            };
+            let split = if test_groups.contains(&f.group) { "test" } else { "train" };
             let font = match load_guarded(f) {
                 Ok(font) => font,
                 Err(e) => {
@@ -1528,8 +1372,8 @@ pub fn build_pair(
                     continue;
                 }
             };
-            let in_a = side_a.iter().any(|x| std::ptr::eq(*x, *f));
-            let in_b = side_b.iter().any(|x| std::ptr::eq(*x, *f));
+            let in_a = keys_a.contains(&key(f));
+            let in_b = keys_b.contains(&key(f));
             let stem = f.file_stem();
             let mut wrote = false;
             match kind {
@@ -1554,9 +1398,7 @@ pub fn build_pair(
                             }
                             wrote = true;
                         }
-                        (Err(e), _) | (_, Err(e)) => {
-                            rep.skipped.push(format!("{}: {e}", f.postscript))
-                        }
+                        (Err(e), _) | (_, Err(e)) => rep.skipped.push(format!("{}: {e}", f.postscript)),
                     }
                 }
                 _ => {
@@ -1649,11 +1491,9 @@ pub fn build_pair(
 fn source_name(p: &Path) -> String {
     let comps: Vec<_> = p.components().collect();
     match comps.iter().position(|c| c.as_os_str() == "fonts") {
-        Some(i) if i + 1 < comps.len() => comps[i + 1..]
-            .iter()
-            .map(|c| c.as_os_str().to_string_lossy())
-            .collect::<Vec<_>>()
-            .join("/"),
+        Some(i) if i + 1 < comps.len() => {
+            comps[i + 1..].iter().map(|c| c.as_os_str().to_string_lossy()).collect::<Vec<_>>().join("/")
+        }
         _ => p.display().to_string(),
     }
 }
@@ -1679,28 +1519,16 @@ fn make_layout(root: &Path, a: &str, b: &str) -> Result<PathBuf> {
 
 fn load_guarded(f: &Face) -> Result<FontVec> {
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f.load())).unwrap_or_else(|_| {
-        Err(Error::new(format!(
-            "{} (face {}): the font parser panicked",
-            f.path.display(),
-            f.index
-        )))
+        Err(Error::new(format!("{} (face {}): the font parser panicked", f.path.display(), f.index)))
     })
 }
 
 /// Renders letter `l` and samples `points` points, with an RNG seeded from (seed, face,
 /// letter), so a shape does not depend on which other faces are built.
-fn sample_letter(
-    font: &FontVec,
-    l: char,
-    points: usize,
-    seed: u64,
-    face: &str,
-) -> Result<Vec<[f32; 3]>> {
-    let mask = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        render_glyph(font, l, GLYPH_SIZE)
-    }))
-    .map_err(|_| Error::new(format!("'{l}': the rasteriser panicked")))?
-    .ok_or_else(|| Error::new(format!("no outline for '{l}'")))?;
+fn sample_letter(font: &FontVec, l: char, points: usize, seed: u64, face: &str) -> Result<Vec<[f32; 3]>> {
+    let mask = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| render_glyph(font, l, GLYPH_SIZE)))
+        .map_err(|_| Error::new(format!("'{l}': the rasteriser panicked")))?
+        .ok_or_else(|| Error::new(format!("no outline for '{l}'")))?;
     let mut rng = StdRng::seed_from_u64(fnv(seed, &[face, &l.to_string()]));
     let cloud = sample_glyph(&mask, points, &mut rng);
     if cloud.is_empty() {
@@ -1732,7 +1560,7 @@ pub struct FontsArgs {
     pub letters: String,
     /// Points per shape.
     pub points: usize,
-    /// At most this many faces (spread over split groups), `None` = all.
+    /// At most this many faces, spread over split groups (style pairs: a side); `None` = all.
     pub max_fonts: Option<usize>,
     /// Output root; the pair goes to `<out>/<A>-<B>`.
     pub out: PathBuf,
@@ -1766,63 +1594,39 @@ pub fn run_fonts_command(args: &FontsArgs) -> Result<Report> {
     let t0 = Instant::now();
     let kind = PairKind::parse(&args.pair, &args.letters)?;
     if !(0.0..1.0).contains(&args.test_fraction) {
-        return Err(Error::new(format!(
-            "test fraction {}: must be in [0, 1)",
-            args.test_fraction
-        )));
+        return Err(Error::new(format!("test fraction {}: must be in [0, 1)", args.test_fraction)));
     }
     let mut dirs = args.font_dirs.clone();
     if let Some(list) = &args.list {
-        info(format!(
-            "fetching the packages of {} into {}",
-            list.display(),
-            args.work_dir.display()
-        ));
+        info(format!("fetching the packages of {} into {}", list.display(), args.work_dir.display()));
         let files = fetch_debian_fonts(list, &args.work_dir)?;
-        info(format!(
-            "{} font files ({:.0} s)",
-            files.len(),
-            t0.elapsed().as_secs_f64()
-        ));
+        info(format!("{} font files ({:.0} s)", files.len(), t0.elapsed().as_secs_f64()));
         let pkgs = read_package_list(list)?;
-        dirs.extend(
-            pkgs.iter()
-                .map(|p| args.work_dir.join("fonts").join(p))
-                .filter(|d| d.is_dir()),
-        );
+        dirs.extend(pkgs.iter().map(|p| args.work_dir.join("fonts").join(p)).filter(|d| d.is_dir()));
     }
     if dirs.is_empty() {
-        return Err(Error::new(
-            "data fonts: nothing to scan: give a package list or font folders",
-        ));
+        return Err(Error::new("data fonts: nothing to scan: give a package list or font folders"));
     }
-    let opts = ScanOptions {
-        face_timeout: Duration::from_secs_f32(args.face_timeout_s.max(0.1)),
-        ..ScanOptions::default()
-    };
+    let opts =
+        ScanOptions { face_timeout: Duration::from_secs_f32(args.face_timeout_s.max(0.1)), ..ScanOptions::default() };
     let (faces, _) = scan_faces_with(&dirs, &opts);
     if faces.is_empty() {
         return Err(Error::new("data fonts: no usable faces found"));
     }
-    let faces = match args.max_fonts {
-        Some(m) if m < faces.len() => {
-            let f = select_faces(&faces, m, args.seed);
-            info(format!("selected {} of the faces", f.len()));
-            f
+    // Content pairs: at most max_fonts faces. Style pairs: at most max_fonts a side, chosen
+    // after classifying all faces (so the split statistics come from the whole collection).
+    let (mut a, mut b) = classify(&faces, &kind);
+    if let Some(m) = args.max_fonts {
+        let (na, nb) = (a.len(), b.len());
+        a = select_faces(&a, m, args.seed);
+        b = select_faces(&b, m, args.seed ^ 1);
+        if let PairKind::Content(..) = kind {
+            info(format!("selected {} of {na} faces", a.len()));
+        } else {
+            info(format!("selected {} of {na} / {} of {nb} faces", a.len(), b.len()));
         }
-        _ => faces,
-    };
-    let rep = build_pair(
-        &faces,
-        &kind,
-        &args.out,
-        args.points,
-        args.test_fraction,
-        args.seed,
-    )?;
-    info(format!(
-        "built {rep} (total {:.0} s)",
-        t0.elapsed().as_secs_f64()
-    ));
+    }
+    let rep = build_pair_sides(&a, &b, &kind, &args.out, args.points, args.test_fraction, args.seed)?;
+    info(format!("built {rep} (total {:.0} s)", t0.elapsed().as_secs_f64()));
     Ok(rep)
 }

@@ -3,11 +3,12 @@
 //! One workgroup per cloud pair runs the phases and rounds of the epsilon-scaled Jacobi
 //! auction inside the kernel, with barriers between the bid, resolve and assign passes of
 //! a round; only the unassigned points bid (a list per cloud). State (prices, owners,
-//! bids, lists, progress) lives in storage buffers, 48 bytes per point and cloud plus 32
-//! bytes per cloud: O(B * n), no n x n matrix.
+//! bids, lists, progress) lives in storage buffers, 48 bytes per point and cloud plus 64
+//! bytes per cloud: O(B * n), no n x n matrix (1.5 MiB at B = 32, n = 2048 besides the
+//! inputs and the cost's own tensors).
 //!
-//! A dispatch stops between two rounds once its loop-iteration budget would be passed,
-//! and the next dispatch carries on. The budget exists because lavapipe (Mesa's
+//! A dispatch stops between two steps (bid batches, resolve + assign, phase starts) once
+//! its loop-iteration budget would be passed, and the next dispatch carries on. The budget exists because lavapipe (Mesa's
 //! llvmpipe) silently ends all loops of a shader after 65,535 loop iterations in total
 //! (per 8-lane chunk; gallivm's loop limiter): without it a phase would stop early and
 //! look finished. On GPUs the budget bounds the duration of one dispatch instead (a
@@ -33,7 +34,7 @@ const AUCTION: Kernel = kernel!("emd_auction.wgsl", "auction");
 pub const CPU_BUDGET: u32 = 60_000;
 /// Loop iterations per dispatch (per invocation) on GPUs: some tens of ms at most.
 pub const GPU_BUDGET: u32 = 1 << 22;
-/// Workgroup size on GPUs.
+/// Workgroup size on GPUs (one workgroup per cloud: B workgroups in all).
 pub const GPU_WG: u32 = 256;
 /// Status words per cloud (see the shader's `ST_*`).
 const ST_WORDS: usize = 16;
@@ -86,10 +87,7 @@ fn launch_shape(n: usize, launch: &Launch) -> Result<(u32, u32)> {
     // A step should take at most half the budget, so a dispatch does a fair amount of work.
     while largest_step(n as u32, wg) > (budget / 2) as u64 {
         if wg >= max_wg || launch.workgroup.is_some() {
-            return shape_err(
-                "emd",
-                format!("clouds of {n} points are too large for this adapter's loop limit"),
-            );
+            return shape_err("emd", format!("clouds of {n} points are too large for this adapter's loop limit"));
         }
         wg = (wg * 2).min(max_wg);
     }
@@ -119,9 +117,7 @@ pub fn check_params(params: &AuctionParams) -> Result<()> {
     if !ok {
         return shape_err(
             "emd",
-            format!(
-                "bad auction parameters {params:?}: need finite eps_start, eps_final > 0 and 0 < eps_factor < 1"
-            ),
+            format!("bad auction parameters {params:?}: need finite eps_start, eps_final > 0 and 0 < eps_factor < 1"),
         );
     }
     Ok(())
@@ -203,12 +199,8 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
     let mut dispatches = 0u32;
     let st = loop {
         dispatches += count as u32;
-        let k = match std::env::var("EMD_DBG_SRC") { // TEMP-DEBUG
-            Ok(f) => Kernel { name: "dbg.wgsl::auction", source: Box::leak(std::fs::read_to_string(f).unwrap().into_boxed_str()), entry: "auction" },
-            Err(_) => AUCTION,
-        };
         for _ in 0..count {
-            g.dispatch(&k, &[("WG", wg as f64)], &p, &buffers, groups)?;
+            g.dispatch(&AUCTION, &[("WG", wg as f64)], &p, &buffers, groups)?;
         }
         let st = status.to_vec_u32()?;
         if st.chunks_exact(ST_WORDS).all(|s| s[ST_PHASE] >= phases) {
@@ -240,8 +232,7 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
             return Err(EngineError::Shape { op: "emd".into(), msg: format!("cloud {c} has non-finite coordinates") });
         }
     }
-    let mut todo: Vec<(usize, &mut [u32])> =
-        assign.chunks_mut(n).enumerate().filter(|(c, _)| left[*c] > 0).collect();
+    let mut todo: Vec<(usize, &mut [u32])> = assign.chunks_mut(n).enumerate().filter(|(c, _)| left[*c] > 0).collect();
     let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(todo.len()).max(1);
     let per = todo.len().div_ceil(threads);
     std::thread::scope(|scope| {

@@ -59,7 +59,10 @@ pub fn emd_with_stats(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<
     let (batch, n) = gpu::pair_dims(a, b)?;
     let run = crate::tensor::no_grad(|| gpu::auction_gpu(a, b, params))?;
     let cost = matching_cost(a, b, &run.assign, batch, n)?;
-    Ok((EmdOutput { cost, assign: run.assign }, EmdStats { rounds: run.rounds, repaired: run.repaired, dispatches: run.dispatches }))
+    Ok((
+        EmdOutput { cost, assign: run.assign },
+        EmdStats { rounds: run.rounds, repaired: run.repaired, dispatches: run.dispatches },
+    ))
 }
 
 /// `sum_i ||a[c, i] - b[c, assign[c, i]]||` per cloud, `[B]`, differentiable in `a` and
