@@ -1,22 +1,23 @@
 // Earth Mover's Distance by the Jacobi auction with epsilon scaling. One workgroup per
 // cloud pair runs phases and rounds inside the kernel, with barriers between the passes
 // of a round; the state lives in storage buffers (O(n) per cloud), so a dispatch can stop
-// between two rounds and the next dispatch carries on where it stopped.
+// between two steps and the next dispatch carries on where it stopped.
 //
-// Why dispatches stop: Mesa's llvmpipe (lavapipe) ends every loop of a shader once the
-// shader (per 8-lane chunk of a workgroup) has run 65,535 loop iterations in total,
-// silently (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS "loop limiter"). So each dispatch has a
-// budget of loop iterations (p.budget, set by the host to stay below that limit on CPU
-// adapters, and to bound a dispatch's duration on GPUs with a watchdog) and stops before a
-// round whose worst-case iteration count would pass it. The host dispatches again until
-// every cloud reports all phases done.
+// Why dispatches stop: Mesa's llvmpipe (lavapipe) ends every loop of a shader, silently,
+// once the shader (per 8-lane chunk of a workgroup) has run 65,535 loop iterations in
+// total, all loops together (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS "loop limiter"). So
+// each dispatch has a budget of loop iterations (p.budget: below that limit on CPU
+// adapters; on GPUs it bounds a dispatch's duration, for display watchdogs), counts the
+// worst case of every step before it takes it, and stops when the next step would pass
+// the budget. The host dispatches again until every cloud reports all phases done.
+// Hand-unrolled loops (scan_strided, scan4) keep the iteration counts down.
 //
 // The reference is src/engine/src/ops/emd/cpu.rs (bid_phase / resolve_phase /
 // assign_phase): the same f32 arithmetic in the same order, the same tie key, the same
 // conflict rule (highest bid by u32 atomicMax on the bits of the non-negative f32 bid,
 // then lowest bidder index by atomicMin), so the result does not depend on the order in
 // which invocations run. Only unassigned points bid; they are kept in a list per cloud
-// (order irrelevant: each bid depends only on the bidder and the prices).
+// whose order is irrelevant (each bid depends only on the bidder and the prices).
 //
 // Per cloud c (element k of cloud c lives at c * n + k):
 //   bp[j]       b_j's coordinates in xyz, its price in w (one 16-byte load per target)
@@ -24,26 +25,28 @@
 //   bid[i]      (target, f32 bits of the bid) of a_i's bid this round
 //   maxbid[j]   max bid bits on b_j this round (0 = none)
 //   winner[j]   lowest bidder index with that max (NONE = none)
-//   lists[c]    two lists of n u32: the unassigned points of this round / the next
-//   st[c * 8 + ...] the cloud's progress (ST_*), read and written by invocation 0 only,
-//               except ST_NEXT (atomic append cursor of the next list)
+//   lists       two lists of n u32 per cloud: the unassigned points of this round / next
+//   st[c * ST_WORDS + ...] the cloud's progress (ST_*): zeroed by the host, read and
+//               written by invocation 0 only, except ST_NEXT (append cursor)
 //
-// The bid pass goes through the list in batches of WG points, lane l taking entry
-// batch + l, so the scan over the targets runs in uniform control flow with the same j
-// in every lane (llvmpipe then loads b_j once per 8 lanes instead of gathering). A
-// dispatch may stop between two batches (the bids so far stay in maxbid / bid) or
-// before the resolve pass.
-//
-// One round, for the m points of the current list: (1) each scans all b_j: value =
-// -||a_i - b_j|| - price_j, best and second best, bid = price_best + (best - second) +
-// eps, atomicMax; (2) each whose bid equals the max takes part in atomicMin on winner;
-// (3) the winner of each target evicts the owner (who joins the next list), takes the
-// target, sets price = its bid and resets the target's round state; a loser joins the
-// next list. A phase ends when the list is empty or after max_rounds rounds.
+// One round, for the m points of the current list:
+// (1) bids: each point scans all b_j: value = -||a_i - b_j|| - price_j, best and second
+//     best, bid = price_best + (best - second) + eps, atomicMax. In batches, in uniform
+//     control flow: 4 points per lane (one load of b_j for four distances) while more
+//     than WG are left, 1 per lane while more than WG / 2 are left, else g = WG /
+//     2^ceil(log2(left)) lanes per point, each scanning every g-th target, the partial
+//     scans merged in workgroup memory (merge: same result as one sequential scan).
+//     A dispatch may stop between two batches: the bids so far stay in bid / maxbid.
+// (2) resolve: each point whose bid equals the max takes part in atomicMin on winner;
+// (3) assign: the winner of each target evicts the owner (who joins the next list),
+//     takes the target, sets price = its bid and resets the target's round state; a
+//     loser joins the next list.
+// A phase starts with everyone unassigned (prices kept) and ends when the list is empty
+// or after max_rounds rounds; ST_LEFT keeps the final phase's leftover count, which the
+// host completes (cpu::repair).
 
-override WG: u32 = 64;
-// Targets per iteration of the bid scan (manually unrolled; fewer loop iterations).
-const U: u32 = 8u;
+// Invocations per workgroup (one workgroup per cloud): 8 on lavapipe, 256 on GPUs.
+override WG: u32 = 8;
 
 const NONE: u32 = 0xffffffffu;
 const NEG_BIG: f32 = -3.40282347e+38;
@@ -78,7 +81,7 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> maxbid: array<atomic<u32>>; // [B, n]
 @group(0) @binding(8) var<storage, read_write> winner: array<atomic<u32>>; // [B, n]
 @group(0) @binding(9) var<storage, read_write> lists: array<u32>; // [B, 2, n]
-@group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, 8], zeroed by the host
+@group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, ST_WORDS], zeroed by the host
 @group(0) @binding(11) var<storage, read> eps_schedule: array<f32>; // [phases]
 
 // Workgroup copies of the cloud's progress (uniform through workgroupUniformLoad).

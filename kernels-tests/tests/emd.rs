@@ -42,8 +42,9 @@ fn duplicated(n: usize, r: &mut StdRng) -> Cloud {
     (0..n).map(|_| pool[r.random_range(0..pool.len())]).collect()
 }
 
-const KINDS: &[(&str, fn(usize, &mut StdRng) -> Cloud)] =
-    &[("uniform", uniform), ("clustered", clustered), ("duplicated", duplicated)];
+type Gen = fn(usize, &mut StdRng) -> Cloud;
+
+const KINDS: &[(&str, Gen)] = &[("uniform", uniform), ("clustered", clustered), ("duplicated", duplicated)];
 
 fn tensor(clouds: &[Cloud]) -> Tensor {
     let n = clouds.first().map_or(0, |c| c.len());

@@ -173,6 +173,9 @@ struct TrainArgs {
     /// Skip unreadable shapes with a warning instead of stopping.
     #[arg(long)]
     skip_bad: bool,
+    /// Train on at most this many shapes of each domain.
+    #[arg(long)]
+    limit: Option<usize>,
     #[arg(long)]
     no_feature_loss: bool,
     #[arg(long)]
@@ -269,13 +272,13 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Info => logan_gpu::info::print_info(),
         Cmd::TrainAe(a) => {
             let (model, train) = ae_configs(&a)?;
-            let opts = stage_ae::AeOptions { data: a.data, out: a.out, model, train, resume: a.resume, force: a.force, skip_bad: a.skip_bad };
+            let opts = stage_ae::AeOptions { data: a.data, out: a.out, model, train, resume: a.resume, force: a.force, skip_bad: a.skip_bad, limit: a.limit };
             stage_ae::train_ae(&opts).map(|_| ())
         }
         Cmd::Train(a) => {
             let (model, train) = ae_configs(&a)?;
             let ae_done = a.out.join(logan_gpu::run::AE_CKPT).exists() && a.resume;
-            let opts = stage_ae::AeOptions { data: a.data.clone(), out: a.out.clone(), model, train: train.clone(), resume: a.resume, force: a.force, skip_bad: a.skip_bad };
+            let opts = stage_ae::AeOptions { data: a.data.clone(), out: a.out.clone(), model, train: train.clone(), resume: a.resume, force: a.force, skip_bad: a.skip_bad, limit: a.limit };
             if ae_done {
                 eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
             } else {

@@ -60,36 +60,23 @@ pub fn cloud_to_image(points: &[[f32; 3]], size: usize, r: f32) -> Vec<bool> {
         y1 = y1.max(p[1]);
     }
     let ext = (x1 - x0).max(y1 - y0);
-    let s = if ext > 0.0 {
-        GLYPH_EXTENT / 256.0 * size as f32 / ext
-    } else {
-        1.0
-    };
+    let s = if ext > 0.0 { GLYPH_EXTENT / 256.0 * size as f32 / ext } else { 1.0 };
     let (cx, cy) = ((x0 + x1) * 0.5, (y0 + y1) * 0.5);
     let half = size as f32 * 0.5;
-    let px: Vec<(f32, f32)> = pts
-        .iter()
-        .map(|p| (half + (p[0] - cx) * s, half - (p[1] - cy) * s))
-        .collect();
+    let px: Vec<(f32, f32)> = pts.iter().map(|p| (half + (p[0] - cx) * s, half - (p[1] - cy) * s)).collect();
     hull_fill_neighbourhoods(&px, size, r)
 }
 
 /// Like [`cloud_to_image`], but in the fixed frame of `data::fonts::sample_glyph`
 /// (u = (x + 0.5) * size, v = (0.5 - y) * size), without re-fitting the bounding box.
 pub fn glyph_mask_from_cloud(points: &[[f32; 3]], size: usize, r: f32) -> Vec<bool> {
-    let px: Vec<(f32, f32)> = finite(points)
-        .iter()
-        .map(|p| ((p[0] + 0.5) * size as f32, (0.5 - p[1]) * size as f32))
-        .collect();
+    let px: Vec<(f32, f32)> =
+        finite(points).iter().map(|p| ((p[0] + 0.5) * size as f32, (0.5 - p[1]) * size as f32)).collect();
     hull_fill_neighbourhoods(&px, size, r)
 }
 
 fn finite(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    points
-        .iter()
-        .copied()
-        .filter(|p| p[0].is_finite() && p[1].is_finite())
-        .collect()
+    points.iter().copied().filter(|p| p[0].is_finite() && p[1].is_finite()).collect()
 }
 
 /// For each point (pixel coordinates), fills the convex hull of all points within `r` of it.
@@ -106,14 +93,8 @@ pub fn hull_fill_neighbourhoods(px: &[(f32, f32)], size: usize, r: f32) -> Vec<b
         gx0 = gx0.min(x);
         gy0 = gy0.min(y);
     }
-    let key = |x: f32, y: f32| -> (i64, i64) {
-        (
-            ((x - gx0) / cell).floor() as i64,
-            ((y - gy0) / cell).floor() as i64,
-        )
-    };
-    let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> =
-        std::collections::HashMap::new();
+    let key = |x: f32, y: f32| -> (i64, i64) { (((x - gx0) / cell).floor() as i64, ((y - gy0) / cell).floor() as i64) };
+    let mut grid: std::collections::HashMap<(i64, i64), Vec<usize>> = std::collections::HashMap::new();
     for (i, &(x, y)) in px.iter().enumerate() {
         grid.entry(key(x, y)).or_default().push(i);
     }
@@ -148,11 +129,7 @@ fn cross(o: (f32, f32), a: (f32, f32), b: (f32, f32)) -> f32 {
 /// (clockwise on screen), without collinear points. One point gives itself; collinear points
 /// give the two ends of their segment; no points, none.
 pub fn convex_hull(points: &[(f32, f32)]) -> Vec<(f32, f32)> {
-    let mut p: Vec<(f32, f32)> = points
-        .iter()
-        .copied()
-        .filter(|q| q.0.is_finite() && q.1.is_finite())
-        .collect();
+    let mut p: Vec<(f32, f32)> = points.iter().copied().filter(|q| q.0.is_finite() && q.1.is_finite()).collect();
     p.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     p.dedup();
     if p.len() <= 2 {
@@ -193,9 +170,7 @@ pub fn fill_convex_polygon(img: &mut [bool], w: usize, h: usize, poly: &[(f32, f
         }
         2 => {
             let (a, b) = (poly[0], poly[1]);
-            let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) * 2.0)
-                .ceil()
-                .max(1.0) as usize;
+            let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) * 2.0).ceil().max(1.0) as usize;
             for i in 0..=n {
                 let t = i as f32 / n as f32;
                 set(img, a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
@@ -275,11 +250,7 @@ pub fn mse_iou(pred: &[bool], gt: &[bool]) -> (f32, f32) {
             union += 1;
         }
     }
-    let iou = if union == 0 {
-        1.0
-    } else {
-        inter as f32 / union as f32
-    };
+    let iou = if union == 0 { 1.0 } else { inter as f32 / union as f32 };
     (diff as f32 / n as f32, iou)
 }
 

@@ -179,13 +179,7 @@ impl Image {
             for (ry, row) in rows.iter().enumerate() {
                 for rx in 0..5 {
                     if row & (0b10000 >> rx) != 0 {
-                        self.fill_rect(
-                            cx + rx * s,
-                            y + ry as i64 * s,
-                            cx + (rx + 1) * s,
-                            y + (ry as i64 + 1) * s,
-                            c,
-                        );
+                        self.fill_rect(cx + rx * s, y + ry as i64 * s, cx + (rx + 1) * s, y + (ry as i64 + 1) * s, c);
                     }
                 }
             }
@@ -212,9 +206,7 @@ impl Image {
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             let mut writer = enc.write_header().map_err(|e| Error::new(e.to_string()))?;
-            writer
-                .write_image_data(&self.rgb)
-                .map_err(|e| Error::new(e.to_string()))?;
+            writer.write_image_data(&self.rgb).map_err(|e| Error::new(e.to_string()))?;
             writer.finish().map_err(|e| Error::new(e.to_string()))?;
             Ok(())
         })
@@ -223,23 +215,14 @@ impl Image {
 
 /// Writes a file through a temporary sibling and a rename, so `path` is either the old file
 /// or the complete new one. Errors name `path`.
-pub(crate) fn write_atomic(
-    path: &Path,
-    body: impl FnOnce(&mut BufWriter<fs::File>) -> Result<()>,
-) -> Result<()> {
+pub(crate) fn write_atomic(path: &Path, body: impl FnOnce(&mut BufWriter<fs::File>) -> Result<()>) -> Result<()> {
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
     fs::create_dir_all(&dir).ctx(format!("{}: cannot create folder", path.display()))?;
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::new(format!("{}: not a file path", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
+    let name = path.file_name().ok_or_else(|| Error::new(format!("{}: not a file path", path.display())))?;
+    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
     let result = (|| -> Result<()> {
         let f = fs::File::create(&tmp)?;
         let mut w = BufWriter::new(f);
@@ -302,9 +285,7 @@ fn fit_2d(pts: &[(f32, f32)], size: u32, margin: f32) -> Vec<(f32, f32)> {
     let s = if ext > 0.0 { avail / ext } else { 1.0 };
     let (cx, cy) = ((x0 + x1) * 0.5, (y0 + y1) * 0.5);
     let c = size as f32 * 0.5;
-    pts.iter()
-        .map(|&(x, y)| (c + (x - cx) * s, c - (y - cy) * s))
-        .collect()
+    pts.iter().map(|&(x, y)| (c + (x - cx) * s, c - (y - cy) * s)).collect()
 }
 
 /// Draws a point cloud as a `size` x `size` picture, auto-fitted to the cloud's bounds with a
@@ -319,11 +300,8 @@ fn fit_2d(pts: &[(f32, f32)], size: u32, margin: f32) -> Vec<(f32, f32)> {
 pub fn render_cloud(points: &[[f32; 3]], size: u32) -> Image {
     let size = size.max(8);
     let mut img = Image::new(size, size, WHITE);
-    let pts: Vec<[f32; 3]> = points
-        .iter()
-        .copied()
-        .filter(|p| p[0].is_finite() && p[1].is_finite() && p[2].is_finite())
-        .collect();
+    let pts: Vec<[f32; 3]> =
+        points.iter().copied().filter(|p| p[0].is_finite() && p[1].is_finite() && p[2].is_finite()).collect();
     if pts.is_empty() {
         return img;
     }
@@ -352,20 +330,14 @@ pub fn render_cloud(points: &[[f32; 3]], size: u32) -> Image {
         .collect();
     let xy: Vec<(f32, f32)> = view.iter().map(|v| (v.0, v.1)).collect();
     let px = fit_2d(&xy, size, 0.06);
-    let (zmin, zmax) = view
-        .iter()
-        .fold((f32::MAX, f32::MIN), |a, v| (a.0.min(v.2), a.1.max(v.2)));
+    let (zmin, zmax) = view.iter().fold((f32::MAX, f32::MIN), |a, v| (a.0.min(v.2), a.1.max(v.2)));
     let mut order: Vec<usize> = (0..view.len()).collect();
     order.sort_by(|&a, &b| view[a].2.total_cmp(&view[b].2));
     let far: [f32; 3] = [190.0, 200.0, 215.0];
     let near: [f32; 3] = [15.0, 35.0, 140.0];
     let r3 = r * 1.4;
     for i in order {
-        let t = if zmax > zmin {
-            (view[i].2 - zmin) / (zmax - zmin)
-        } else {
-            1.0
-        };
+        let t = if zmax > zmin { (view[i].2 - zmin) / (zmax - zmin) } else { 1.0 };
         let c = [
             (far[0] + (near[0] - far[0]) * t) as u8,
             (far[1] + (near[1] - far[1]) * t) as u8,
@@ -407,31 +379,18 @@ pub fn contact_sheet(rows: &[Vec<Image>], cell: u32) -> Image {
 }
 
 /// [`contact_sheet`] with optional row labels (left) and column labels (top).
-pub fn contact_sheet_labeled(
-    rows: &[Vec<Image>],
-    cell: u32,
-    row_labels: &[&str],
-    col_labels: &[&str],
-) -> Image {
+pub fn contact_sheet_labeled(rows: &[Vec<Image>], cell: u32, row_labels: &[&str], col_labels: &[&str]) -> Image {
     let cell = cell.max(8);
     let line = 2u32;
     let ncol = rows.iter().map(|r| r.len()).max().unwrap_or(0) as u32;
     let nrow = rows.len() as u32;
     let left = if row_labels.iter().any(|l| !l.is_empty()) {
-        let chars = row_labels
-            .iter()
-            .map(|l| l.chars().count())
-            .max()
-            .unwrap_or(0) as u32;
+        let chars = row_labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as u32;
         chars * 6 * LABEL_SCALE + 8
     } else {
         0
     };
-    let top = if col_labels.iter().any(|l| !l.is_empty()) {
-        LABEL_H
-    } else {
-        0
-    };
+    let top = if col_labels.iter().any(|l| !l.is_empty()) { LABEL_H } else { 0 };
     let w = left + ncol * cell + (ncol + 1) * line;
     let h = top + nrow * cell + (nrow + 1) * line;
     let mut out = Image::new(w.max(1), h.max(1), [200, 200, 200]);
@@ -451,13 +410,7 @@ pub fn contact_sheet_labeled(
             let x = left + line + c as u32 * (cell + line);
             match row.get(c) {
                 Some(im) => out.blit(&im.fitted(cell), x as i64, y as i64),
-                None => out.fill_rect(
-                    x as i64,
-                    y as i64,
-                    (x + cell) as i64,
-                    (y + cell) as i64,
-                    WHITE,
-                ),
+                None => out.fill_rect(x as i64, y as i64, (x + cell) as i64, (y + cell) as i64, WHITE),
             }
         }
     }
@@ -475,11 +428,7 @@ fn nice_ticks(lo: f32, hi: f32, target: usize) -> Vec<f32> {
     }
     let raw = (hi - lo) / target.max(1) as f32;
     let mag = 10f32.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .iter()
-        .map(|m| m * mag)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * mag);
+    let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
     let start = (lo / step).ceil() * step;
     let mut v = Vec::new();
     let mut t = start;
@@ -523,15 +472,9 @@ struct Frame {
 pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Result<()> {
     let (w, h) = (900u32, 540u32);
     let mut img = Image::new(w, h, WHITE);
-    let vals: Vec<f32> = series
-        .iter()
-        .flat_map(|s| s.1.iter().copied())
-        .filter(|v| v.is_finite())
-        .collect();
+    let vals: Vec<f32> = series.iter().flat_map(|s| s.1.iter().copied()).filter(|v| v.is_finite()).collect();
     let n = series.iter().map(|s| s.1.len()).max().unwrap_or(0);
-    let (mut lo, mut hi) = vals
-        .iter()
-        .fold((f32::MAX, f32::MIN), |a, &v| (a.0.min(v), a.1.max(v)));
+    let (mut lo, mut hi) = vals.iter().fold((f32::MAX, f32::MIN), |a, &v| (a.0.min(v), a.1.max(v)));
     if vals.is_empty() {
         lo = 0.0;
         hi = 1.0;
@@ -540,11 +483,7 @@ pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Resul
     let tf = |v: f32| if log { v.log10() } else { v };
     let (mut tlo, mut thi) = (tf(lo), tf(hi));
     if thi - tlo < 1e-12 {
-        let pad = if tlo.abs() > 0.0 {
-            tlo.abs() * 0.1
-        } else {
-            1.0
-        };
+        let pad = if tlo.abs() > 0.0 { tlo.abs() * 0.1 } else { 1.0 };
         tlo -= pad;
         thi += pad;
     } else {
@@ -552,12 +491,7 @@ pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Resul
         tlo -= pad;
         thi += pad;
     }
-    let fr = Frame {
-        x0: 86.0,
-        y0: 40.0,
-        x1: w as f32 - 24.0,
-        y1: h as f32 - 48.0,
-    };
+    let fr = Frame { x0: 86.0, y0: 40.0, x1: w as f32 - 24.0, y1: h as f32 - 48.0 };
     let xmax = (n.max(2) - 1) as f32;
     let map_x = |i: f32| fr.x0 + (fr.x1 - fr.x0) * i / xmax;
     let map_y = |t: f32| fr.y1 - (fr.y1 - fr.y0) * (t - tlo) / (thi - tlo);
@@ -565,14 +499,9 @@ pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Resul
     // Grid and y ticks.
     let yt: Vec<(f32, String)> = if log {
         let (a, b) = (tlo.ceil() as i32, thi.floor() as i32);
-        (a..=b)
-            .map(|e| (e as f32, fmt_num(10f32.powi(e))))
-            .collect()
+        (a..=b).map(|e| (e as f32, fmt_num(10f32.powi(e)))).collect()
     } else {
-        nice_ticks(tlo, thi, 6)
-            .into_iter()
-            .map(|t| (t, fmt_num(t)))
-            .collect()
+        nice_ticks(tlo, thi, 6).into_iter().map(|t| (t, fmt_num(t))).collect()
     };
     for (t, label) in &yt {
         let y = map_y(*t);
@@ -611,29 +540,13 @@ pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Resul
         }
     }
     // Title and legend.
-    let t = if log {
-        format!("{title} (LOG Y)")
-    } else {
-        title.to_string()
-    };
+    let t = if log { format!("{title} (LOG Y)") } else { title.to_string() };
     img.text(fr.x0 as i64, 12, &t, 2, INK);
     let mut ly = fr.y0 as i64 + 8;
-    let lw = series
-        .iter()
-        .map(|s| s.0.chars().count())
-        .max()
-        .unwrap_or(0) as i64
-        * 12
-        + 44;
+    let lw = series.iter().map(|s| s.0.chars().count()).max().unwrap_or(0) as i64 * 12 + 44;
     let lx = fr.x1 as i64 - lw - 8;
     if !series.is_empty() {
-        img.fill_rect(
-            lx - 6,
-            ly - 6,
-            fr.x1 as i64 - 4,
-            ly + series.len() as i64 * 22,
-            [250, 250, 250],
-        );
+        img.fill_rect(lx - 6, ly - 6, fr.x1 as i64 - 4, ly + series.len() as i64 * 22, [250, 250, 250]);
     }
     for (k, (name, _)) in series.iter().enumerate() {
         let c = PALETTE[k % PALETTE.len()];
@@ -650,25 +563,13 @@ pub fn plot_curves(series: &[(&str, &[f32])], title: &str, path: &Path) -> Resul
 pub fn bar_chart(values: &[f32], highlight_top: usize, path: &Path) -> Result<()> {
     let n = values.len().max(1);
     let bw = (1200 / n).clamp(2, 24) as u32;
-    let fr = Frame {
-        x0: 86.0,
-        y0: 30.0,
-        x1: 86.0 + (bw as usize * n) as f32,
-        y1: 330.0,
-    };
+    let fr = Frame { x0: 86.0, y0: 30.0, x1: 86.0 + (bw as usize * n) as f32, y1: 330.0 };
     let (w, h) = (fr.x1 as u32 + 24, 378u32);
     let mut img = Image::new(w, h, WHITE);
-    let clean: Vec<f32> = values
-        .iter()
-        .map(|v| if v.is_finite() { *v } else { 0.0 })
-        .collect();
+    let clean: Vec<f32> = values.iter().map(|v| if v.is_finite() { *v } else { 0.0 }).collect();
     let hi = clean.iter().fold(0f32, |a, &v| a.max(v));
     let lo = clean.iter().fold(0f32, |a, &v| a.min(v));
-    let (lo, hi) = if hi - lo < 1e-12 {
-        (lo, lo + 1.0)
-    } else {
-        (lo, hi * 1.05)
-    };
+    let (lo, hi) = if hi - lo < 1e-12 { (lo, lo + 1.0) } else { (lo, hi * 1.05) };
     let map_y = |v: f32| fr.y1 - (fr.y1 - fr.y0) * (v - lo) / (hi - lo);
     let mut idx: Vec<usize> = (0..clean.len()).collect();
     idx.sort_by(|&a, &b| clean[b].total_cmp(&clean[a]));
@@ -690,13 +591,7 @@ pub fn bar_chart(values: &[f32], highlight_top: usize, path: &Path) -> Result<()
         let y = map_y(v);
         let (a, b) = if y < y0 { (y, y0) } else { (y0, y) };
         let inner = if bw > 3 { bw as i64 - 1 } else { bw as i64 };
-        img.fill_rect(
-            x,
-            a.round() as i64,
-            x + inner,
-            b.round().max(a.round() + 1.0) as i64,
-            c,
-        );
+        img.fill_rect(x, a.round() as i64, x + inner, b.round().max(a.round() + 1.0) as i64, c);
     }
     for t in nice_ticks(0.0, (n - 1) as f32, 8) {
         let x = fr.x0 + (t + 0.5) * bw as f32;
@@ -708,11 +603,7 @@ pub fn bar_chart(values: &[f32], highlight_top: usize, path: &Path) -> Result<()
     img.line(fr.x0, fr.y0, fr.x0, fr.y1, 2.0, AXIS);
     img.line(fr.x0, fr.y1, fr.x1, fr.y1, 2.0, AXIS);
     let title = if highlight_top > 0 {
-        format!(
-            "{} VALUES, TOP {} HIGHLIGHTED",
-            values.len(),
-            highlight_top.min(values.len())
-        )
+        format!("{} VALUES, TOP {} HIGHLIGHTED", values.len(), highlight_top.min(values.len()))
     } else {
         format!("{} VALUES", values.len())
     };

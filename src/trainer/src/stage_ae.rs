@@ -23,6 +23,8 @@ pub struct AeOptions {
     pub resume: bool,
     pub force: bool,
     pub skip_bad: bool,
+    /// Use at most this many training shapes of each domain (the first, in name order).
+    pub limit: Option<usize>,
 }
 
 /// Both domains' training clouds, mixed, with the files they came from.
@@ -31,13 +33,14 @@ pub struct TrainSet {
     pub files: Vec<PathBuf>,
 }
 
-pub fn load_train_set(data: &Path, points: usize, skip_bad: bool, seed: u64) -> Result<TrainSet> {
+pub fn load_train_set(data: &Path, points: usize, skip_bad: bool, seed: u64, limit: Option<usize>) -> Result<TrainSet> {
     let layout = PairLayout::open(data)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed);
     let mut clouds = Vec::new();
     let mut files = Vec::new();
     for d in [Domain::A, Domain::B] {
-        let f = layout.files(d, Split::Train)?;
+        let mut f = layout.files(d, Split::Train)?;
+        f.truncate(limit.unwrap_or(usize::MAX));
         let (c, used, _) = load_clouds(&f, points, skip_bad, &mut rng)?;
         clouds.extend(c);
         files.extend(used);
@@ -103,7 +106,7 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         return Err(Error::new("batch and epochs must be positive"));
     }
     run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
-    let set = load_train_set(&opts.data, opts.model.points, opts.skip_bad, opts.train.seed)?;
+    let set = load_train_set(&opts.data, opts.model.points, opts.skip_bad, opts.train.seed, opts.limit)?;
     let hash = data_hash(&set.files)?;
     let ae = Autoencoder::new(&opts.model, opts.train.seed)?;
     let mut adam = Adam::new(ae.params(), AdamConfig { lr: opts.train.lr, ..AdamConfig::default() })?;

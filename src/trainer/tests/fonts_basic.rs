@@ -6,14 +6,8 @@ use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 
 fn test_font() -> Option<PathBuf> {
-    let bundled =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/test-fonts/DejaVuSans.ttf");
-    [
-        bundled,
-        PathBuf::from("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
-    ]
-    .into_iter()
-    .find(|p| p.is_file())
+    let bundled = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/test-fonts/DejaVuSans.ttf");
+    [bundled, PathBuf::from("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf")].into_iter().find(|p| p.is_file())
 }
 
 macro_rules! need_font {
@@ -83,10 +77,7 @@ fn rendering_fits_248_pixels_centred() {
         let (w, h) = (c1 - c0 + 1, r1 - r0 + 1);
         assert!((246..=250).contains(&w.max(h)), "{ch}: {w}x{h}");
         let (cx, cy) = ((c0 + c1 + 1) as f32 / 2.0, (r0 + r1 + 1) as f32 / 2.0);
-        assert!(
-            (cx - 128.0).abs() <= 1.5 && (cy - 128.0).abs() <= 1.5,
-            "{ch}: centre {cx},{cy}"
-        );
+        assert!((cx - 128.0).abs() <= 1.5 && (cy - 128.0).abs() <= 1.5, "{ch}: centre {cx},{cy}");
     }
     assert!(render_glyph(&font, '\u{10FFFF}', 256).is_none());
 }
@@ -102,10 +93,7 @@ fn names_and_style_stats() {
     let (stats, _) = analyse_face(&load(&p)).unwrap();
     assert!(stats.slant_deg.abs() < 1.0, "{stats:?}");
     assert!(stats.stroke > 0.04 && stats.stroke < 0.2, "{stats:?}");
-    assert!(
-        stats.width_ratio > 0.5 && stats.width_ratio < 1.2,
-        "{stats:?}"
-    );
+    assert!(stats.width_ratio > 0.5 && stats.width_ratio < 1.2, "{stats:?}");
     // Garbage does not panic.
     assert_eq!(face_names(b"ttcf\0\0", 0), FaceNames::default());
     assert_eq!(face_names(&data[..40], 0), FaceNames::default());
@@ -134,10 +122,7 @@ fn sampling_stays_on_ink() {
         assert!(q[0] >= -0.5 && q[0] < 0.5 && q[1] > -0.5 && q[1] <= 0.5);
         let c = ((q[0] + 0.5) * 256.0).floor() as usize;
         let r = ((0.5 - q[1]) * 256.0).floor() as usize;
-        assert!(
-            m.ink[r.min(255) * 256 + c.min(255)],
-            "point {q:?} off the ink"
-        );
+        assert!(m.ink[r.min(255) * 256 + c.min(255)], "point {q:?} off the ink");
     }
     // Deterministic from the RNG; an empty mask gives nothing; more points than pixels works.
     let again = sample_glyph(&m, 2048, &mut StdRng::seed_from_u64(1));
@@ -150,14 +135,8 @@ fn sampling_stays_on_ink() {
 
 #[test]
 fn pair_kinds_parse() {
-    assert_eq!(
-        PairKind::parse("G-R", "").unwrap(),
-        PairKind::Content('G', 'R')
-    );
-    assert_eq!(
-        PairKind::parse("thin-thick", "AB").unwrap(),
-        PairKind::ThinThick(vec!['A', 'B'])
-    );
+    assert_eq!(PairKind::parse("G-R", "").unwrap(), PairKind::Content('G', 'R'));
+    assert_eq!(PairKind::parse("thin-thick", "AB").unwrap(), PairKind::ThinThick(vec!['A', 'B']));
     match PairKind::parse("Regular-Italic", "").unwrap() {
         PairKind::RegularItalic(l) => assert_eq!(l.len(), 26),
         k => panic!("{k:?}"),
@@ -179,16 +158,9 @@ fn broken_fonts_are_skipped_not_fatal() {
     header_only.resize(data.len(), 0);
     std::fs::write(d.join("zeroed.ttf"), &header_only).unwrap();
     std::fs::write(d.join("empty.otf"), b"").unwrap();
-    std::fs::write(
-        d.join("collection.ttc"),
-        b"ttcf\0\x01\0\0\0\0\0\x02\0\0\0\x10\0\0\0\x20",
-    )
-    .unwrap();
+    std::fs::write(d.join("collection.ttc"), b"ttcf\0\x01\0\0\0\0\0\x02\0\0\0\x10\0\0\0\x20").unwrap();
     std::fs::copy(&p, d.join("good.ttf")).unwrap();
-    let opts = ScanOptions {
-        progress: false,
-        ..ScanOptions::default()
-    };
+    let opts = ScanOptions { progress: false, ..ScanOptions::default() };
     let (faces, rep) = scan_faces_with(&[d.clone(), d.join("missing")], &opts);
     assert_eq!(faces.len(), 1, "{rep:?}");
     assert_eq!(faces[0].postscript, "DejaVuSans");
@@ -201,17 +173,8 @@ fn read_points(p: &Path) -> Vec<[f32; 3]> {
     let b = std::fs::read(p).unwrap();
     let end = b.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
     let head = String::from_utf8_lossy(&b[..end]);
-    assert!(
-        head.starts_with("ply\nformat binary_little_endian 1.0\n"),
-        "{head}"
-    );
-    let n: usize = head
-        .lines()
-        .find_map(|l| l.strip_prefix("element vertex "))
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap();
+    assert!(head.starts_with("ply\nformat binary_little_endian 1.0\n"), "{head}");
+    let n: usize = head.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().trim().parse().unwrap();
     let body = &b[end..];
     assert_eq!(body.len(), n * 12);
     body.chunks(12)
@@ -226,10 +189,7 @@ fn read_points(p: &Path) -> Vec<[f32; 3]> {
 fn content_pair_layout_and_ground_truth() {
     let p = need_font!();
     let d = tmp_dir("pair");
-    let opts = ScanOptions {
-        progress: false,
-        ..ScanOptions::default()
-    };
+    let opts = ScanOptions { progress: false, ..ScanOptions::default() };
     let (faces, _) = scan_faces_with(std::slice::from_ref(&p), &opts);
     assert_eq!(faces.len(), 1);
     let kind = PairKind::Content('G', 'R');
@@ -237,44 +197,23 @@ fn content_pair_layout_and_ground_truth() {
     let rep = build_pair(&faces, &kind, &d, 64, 0.99, 3).unwrap();
     let pair = d.join("G-R");
     assert_eq!(rep.pair_dir, pair);
-    for sub in [
-        "G_train",
-        "G_test",
-        "R_train",
-        "R_test",
-        "gt_G_test",
-        "gt_R_test",
-    ] {
+    for sub in ["G_train", "G_test", "R_train", "R_test", "gt_G_test", "gt_R_test"] {
         assert!(pair.join(sub).is_dir(), "{sub}");
     }
     let g = read_points(&pair.join("G_test/DejaVuSans.ply"));
     let gt_r = read_points(&pair.join("gt_R_test/DejaVuSans.ply"));
     let r = read_points(&pair.join("R_test/DejaVuSans.ply"));
     assert_eq!((g.len(), r.len()), (64, 64));
-    assert_eq!(
-        gt_r, r,
-        "ground truth of G's test shape = the same font's R"
-    );
+    assert_eq!(gt_r, r, "ground truth of G's test shape = the same font's R");
     assert_eq!(read_points(&pair.join("gt_G_test/DejaVuSans.ply")), g);
     assert!(pair.join("manifest.tsv").is_file());
     // Deterministic and rebuildable in place; all in train with fraction 0.
     let rep2 = build_pair(&faces, &kind, &d, 64, 0.0, 3).unwrap();
-    assert_eq!(
-        read_points(&pair.join("G_train/DejaVuSans.ply")),
-        g,
-        "same seed, same samples"
-    );
-    assert!(
-        !pair.join("G_test/DejaVuSans.ply").exists(),
-        "old build replaced"
-    );
+    assert_eq!(read_points(&pair.join("G_train/DejaVuSans.ply")), g, "same seed, same samples");
+    assert!(!pair.join("G_test/DejaVuSans.ply").exists(), "old build replaced");
     assert!(rep2.counts.contains(&("G_train".to_string(), 1)));
     // Nothing but the pair folder is left behind.
-    let names: Vec<_> = std::fs::read_dir(&d)
-        .unwrap()
-        .flatten()
-        .map(|e| e.file_name())
-        .collect();
+    let names: Vec<_> = std::fs::read_dir(&d).unwrap().flatten().map(|e| e.file_name()).collect();
     assert_eq!(names.len(), 1, "{names:?}");
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -282,13 +221,7 @@ fn content_pair_layout_and_ground_truth() {
 #[test]
 fn style_pair_needs_both_sides() {
     let p = need_font!();
-    let (faces, _) = scan_faces_with(
-        &[p],
-        &ScanOptions {
-            progress: false,
-            ..ScanOptions::default()
-        },
-    );
+    let (faces, _) = scan_faces_with(&[p], &ScanOptions { progress: false, ..ScanOptions::default() });
     let d = tmp_dir("style");
     let e = build_pair(&faces, &PairKind::RegularItalic(vec!['A']), &d, 16, 0.2, 0).unwrap_err();
     assert!(e.to_string().contains("Regular-Italic"), "{e}");
@@ -307,10 +240,7 @@ fn command_argument_errors() {
     assert!(e.to_string().contains("list.txt:4"), "{e}");
     let e = read_package_list(&d.join("none.txt")).unwrap_err();
     assert!(e.to_string().contains("none.txt"), "{e}");
-    let bad = FontsArgs {
-        pair: "X".into(),
-        ..FontsArgs::default()
-    };
+    let bad = FontsArgs { pair: "X".into(), ..FontsArgs::default() };
     assert!(run_fonts_command(&bad).is_err());
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -319,11 +249,8 @@ fn command_argument_errors() {
 fn slow_faces_are_skipped_by_the_time_budget() {
     let p = need_font!();
     // Checking a face takes milliseconds (load + 9 renders); a 1 us budget cannot be met.
-    let opts = ScanOptions {
-        face_timeout: std::time::Duration::from_micros(1),
-        progress: false,
-        ..ScanOptions::default()
-    };
+    let opts =
+        ScanOptions { face_timeout: std::time::Duration::from_micros(1), progress: false, ..ScanOptions::default() };
     let t = std::time::Instant::now();
     let (faces, rep) = scan_faces_with(std::slice::from_ref(&p), &opts);
     assert!(faces.is_empty(), "{rep:?}");

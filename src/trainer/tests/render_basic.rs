@@ -67,10 +67,7 @@ fn render_2d_cloud_is_a_glyph_with_y_up() {
     // Left column full height, bottom row, nothing in the top right.
     assert!(ink_in(&img, 0, 0, 40, 30) > 20, "top of the vertical bar");
     assert!(ink_in(&img, 0, 98, 40, 128) > 20, "bottom left");
-    assert!(
-        ink_in(&img, 60, 100, 128, 128) > 20,
-        "bottom bar, right part"
-    );
+    assert!(ink_in(&img, 60, 100, 128, 128) > 20, "bottom bar, right part");
     assert_eq!(ink_in(&img, 60, 0, 128, 80), 0, "top right must be blank");
     // Margins stay white.
     assert_eq!(ink_in(&img, 0, 0, 128, 2), 0);
@@ -95,11 +92,7 @@ fn render_3d_cloud_shades_by_depth() {
     let centre = ink_in(&img, 70, 70, 90, 90);
     assert!(centre > 60, "centre covered: {centre}");
     for (x, y) in [(0, 0), (150, 0), (0, 150), (150, 150)] {
-        assert_eq!(
-            ink_in(&img, x, y, x + 10, y + 10),
-            0,
-            "corner {x},{y} blank"
-        );
+        assert_eq!(ink_in(&img, x, y, x + 10, y + 10), 0, "corner {x},{y} blank");
     }
     // Near points (drawn last, at the centre) are darker and bluer than far ones would be.
     // Two blobs: one at +z (nearer the viewer after the yaw, drawn on the right), one at -z
@@ -128,13 +121,9 @@ fn render_3d_cloud_shades_by_depth() {
         [s[0] / n, s[1] / n, s[2] / n]
     };
     let (far, near) = (mean(0, 80), mean(80, 160));
-    assert!(
-        near[0] + near[1] + 100.0 < far[0] + far[1],
-        "near {near:?} far {far:?}"
-    );
+    assert!(near[0] + near[1] + 100.0 < far[0] + far[1], "near {near:?} far {far:?}");
     assert!(near[2] > near[0] + 60.0, "near is blue: {near:?}");
-    let colours: std::collections::HashSet<[u8; 3]> =
-        img.rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let colours: std::collections::HashSet<[u8; 3]> = img.rgb.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     assert!(colours.len() > 20, "depth shading gives many shades");
 }
 
@@ -142,10 +131,7 @@ fn render_3d_cloud_shades_by_depth() {
 fn render_handles_empty_and_non_finite() {
     let img = render_cloud(&[], 64);
     assert!(img.rgb.iter().all(|&b| b == 255));
-    let img = render_cloud(
-        &[[f32::NAN, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.2, 0.0]],
-        64,
-    );
+    let img = render_cloud(&[[f32::NAN, 0.0, 0.0], [0.0, 0.0, 0.0], [0.1, 0.2, 0.0]], 64);
     assert!(ink_in(&img, 0, 0, 64, 64) > 0);
 }
 
@@ -160,10 +146,7 @@ fn png_round_trip_is_atomic() {
     assert_eq!((w, h), (7, 5));
     assert_eq!(data, img.rgb);
     // Only the picture is left in the folder: no temporary file.
-    let names: Vec<_> = std::fs::read_dir(d.join("sub"))
-        .unwrap()
-        .flatten()
-        .collect();
+    let names: Vec<_> = std::fs::read_dir(d.join("sub")).unwrap().flatten().collect();
     assert_eq!(names.len(), 1);
     // Overwrite works.
     Image::new(3, 3, BLACK).save_png(&p).unwrap();
@@ -179,13 +162,7 @@ fn png_errors_name_the_file() {
     let bad = file.join("x.png"); // a folder that is a file
     let e = Image::new(2, 2, WHITE).save_png(&bad).unwrap_err();
     assert!(e.to_string().contains("x.png"), "{e}");
-    let e = Image {
-        w: 2,
-        h: 2,
-        rgb: vec![0; 5],
-    }
-    .save_png(&d.join("y.png"))
-    .unwrap_err();
+    let e = Image { w: 2, h: 2, rgb: vec![0; 5] }.save_png(&d.join("y.png")).unwrap_err();
     assert!(e.to_string().contains("y.png"), "{e}");
     std::fs::remove_dir_all(&d).unwrap();
 }
@@ -217,17 +194,13 @@ fn text_draws_digits_and_letters() {
 fn charts_are_written() {
     let d = tmp_dir("charts");
     let a: Vec<f32> = (0..200).map(|i| 1.0 / (1.0 + i as f32)).collect();
-    let b: Vec<f32> = (0..150)
-        .map(|i| 0.5 + 0.1 * (i as f32 * 0.1).sin())
-        .collect();
+    let b: Vec<f32> = (0..150).map(|i| 0.5 + 0.1 * (i as f32 * 0.1).sin()).collect();
     let p = d.join("loss.png");
     plot_curves(&[("train", &a), ("test", &b)], "AE loss", &p).unwrap();
     let (w, h, data) = read_png(&p);
     assert!(w > 300 && h > 200);
-    let coloured = data
-        .chunks(3)
-        .filter(|c| c[0] == PALETTE[0][0] && c[1] == PALETTE[0][1] && c[2] == PALETTE[0][2])
-        .count();
+    let coloured =
+        data.chunks(3).filter(|c| c[0] == PALETTE[0][0] && c[1] == PALETTE[0][1] && c[2] == PALETTE[0][2]).count();
     assert!(coloured > 100, "first series drawn in its colour");
     // Log axis, NaNs and empty series do not fail.
     let c = [1e-4f32, f32::NAN, 1.0, 10.0];
@@ -236,10 +209,7 @@ fn charts_are_written() {
     let v: Vec<f32> = (0..256).map(|i| ((i * 37) % 101) as f32).collect();
     bar_chart(&v, 64, &d.join("bars.png")).unwrap();
     let (_, _, data) = read_png(&d.join("bars.png"));
-    let hi = data
-        .chunks(3)
-        .filter(|c| c[0] == PALETTE[1][0] && c[1] == PALETTE[1][1] && c[2] == PALETTE[1][2])
-        .count();
+    let hi = data.chunks(3).filter(|c| c[0] == PALETTE[1][0] && c[1] == PALETTE[1][1] && c[2] == PALETTE[1][2]).count();
     assert!(hi > 100, "top bars highlighted");
     bar_chart(&[], 3, &d.join("empty.png")).unwrap();
     std::fs::remove_dir_all(&d).unwrap();

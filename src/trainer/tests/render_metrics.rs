@@ -8,14 +8,8 @@ use std::path::PathBuf;
 
 /// The bundled test font, else a system DejaVu Sans.
 fn test_font() -> Option<PathBuf> {
-    let bundled =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/test-fonts/DejaVuSans.ttf");
-    [
-        bundled,
-        PathBuf::from("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf"),
-    ]
-    .into_iter()
-    .find(|p| p.is_file())
+    let bundled = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../data/test-fonts/DejaVuSans.ttf");
+    [bundled, PathBuf::from("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf")].into_iter().find(|p| p.is_file())
 }
 
 #[test]
@@ -52,12 +46,7 @@ fn hull_degenerate_cases() {
     fill_convex_polygon(&mut img, 4, 4, &line);
     assert!(img[0] && img[5]);
     // Out-of-frame and non-finite input do not panic.
-    fill_convex_polygon(
-        &mut img,
-        4,
-        4,
-        &[(-10.0, -10.0), (100.0, -5.0), (50.0, 100.0)],
-    );
+    fill_convex_polygon(&mut img, 4, 4, &[(-10.0, -10.0), (100.0, -5.0), (50.0, 100.0)]);
     let _ = convex_hull(&[(f32::NAN, 0.0), (1.0, 2.0)]);
 }
 

@@ -15,6 +15,13 @@
 //!
 //! The gradient of `||x - y||` is `(x - y) / ||x - y||`, taken as 0 where the points
 //! coincide ([`crate::ops::loss::row_norm`]).
+//!
+//! Each call waits for the device a few times (it reads the per-cloud progress to know
+//! when the auction is done) and once more, with a download of both clouds, when a
+//! cloud needs the host completion. On lavapipe (a CPU; correctness platform) the GPU
+//! assignment equals [`cpu::auction_cpu`]'s bit for bit; other devices may differ in
+//! the last bit of `sqrt` and take an equally good path. Coordinates must be finite
+//! (non-finite ones are reported as an error only when the host completion runs).
 
 pub mod cpu;
 pub mod exact;
