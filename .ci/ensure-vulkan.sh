@@ -2,8 +2,11 @@
 # Makes sure a Vulkan driver is present; installs Mesa's CPU driver (lavapipe) if not.
 set -euo pipefail
 have_driver() {
-    ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json 2>/dev/null | grep -q . &&
-        ldconfig -p 2>/dev/null | grep -q libvulkan.so.1
+    # No early-exiting pipes here: with pipefail a SIGPIPE would read as "missing".
+    local libs
+    libs=$(ldconfig -p 2>/dev/null || true)
+    compgen -G "/usr/share/vulkan/icd.d/*.json" >/dev/null || compgen -G "/etc/vulkan/icd.d/*.json" >/dev/null || return 1
+    [[ "$libs" == *libvulkan.so.1* ]]
 }
 if have_driver; then
     exit 0

@@ -73,7 +73,8 @@ pub fn check_gradient(
     tol_rel: f64,
 ) {
     device();
-    let data: Vec<Vec<f32>> = shapes.iter().enumerate().map(|(i, s)| randn(s.iter().product(), seed + i as u64)).collect();
+    let data: Vec<Vec<f32>> =
+        shapes.iter().enumerate().map(|(i, s)| randn(s.iter().product(), seed + i as u64)).collect();
     let params: Vec<Tensor> = data.iter().zip(shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
     let out = gpu_f(&params).unwrap();
     let w = randn(out.numel(), seed + 100);

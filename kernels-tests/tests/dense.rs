@@ -7,9 +7,7 @@
 
 use kernels_tests::*;
 use logan_engine::nn::{BatchNorm, Param};
-use logan_engine::ops::elementwise::{
-    binary_raw, dropout_keep_cpu, unary_raw, Bcast, Binary, Unary,
-};
+use logan_engine::ops::elementwise::{binary_raw, dropout_keep_cpu, unary_raw, Bcast, Binary, Unary};
 use logan_engine::ops::matmul::matmul_cpu;
 use logan_engine::ops::reduce::{argmax_mid, gather_mid, max_mid_cpu, scatter_mid, sum_mid_cpu};
 use logan_engine::optim::{adam_cpu, Adam, AdamConfig};
@@ -72,30 +70,18 @@ fn unary_every_code_matches_cpu() {
             // Recip and rsqrt are only defined away from 0 (and rsqrt for x > 0): feed them
             // |x| + 0.1 (and sign-preserving for recip).
             let input: Vec<f32> = match op {
-                Unary::Recip => x
-                    .iter()
-                    .map(|&v| if v < 0.0 { v - 0.1 } else { v + 0.1 })
-                    .collect(),
+                Unary::Recip => x.iter().map(|&v| if v < 0.0 { v - 0.1 } else { v + 0.1 }).collect(),
                 Unary::Rsqrt => x.iter().map(|&v| v.abs() + 0.1).collect(),
                 _ => x.clone(),
             };
-            let it = if input == x {
-                xt.clone()
-            } else {
-                t(&input, &[n])
-            };
+            let it = if input == x { xt.clone() } else { t(&input, &[n]) };
             let got = v(&unary_raw(&it, op, a, b).unwrap());
             let want: Vec<f32> = input.iter().map(|&e| op.cpu(e, a, b)).collect();
             // Tolerance: exact for relu/abs/square/step/sign/fill (IEEE-exact operations);
             // abs 1e-7 + rel 1e-6 for affine (the GPU may fuse a*v+b); abs 1e-6 + rel 1e-5
             // for sigmoid/sqrt/recip/safe recip/rsqrt (Vulkan allows a few ulp).
             let (abs, rel) = match op {
-                Unary::Relu
-                | Unary::Abs
-                | Unary::Square
-                | Unary::Step
-                | Unary::Sign
-                | Unary::Fill => (0.0, 0.0),
+                Unary::Relu | Unary::Abs | Unary::Square | Unary::Step | Unary::Sign | Unary::Fill => (0.0, 0.0),
                 Unary::Affine => (1e-7, 1e-6),
                 _ => (1e-6, 1e-5),
             };
@@ -109,10 +95,7 @@ fn safe_recip_is_zero_at_zero_and_sqrt_clamps() {
     let _g = shared();
     let x = t(&[0.0, -0.0, 2.0, -4.0], &[4]);
     // Tolerance: exact (0 at 0; 1/2 and -1/4 are exact in f32).
-    assert_eq!(
-        v(&unary_raw(&x, Unary::SafeRecip, 0.0, 0.0).unwrap()),
-        vec![0.0, 0.0, 0.5, -0.25]
-    );
+    assert_eq!(v(&unary_raw(&x, Unary::SafeRecip, 0.0, 0.0).unwrap()), vec![0.0, 0.0, 0.5, -0.25]);
     // sqrt of a negative is sqrt(max(x, 0)) = 0, not NaN.
     assert_eq!(v(&ops::sqrt(&x).unwrap()), vec![0.0, 0.0, 2f32.sqrt(), 0.0]);
 }
@@ -126,62 +109,14 @@ fn public_unary_wrappers_match_cpu() {
     let (xt, pt) = (t(&x, &[n]), t(&pos, &[n]));
     // Tolerance: exact for relu/abs/square, abs 1e-6 + rel 1e-5 for the others.
     let cases: Vec<(&str, Tensor, Vec<f32>, f32, f32)> = vec![
-        (
-            "relu",
-            ops::relu(&xt).unwrap(),
-            x.iter().map(|v| v.max(0.0)).collect(),
-            0.0,
-            0.0,
-        ),
-        (
-            "abs",
-            ops::abs(&xt).unwrap(),
-            x.iter().map(|v| v.abs()).collect(),
-            0.0,
-            0.0,
-        ),
-        (
-            "square",
-            ops::square(&xt).unwrap(),
-            x.iter().map(|v| v * v).collect(),
-            0.0,
-            0.0,
-        ),
-        (
-            "sigmoid",
-            ops::sigmoid(&xt).unwrap(),
-            x.iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect(),
-            1e-6,
-            1e-5,
-        ),
-        (
-            "sqrt",
-            ops::sqrt(&pt).unwrap(),
-            pos.iter().map(|v| v.sqrt()).collect(),
-            1e-6,
-            1e-5,
-        ),
-        (
-            "rsqrt",
-            ops::rsqrt(&pt).unwrap(),
-            pos.iter().map(|v| 1.0 / v.sqrt()).collect(),
-            1e-6,
-            1e-5,
-        ),
-        (
-            "affine",
-            ops::affine(&xt, -2.5, 0.75).unwrap(),
-            x.iter().map(|v| -2.5 * v + 0.75).collect(),
-            1e-7,
-            1e-6,
-        ),
-        (
-            "scale",
-            ops::scale(&xt, 3.0).unwrap(),
-            x.iter().map(|v| 3.0 * v).collect(),
-            1e-7,
-            1e-6,
-        ),
+        ("relu", ops::relu(&xt).unwrap(), x.iter().map(|v| v.max(0.0)).collect(), 0.0, 0.0),
+        ("abs", ops::abs(&xt).unwrap(), x.iter().map(|v| v.abs()).collect(), 0.0, 0.0),
+        ("square", ops::square(&xt).unwrap(), x.iter().map(|v| v * v).collect(), 0.0, 0.0),
+        ("sigmoid", ops::sigmoid(&xt).unwrap(), x.iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect(), 1e-6, 1e-5),
+        ("sqrt", ops::sqrt(&pt).unwrap(), pos.iter().map(|v| v.sqrt()).collect(), 1e-6, 1e-5),
+        ("rsqrt", ops::rsqrt(&pt).unwrap(), pos.iter().map(|v| 1.0 / v.sqrt()).collect(), 1e-6, 1e-5),
+        ("affine", ops::affine(&xt, -2.5, 0.75).unwrap(), x.iter().map(|v| -2.5 * v + 0.75).collect(), 1e-7, 1e-6),
+        ("scale", ops::scale(&xt, 3.0).unwrap(), x.iter().map(|v| 3.0 * v).collect(), 1e-7, 1e-6),
     ];
     for (name, got, want, abs, rel) in cases {
         assert_close(name, &v(&got), &want, abs, rel);
@@ -223,17 +158,7 @@ fn binary_cpu(op: Binary, a: f32, b: f32) -> f32 {
 #[test]
 fn binary_every_op_and_broadcast_matches_cpu() {
     let _g = shared();
-    let shapes = [
-        (1, 1),
-        (1, 7),
-        (3, 1),
-        (3, 7),
-        (33, 3),
-        (257, 2),
-        (2, 300),
-        (0, 5),
-        (4, 0),
-    ];
+    let shapes = [(1, 1), (1, 7), (3, 1), (3, 7), (33, 3), (257, 2), (2, 300), (0, 5), (4, 0)];
     for (si, &(r, c)) in shapes.iter().enumerate() {
         let x = randn(r * c, 20 + si as u64);
         for bc in [Bcast::Same, Bcast::Row, Bcast::Col, Bcast::Scalar] {
@@ -245,11 +170,7 @@ fn binary_every_op_and_broadcast_matches_cpu() {
             };
             // y away from 0 so division is well conditioned.
             let y = away_from_zero(&randn(ylen, 40 + si as u64), 0.25);
-            let yshape: Vec<usize> = if bc == Bcast::Same {
-                vec![r, c]
-            } else {
-                vec![ylen]
-            };
+            let yshape: Vec<usize> = if bc == Bcast::Same { vec![r, c] } else { vec![ylen] };
             let (xt, yt) = (t(&x, &[r, c]), t(&y, &yshape));
             for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div] {
                 let got = v(&binary_raw(&xt, &yt, op, bc).unwrap());
@@ -279,59 +200,22 @@ fn public_binary_wrappers_match_cpu() {
     let y = away_from_zero(&randn(r * c, 2), 0.25);
     let row = away_from_zero(&randn(c, 3), 0.25);
     let col = away_from_zero(&randn(r, 4), 0.25);
-    let (xt, yt, rt, ct, st) = (
-        t(&x, &[r, c]),
-        t(&y, &[r, c]),
-        t(&row, &[c]),
-        t(&col, &[r]),
-        t(&[1.5], &[1]),
-    );
-    let same =
-        |f: fn(f32, f32) -> f32| -> Vec<f32> { x.iter().zip(&y).map(|(&a, &b)| f(a, b)).collect() };
-    let rowf =
-        |f: fn(f32, f32) -> f32| -> Vec<f32> { (0..r * c).map(|i| f(x[i], row[i % c])).collect() };
-    let colf =
-        |f: fn(f32, f32) -> f32| -> Vec<f32> { (0..r * c).map(|i| f(x[i], col[i / c])).collect() };
+    let (xt, yt, rt, ct, st) = (t(&x, &[r, c]), t(&y, &[r, c]), t(&row, &[c]), t(&col, &[r]), t(&[1.5], &[1]));
+    let same = |f: fn(f32, f32) -> f32| -> Vec<f32> { x.iter().zip(&y).map(|(&a, &b)| f(a, b)).collect() };
+    let rowf = |f: fn(f32, f32) -> f32| -> Vec<f32> { (0..r * c).map(|i| f(x[i], row[i % c])).collect() };
+    let colf = |f: fn(f32, f32) -> f32| -> Vec<f32> { (0..r * c).map(|i| f(x[i], col[i / c])).collect() };
     let cases: Vec<(&str, Tensor, Vec<f32>)> = vec![
         ("add", ops::add(&xt, &yt).unwrap(), same(|a, b| a + b)),
         ("sub", ops::sub(&xt, &yt).unwrap(), same(|a, b| a - b)),
         ("mul", ops::mul(&xt, &yt).unwrap(), same(|a, b| a * b)),
         ("div", ops::div(&xt, &yt).unwrap(), same(|a, b| a / b)),
-        (
-            "add scalar",
-            ops::add(&xt, &st).unwrap(),
-            x.iter().map(|a| a + 1.5).collect(),
-        ),
-        (
-            "div scalar",
-            ops::div(&xt, &st).unwrap(),
-            x.iter().map(|a| a / 1.5).collect(),
-        ),
-        (
-            "add_row",
-            ops::add_row(&xt, &rt).unwrap(),
-            rowf(|a, b| a + b),
-        ),
-        (
-            "sub_row",
-            ops::sub_row(&xt, &rt).unwrap(),
-            rowf(|a, b| a - b),
-        ),
-        (
-            "mul_row",
-            ops::mul_row(&xt, &rt).unwrap(),
-            rowf(|a, b| a * b),
-        ),
-        (
-            "mul_col",
-            ops::mul_col(&xt, &ct).unwrap(),
-            colf(|a, b| a * b),
-        ),
-        (
-            "sub_col",
-            ops::sub_col(&xt, &ct).unwrap(),
-            colf(|a, b| a - b),
-        ),
+        ("add scalar", ops::add(&xt, &st).unwrap(), x.iter().map(|a| a + 1.5).collect()),
+        ("div scalar", ops::div(&xt, &st).unwrap(), x.iter().map(|a| a / 1.5).collect()),
+        ("add_row", ops::add_row(&xt, &rt).unwrap(), rowf(|a, b| a + b)),
+        ("sub_row", ops::sub_row(&xt, &rt).unwrap(), rowf(|a, b| a - b)),
+        ("mul_row", ops::mul_row(&xt, &rt).unwrap(), rowf(|a, b| a * b)),
+        ("mul_col", ops::mul_col(&xt, &ct).unwrap(), colf(|a, b| a * b)),
+        ("sub_col", ops::sub_col(&xt, &ct).unwrap(), colf(|a, b| a - b)),
     ];
     for (name, got, want) in cases {
         // Tolerance: rel 1e-6 (exact but for division).
@@ -374,19 +258,9 @@ fn sum_mid_matches_cpu_including_chunked_and_empty() {
         assert_eq!(got.shape(), &[a, i], "sum_mid [{a},{k},{i}] shape");
         let got = v(&got);
         let (abs, rel) = sum_tol(k);
-        assert_close(
-            &format!("sum_mid [{a},{k},{i}]"),
-            &got,
-            &sum_mid_cpu(&x, a, k, i),
-            abs,
-            rel,
-        );
+        assert_close(&format!("sum_mid [{a},{k},{i}]"), &got, &sum_mid_cpu(&x, a, k, i), abs, rel);
         // The summation order is fixed: a second run is bit-identical.
-        assert_eq!(
-            got,
-            v(&ops::sum_mid(&xt, a, k, i).unwrap()),
-            "sum_mid [{a},{k},{i}] deterministic"
-        );
+        assert_eq!(got, v(&ops::sum_mid(&xt, a, k, i).unwrap()), "sum_mid [{a},{k},{i}] deterministic");
         if k == 0 {
             assert!(got.iter().all(|&s| s == 0.0), "K = 0 sums to zeros");
         }
@@ -396,18 +270,7 @@ fn sum_mid_matches_cpu_including_chunked_and_empty() {
 #[test]
 fn sum_rows_cols_all_and_means_match_cpu() {
     let _g = shared();
-    for (si, &(r, c)) in [
-        (1, 1),
-        (3, 7),
-        (257, 3),
-        (5000, 1),
-        (1, 5000),
-        (33, 300),
-        (0, 4),
-        (4, 0),
-    ]
-    .iter()
-    .enumerate()
+    for (si, &(r, c)) in [(1, 1), (3, 7), (257, 3), (5000, 1), (1, 5000), (33, 300), (0, 4), (4, 0)].iter().enumerate()
     {
         let x = randn(r * c, 80 + si as u64);
         let xt = t(&x, &[r, c]);
@@ -425,30 +288,12 @@ fn sum_rows_cols_all_and_means_match_cpu() {
         assert_close(&format!("sum_cols [{r},{c}]"), &v(&sc), &cols_want, ac, rc);
         let sa = ops::sum_all(&xt).unwrap();
         assert_eq!(sa.shape(), &[1]);
-        assert_close(
-            &format!("sum_all [{r},{c}]"),
-            &v(&sa),
-            &[all_want as f32],
-            aa,
-            ra,
-        );
+        assert_close(&format!("sum_all [{r},{c}]"), &v(&sa), &[all_want as f32], aa, ra);
         if r > 0 && c > 0 {
             let mr: Vec<f32> = rows_want.iter().map(|s| s / r as f32).collect();
-            assert_close(
-                &format!("mean_rows [{r},{c}]"),
-                &v(&ops::mean_rows(&xt).unwrap()),
-                &mr,
-                ar,
-                rr,
-            );
+            assert_close(&format!("mean_rows [{r},{c}]"), &v(&ops::mean_rows(&xt).unwrap()), &mr, ar, rr);
             let ma = (all_want / (r * c) as f64) as f32;
-            assert_close(
-                &format!("mean_all [{r},{c}]"),
-                &v(&ops::mean_all(&xt).unwrap()),
-                &[ma],
-                aa,
-                ra,
-            );
+            assert_close(&format!("mean_all [{r},{c}]"), &v(&ops::mean_all(&xt).unwrap()), &[ma], aa, ra);
         }
     }
 }
@@ -456,23 +301,11 @@ fn sum_rows_cols_all_and_means_match_cpu() {
 #[test]
 fn expand_mid_and_repeat_rows_match_cpu() {
     let _g = shared();
-    for (si, &(a, k, i)) in [
-        (1, 1, 1),
-        (3, 7, 5),
-        (2, 257, 3),
-        (1, 300, 1),
-        (33, 3, 1),
-        (2, 0, 3),
-    ]
-    .iter()
-    .enumerate()
-    {
+    for (si, &(a, k, i)) in [(1, 1, 1), (3, 7, 5), (2, 257, 3), (1, 300, 1), (33, 3, 1), (2, 0, 3)].iter().enumerate() {
         let x = randn(a * i, 90 + si as u64);
         let got = ops::expand_mid(&t(&x, &[a, i]), a, k, i).unwrap();
         assert_eq!(got.shape(), &[a, k, i]);
-        let want: Vec<f32> = (0..a * k * i)
-            .map(|tt| x[(tt / (k * i)) * i + tt % i])
-            .collect();
+        let want: Vec<f32> = (0..a * k * i).map(|tt| x[(tt / (k * i)) * i + tt % i]).collect();
         // Tolerance: exact (a copy).
         assert_eq!(v(&got), want, "expand_mid [{a},{k},{i}]");
     }
@@ -488,57 +321,33 @@ fn argmax_and_max_mid_pick_the_first_maximum() {
     let mut r = rng(7);
     for &(a, k, i) in &[(1, 1, 1), (3, 7, 5), (2, 257, 3), (1, 300, 1), (5, 33, 7)] {
         // Values from {0, 1, 2, 3}: ties for the maximum are everywhere.
-        let x: Vec<f32> = (0..a * k * i)
-            .map(|_| r.random_range(0..4) as f32)
-            .collect();
+        let x: Vec<f32> = (0..a * k * i).map(|_| r.random_range(0..4) as f32).collect();
         let xt = t(&x, &[a * k * i]);
         let (want_v, want_i) = max_mid_cpu(&x, a, k, i);
         // Tolerance: exact.
-        assert_eq!(
-            argmax_mid(&xt, a, k, i).unwrap().to_vec_u32().unwrap(),
-            want_i,
-            "argmax [{a},{k},{i}]"
-        );
+        assert_eq!(argmax_mid(&xt, a, k, i).unwrap().to_vec_u32().unwrap(), want_i, "argmax [{a},{k},{i}]");
         let (vals, idx) = ops::max_mid(&xt, a, k, i).unwrap();
         assert_eq!(v(&vals), want_v, "max_mid values [{a},{k},{i}]");
-        assert_eq!(
-            idx.to_vec_u32().unwrap(),
-            want_i,
-            "max_mid idx [{a},{k},{i}]"
-        );
+        assert_eq!(idx.to_vec_u32().unwrap(), want_i, "max_mid idx [{a},{k},{i}]");
     }
     // All equal: index 0 everywhere; negative values.
     let x = vec![-2.0f32; 3 * 9 * 2];
-    assert_eq!(
-        argmax_mid(&t(&x, &[54]), 3, 9, 2)
-            .unwrap()
-            .to_vec_u32()
-            .unwrap(),
-        vec![0; 6]
-    );
+    assert_eq!(argmax_mid(&t(&x, &[54]), 3, 9, 2).unwrap().to_vec_u32().unwrap(), vec![0; 6]);
     // An empty axis has no maximum: an error, not a panic.
-    assert!(matches!(
-        argmax_mid(&t(&[], &[0]), 2, 0, 3),
-        Err(EngineError::Shape { .. })
-    ));
+    assert!(matches!(argmax_mid(&t(&[], &[0]), 2, 0, 3), Err(EngineError::Shape { .. })));
 }
 
 #[test]
 fn gather_and_scatter_mid_match_cpu() {
     let _g = shared();
     let mut r = rng(8);
-    for (si, &(a, k, i)) in [(1, 1, 1), (3, 7, 5), (2, 257, 3), (1, 300, 1), (33, 2, 9)]
-        .iter()
-        .enumerate()
-    {
+    for (si, &(a, k, i)) in [(1, 1, 1), (3, 7, 5), (2, 257, 3), (1, 300, 1), (33, 2, 9)].iter().enumerate() {
         let x = randn(a * k * i, 100 + si as u64);
         let idx: Vec<u32> = (0..a * i).map(|_| r.random_range(0..k as u32)).collect();
         let it = Tensor::from_u32(&idx, &[a, i]).unwrap();
         let g = gather_mid(&t(&x, &[a, k, i]), &it, a, k, i).unwrap();
         assert_eq!(g.shape(), &[a, i]);
-        let want: Vec<f32> = (0..a * i)
-            .map(|s| x[((s / i) * k + idx[s] as usize) * i + s % i])
-            .collect();
+        let want: Vec<f32> = (0..a * i).map(|s| x[((s / i) * k + idx[s] as usize) * i + s % i]).collect();
         // Tolerance: exact (copies).
         assert_eq!(v(&g), want, "gather_mid [{a},{k},{i}]");
         let y = randn(a * i, 200 + si as u64);
@@ -570,17 +379,8 @@ fn dot_tol(k: usize) -> (f32, f32) {
 #[test]
 fn matmul_all_transposes_match_cpu() {
     let _g = shared();
-    let shapes = [
-        (1, 1, 1),
-        (3, 7, 5),
-        (33, 3, 257),
-        (1, 300, 7),
-        (37, 33, 3),
-        (65, 2, 31),
-        (5, 4, 0),
-        (0, 4, 3),
-        (4, 0, 3),
-    ];
+    let shapes =
+        [(1, 1, 1), (3, 7, 5), (33, 3, 257), (1, 300, 7), (37, 33, 3), (65, 2, 31), (5, 4, 0), (0, 4, 3), (4, 0, 3)];
     for (si, &(m, n, k)) in shapes.iter().enumerate() {
         let a = randn(m * k, 300 + si as u64);
         let b = randn(k * n, 400 + si as u64);
@@ -592,13 +392,7 @@ fn matmul_all_transposes_match_cpu() {
             let want = matmul_cpu(&a, &b, None, m, n, k, ta, tb, false);
             let (abs, rel) = dot_tol(k);
             let got = v(&c);
-            assert_close(
-                &format!("matmul m={m} n={n} k={k} ta={ta} tb={tb}"),
-                &got,
-                &want,
-                abs,
-                rel,
-            );
+            assert_close(&format!("matmul m={m} n={n} k={k} ta={ta} tb={tb}"), &got, &want, abs, rel);
             if k == 0 {
                 assert!(got.iter().all(|&e| e == 0.0), "K = 0 gives zeros");
             }
@@ -609,10 +403,7 @@ fn matmul_all_transposes_match_cpu() {
 #[test]
 fn linear_with_bias_and_relu_matches_cpu() {
     let _g = shared();
-    for (si, &(m, n, k)) in [(1, 1, 1), (3, 7, 5), (33, 3, 257), (6, 300, 4), (7, 5, 0)]
-        .iter()
-        .enumerate()
-    {
+    for (si, &(m, n, k)) in [(1, 1, 1), (3, 7, 5), (33, 3, 257), (6, 300, 4), (7, 5, 0)].iter().enumerate() {
         let x = randn(m * k, 500 + si as u64);
         let w = randn(k * n, 600 + si as u64);
         let b = randn(n, 700 + si as u64);
@@ -621,18 +412,10 @@ fn linear_with_bias_and_relu_matches_cpu() {
             let want = matmul_cpu(&x, &w, Some(&b), m, n, k, false, false, relu);
             let (abs, rel) = dot_tol(k);
             let got = v(&y);
-            assert_close(
-                &format!("linear m={m} n={n} k={k} relu={relu}"),
-                &got,
-                &want,
-                abs,
-                rel,
-            );
+            assert_close(&format!("linear m={m} n={n} k={k} relu={relu}"), &got, &want, abs, rel);
             if k == 0 {
                 // K = 0: the bias alone (through the ReLU when asked).
-                let bias: Vec<f32> = (0..m * n)
-                    .map(|e| if relu { b[e % n].max(0.0) } else { b[e % n] })
-                    .collect();
+                let bias: Vec<f32> = (0..m * n).map(|e| if relu { b[e % n].max(0.0) } else { b[e % n] }).collect();
                 assert_eq!(got, bias, "linear K = 0 is the bias");
             }
         }
@@ -645,19 +428,14 @@ fn linear_with_bias_and_relu_matches_cpu() {
 #[test]
 fn slice_pad_concat_cols_match_cpu() {
     let _g = shared();
-    for (si, &(r, c)) in [(1, 1), (3, 7), (257, 3), (2, 300), (0, 4)]
-        .iter()
-        .enumerate()
-    {
+    for (si, &(r, c)) in [(1, 1), (3, 7), (257, 3), (2, 300), (0, 4)].iter().enumerate() {
         let x = randn(r * c, 800 + si as u64);
         let xt = t(&x, &[r, c]);
         // Tolerance: exact (copies).
         for (start, len) in [(0, c), (0, c / 2), (c / 3, c - c / 3), (c, 0)] {
             let s = ops::slice_cols(&xt, start, len).unwrap();
             assert_eq!(s.shape(), &[r, len]);
-            let want: Vec<f32> = (0..r)
-                .flat_map(|i| x[i * c + start..i * c + start + len].to_vec())
-                .collect();
+            let want: Vec<f32> = (0..r).flat_map(|i| x[i * c + start..i * c + start + len].to_vec()).collect();
             assert_eq!(v(&s), want, "slice_cols [{r},{c}] {start}+{len}");
         }
         for (start, total) in [(0, c), (2, c + 5), (1, c + 1)] {
@@ -665,16 +443,14 @@ fn slice_pad_concat_cols_match_cpu() {
             assert_eq!(p.shape(), &[r, total]);
             let mut want = vec![0f32; r * total];
             for i in 0..r {
-                want[i * total + start..i * total + start + c]
-                    .copy_from_slice(&x[i * c..(i + 1) * c]);
+                want[i * total + start..i * total + start + c].copy_from_slice(&x[i * c..(i + 1) * c]);
             }
             assert_eq!(v(&p), want, "pad_cols [{r},{c}] at {start} of {total}");
         }
         let y = randn(r * 2, 900 + si as u64);
         let z = randn(r * 5, 950 + si as u64);
         let e: Vec<f32> = Vec::new();
-        let cat =
-            ops::concat_cols(&[&xt, &t(&y, &[r, 2]), &t(&e, &[r, 0]), &t(&z, &[r, 5])]).unwrap();
+        let cat = ops::concat_cols(&[&xt, &t(&y, &[r, 2]), &t(&e, &[r, 0]), &t(&z, &[r, 5])]).unwrap();
         assert_eq!(cat.shape(), &[r, c + 7]);
         let want: Vec<f32> = (0..r)
             .flat_map(|i| {
@@ -724,20 +500,10 @@ fn dropout_keeps_about_one_minus_p() {
         let kept = got.iter().filter(|&&g| g != 0.0).count() as f64 / n as f64;
         // Tolerance: 5 standard deviations of a binomial proportion.
         let sd = ((p * (1.0 - p)) as f64 / n as f64).sqrt();
-        assert!(
-            (kept - (1.0 - p as f64)).abs() < 5.0 * sd,
-            "p={p}: kept {kept}, want {} +- {}",
-            1.0 - p,
-            5.0 * sd
-        );
+        assert!((kept - (1.0 - p as f64)).abs() < 5.0 * sd, "p={p}: kept {kept}, want {} +- {}", 1.0 - p, 5.0 * sd);
         // The mask depends on the seed.
         let other = v(&ops::dropout(&ones, p, seed + 1).unwrap());
-        assert_ne!(
-            got,
-            other,
-            "p={p}: seeds {seed} and {} give the same mask",
-            seed + 1
-        );
+        assert_ne!(got, other, "p={p}: seeds {seed} and {} give the same mask", seed + 1);
     }
     assert!(ops::dropout(&ones, 1.0, 0).is_err(), "p = 1 is rejected");
     assert!(ops::dropout(&ones, -0.1, 0).is_err(), "p < 0 is rejected");
@@ -759,16 +525,12 @@ fn bn_train_cpu(
     let mut var = vec![0f64; c];
     for j in 0..c {
         mean[j] = (0..r).map(|i| x[i * c + j] as f64).sum::<f64>() / r as f64;
-        var[j] = (0..r)
-            .map(|i| (x[i * c + j] as f64 - mean[j]).powi(2))
-            .sum::<f64>()
-            / r as f64;
+        var[j] = (0..r).map(|i| (x[i * c + j] as f64 - mean[j]).powi(2)).sum::<f64>() / r as f64;
     }
     let y = (0..r * c)
         .map(|e| {
             let j = e % c;
-            ((x[e] as f64 - mean[j]) / (var[j] + eps).sqrt() * gamma[j] as f64 + beta[j] as f64)
-                as f32
+            ((x[e] as f64 - mean[j]) / (var[j] + eps).sqrt() * gamma[j] as f64 + beta[j] as f64) as f32
         })
         .collect();
     (y, mean, var)
@@ -786,10 +548,7 @@ fn batch_norm(c: usize, seed: u64) -> (BatchNorm, Vec<f32>, Vec<f32>) {
 #[test]
 fn batch_norm_train_and_running_stats_match_cpu() {
     let _g = shared();
-    for (si, &(r, c)) in [(7, 3), (33, 5), (1, 4), (2, 1), (257, 2)]
-        .iter()
-        .enumerate()
-    {
+    for (si, &(r, c)) in [(7, 3), (33, 5), (1, 4), (2, 1), (257, 2)].iter().enumerate() {
         let (bn, gamma, beta) = batch_norm(c, 1100 + si as u64);
         let (eps, m) = (bn.eps as f64, bn.momentum as f64);
         assert_eq!(bn.eps, 1e-5);
@@ -806,13 +565,7 @@ fn batch_norm_train_and_running_stats_match_cpu() {
             let (want, mean, var) = bn_train_cpu(&x, r, c, &gamma, &beta, eps);
             // Tolerance: abs 1e-4 + rel 1e-4 (f32 statistics; with r = 1 the variance is 0
             // and 1/sqrt(eps) amplifies rounding of x - mean, which is exactly 0 here).
-            assert_close(
-                &format!("batch norm train [{r},{c}] step {step}"),
-                &v(&y),
-                &want,
-                1e-4,
-                1e-4,
-            );
+            assert_close(&format!("batch norm train [{r},{c}] step {step}"), &v(&y), &want, 1e-4, 1e-4);
             // Running stats: (1 - m) * old + m * batch, the variance unbiased (r / (r - 1)).
             let unbiased = r as f64 / (r.max(2) - 1) as f64;
             for j in 0..c {
@@ -820,30 +573,13 @@ fn batch_norm_train_and_running_stats_match_cpu() {
                 rv[j] = (1.0 - m) * rv[j] + m * var[j] * unbiased;
             }
             // Tolerance: abs 1e-6 + rel 1e-5.
-            assert_close_f64(
-                &format!("running mean [{r},{c}] step {step}"),
-                &v(&bn.running_mean),
-                &rm,
-                1e-6,
-                1e-5,
-            );
-            assert_close_f64(
-                &format!("running var [{r},{c}] step {step}"),
-                &v(&bn.running_var),
-                &rv,
-                1e-6,
-                1e-5,
-            );
+            assert_close_f64(&format!("running mean [{r},{c}] step {step}"), &v(&bn.running_mean), &rm, 1e-6, 1e-5);
+            assert_close_f64(&format!("running var [{r},{c}] step {step}"), &v(&bn.running_var), &rv, 1e-6, 1e-5);
         }
         // forward_train without update leaves the running stats alone.
         let before = (v(&bn.running_mean), v(&bn.running_var));
-        bn.forward_train(&t(&randn(r * c, 1300), &[r, c]), false)
-            .unwrap();
-        assert_eq!(
-            (v(&bn.running_mean), v(&bn.running_var)),
-            before,
-            "no update"
-        );
+        bn.forward_train(&t(&randn(r * c, 1300), &[r, c]), false).unwrap();
+        assert_eq!((v(&bn.running_mean), v(&bn.running_var)), before, "no update");
         // Inference mode: the running statistics.
         let x = randn(r * c, 1400 + si as u64);
         let y = v(&bn.forward(&t(&x, &[r, c]), false).unwrap());
@@ -864,79 +600,38 @@ fn batch_norm_train_and_running_stats_match_cpu() {
 #[test]
 fn adam_matches_cpu_over_three_steps() {
     let _g = shared();
-    let cfg = AdamConfig {
-        lr: 1e-2,
-        ..AdamConfig::default()
-    };
+    let cfg = AdamConfig { lr: 1e-2, ..AdamConfig::default() };
     let sizes = [1usize, 7, 300];
-    let init: Vec<Vec<f32>> = sizes
-        .iter()
-        .enumerate()
-        .map(|(i, &n)| randn(n, 1500 + i as u64))
-        .collect();
+    let init: Vec<Vec<f32>> = sizes.iter().enumerate().map(|(i, &n)| randn(n, 1500 + i as u64)).collect();
     let params: Vec<Param> = init
         .iter()
         .enumerate()
-        .map(|(i, d)| Param {
-            name: format!("p{i}"),
-            tensor: Tensor::param(d, &[d.len()]).unwrap(),
-        })
+        .map(|(i, d)| Param { name: format!("p{i}"), tensor: Tensor::param(d, &[d.len()]).unwrap() })
         .collect();
     let mut adam = Adam::new(params.clone(), cfg).unwrap();
     let mut cpu_p = init.clone();
     let mut cpu_m: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
     let mut cpu_v = cpu_m.clone();
     for step in 1..=3u64 {
-        let grads: Vec<Vec<f32>> = sizes
-            .iter()
-            .enumerate()
-            .map(|(i, &n)| randn(n, 1600 + 10 * step + i as u64))
-            .collect();
+        let grads: Vec<Vec<f32>> =
+            sizes.iter().enumerate().map(|(i, &n)| randn(n, 1600 + 10 * step + i as u64)).collect();
         let gt: Vec<Tensor> = grads.iter().map(|g| t(g, &[g.len()])).collect();
         adam.step(&gt).unwrap();
         for i in 0..sizes.len() {
-            adam_cpu(
-                &mut cpu_p[i],
-                &grads[i],
-                &mut cpu_m[i],
-                &mut cpu_v[i],
-                cfg,
-                step,
-            );
+            adam_cpu(&mut cpu_p[i], &grads[i], &mut cpu_m[i], &mut cpu_v[i], cfg, step);
         }
         for i in 0..sizes.len() {
             // Tolerance: abs 1e-6 + rel 1e-5 (f32 kernel vs the f64 reference; each step
             // moves a parameter by about lr = 1e-2).
-            assert_close(
-                &format!("adam p{i} step {step}"),
-                &v(&params[i].tensor),
-                &cpu_p[i],
-                1e-6,
-                1e-5,
-            );
-            assert_close(
-                &format!("adam m{i} step {step}"),
-                &v(&adam.m[i]),
-                &cpu_m[i],
-                1e-7,
-                1e-5,
-            );
-            assert_close(
-                &format!("adam v{i} step {step}"),
-                &v(&adam.v[i]),
-                &cpu_v[i],
-                1e-9,
-                1e-5,
-            );
+            assert_close(&format!("adam p{i} step {step}"), &v(&params[i].tensor), &cpu_p[i], 1e-6, 1e-5);
+            assert_close(&format!("adam m{i} step {step}"), &v(&adam.m[i]), &cpu_m[i], 1e-7, 1e-5);
+            assert_close(&format!("adam v{i} step {step}"), &v(&adam.v[i]), &cpu_v[i], 1e-9, 1e-5);
         }
     }
     assert_eq!(adam.step, 3);
     // Wrong gradient count or shape: an error.
     assert!(adam.step(&[t(&[0.0], &[1])]).is_err());
-    let wrong: Vec<Tensor> = sizes
-        .iter()
-        .map(|&n| t(&vec![0.0; n + 1], &[n + 1]))
-        .collect();
+    let wrong: Vec<Tensor> = sizes.iter().map(|&n| t(&vec![0.0; n + 1], &[n + 1])).collect();
     assert!(adam.step(&wrong).is_err());
 }
 
@@ -951,45 +646,16 @@ fn l1_mse_and_row_norm_match_cpu() {
         let b = randn(r * c, 1800 + si as u64);
         let (at, bt) = (t(&a, &[r, c]), t(&b, &[r, c]));
         let n = (r * c) as f64;
-        let l1: f64 = a
-            .iter()
-            .zip(&b)
-            .map(|(&x, &y)| (x as f64 - y as f64).abs())
-            .sum::<f64>()
-            / n;
-        let mse: f64 = a
-            .iter()
-            .zip(&b)
-            .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
-            .sum::<f64>()
-            / n;
+        let l1: f64 = a.iter().zip(&b).map(|(&x, &y)| (x as f64 - y as f64).abs()).sum::<f64>() / n;
+        let mse: f64 = a.iter().zip(&b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / n;
         // Tolerance: abs 1e-6 + rel 1e-5.
-        assert_close_f64(
-            &format!("l1_loss [{r},{c}]"),
-            &v(&ops::l1_loss(&at, &bt).unwrap()),
-            &[l1],
-            1e-6,
-            1e-5,
-        );
-        assert_close_f64(
-            &format!("mse_loss [{r},{c}]"),
-            &v(&ops::mse_loss(&at, &bt).unwrap()),
-            &[mse],
-            1e-6,
-            1e-5,
-        );
+        assert_close_f64(&format!("l1_loss [{r},{c}]"), &v(&ops::l1_loss(&at, &bt).unwrap()), &[l1], 1e-6, 1e-5);
+        assert_close_f64(&format!("mse_loss [{r},{c}]"), &v(&ops::mse_loss(&at, &bt).unwrap()), &[mse], 1e-6, 1e-5);
         // row_norm with the first row zeroed.
         let mut x = a.clone();
         x[..c].fill(0.0);
-        let norms: Vec<f64> = (0..r)
-            .map(|i| {
-                x[i * c..(i + 1) * c]
-                    .iter()
-                    .map(|&e| (e as f64).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            })
-            .collect();
+        let norms: Vec<f64> =
+            (0..r).map(|i| x[i * c..(i + 1) * c].iter().map(|&e| (e as f64).powi(2)).sum::<f64>().sqrt()).collect();
         let xp = Tensor::param(&x, &[r, c]).unwrap();
         let nt = ops::row_norm(&xp).unwrap();
         assert_eq!(nt.shape(), &[r]);
@@ -997,15 +663,8 @@ fn l1_mse_and_row_norm_match_cpu() {
         assert_close_f64(&format!("row_norm [{r},{c}]"), &v(&nt), &norms, 1e-6, 1e-5);
         // Its gradient x / ||x|| is 0 (not NaN) on the zero row.
         let g = v(&logan_engine::grad(&ops::sum_all(&nt).unwrap(), &[&xp], false).unwrap()[0]);
-        let want: Vec<f64> = (0..r * c)
-            .map(|e| {
-                if norms[e / c] == 0.0 {
-                    0.0
-                } else {
-                    x[e] as f64 / norms[e / c]
-                }
-            })
-            .collect();
+        let want: Vec<f64> =
+            (0..r * c).map(|e| if norms[e / c] == 0.0 { 0.0 } else { x[e] as f64 / norms[e / c] }).collect();
         assert_close_f64(&format!("row_norm grad [{r},{c}]"), &g, &want, 1e-6, 1e-5);
     }
 }
@@ -1013,15 +672,7 @@ fn l1_mse_and_row_norm_match_cpu() {
 // ---------------------------------------------------------------------------------
 // Buffer pool, limits and errors
 
-fn training_step(
-    w1: &Tensor,
-    b1: &Tensor,
-    w2: &Tensor,
-    b2: &Tensor,
-    adam: &mut Adam,
-    x: &Tensor,
-    y: &Tensor,
-) -> f32 {
+fn training_step(w1: &Tensor, b1: &Tensor, w2: &Tensor, b2: &Tensor, adam: &mut Adam, x: &Tensor, y: &Tensor) -> f32 {
     let h = ops::linear(x, w1, b1, true).unwrap();
     let out = ops::linear(&h, w2, b2, false).unwrap();
     let loss = ops::l1_loss(&out, y).unwrap();
@@ -1033,21 +684,12 @@ fn training_step(
 #[test]
 fn buffer_pool_reuses_buffers_across_steps() {
     let _g = exclusive();
-    let (w1, b1) = (
-        Tensor::param(&randn(12, 1), &[3, 4]).unwrap(),
-        Tensor::param(&randn(4, 2), &[4]).unwrap(),
-    );
-    let (w2, b2) = (
-        Tensor::param(&randn(8, 3), &[4, 2]).unwrap(),
-        Tensor::param(&randn(2, 4), &[2]).unwrap(),
-    );
+    let (w1, b1) = (Tensor::param(&randn(12, 1), &[3, 4]).unwrap(), Tensor::param(&randn(4, 2), &[4]).unwrap());
+    let (w2, b2) = (Tensor::param(&randn(8, 3), &[4, 2]).unwrap(), Tensor::param(&randn(2, 4), &[2]).unwrap());
     let params = [&w1, &b1, &w2, &b2]
         .iter()
         .enumerate()
-        .map(|(i, p)| Param {
-            name: format!("p{i}"),
-            tensor: (*p).clone(),
-        })
+        .map(|(i, p)| Param { name: format!("p{i}"), tensor: (*p).clone() })
         .collect();
     let mut adam = Adam::new(params, AdamConfig::default()).unwrap();
     let x = t(&randn(15, 5), &[5, 3]);
@@ -1060,14 +702,8 @@ fn buffer_pool_reuses_buffers_across_steps() {
         created.push(gpu().unwrap().stats().buffers_created);
     }
     assert!(losses.iter().all(|l| l.is_finite()));
-    assert_eq!(
-        created[1], created[0],
-        "buffers created in step 2: {created:?}"
-    );
-    assert_eq!(
-        created[2], created[0],
-        "buffers created in step 3: {created:?}"
-    );
+    assert_eq!(created[1], created[0], "buffers created in step 2: {created:?}");
+    assert_eq!(created[2], created[0], "buffers created in step 3: {created:?}");
 }
 
 #[test]
@@ -1076,20 +712,14 @@ fn too_large_tensors_are_an_error_naming_the_tensor() {
     let limit = gpu().unwrap().max_binding();
     let n = (limit / 4) as usize + 1;
     match Tensor::empty(&[n], DType::F32, "huge_activation") {
-        Err(EngineError::TooLarge {
-            tensor,
-            bytes,
-            limit: l,
-        }) => {
+        Err(EngineError::TooLarge { tensor, bytes, limit: l }) => {
             assert_eq!(tensor, "huge_activation");
             assert_eq!(bytes, n as u64 * 4);
             assert_eq!(l, limit);
         }
         other => panic!("expected TooLarge, got {other:?}"),
     }
-    let msg = Tensor::empty(&[n], DType::F32, "huge_activation")
-        .unwrap_err()
-        .to_string();
+    let msg = Tensor::empty(&[n], DType::F32, "huge_activation").unwrap_err().to_string();
     assert!(msg.contains("huge_activation"), "{msg}");
     // An op whose output is too large fails the same way, naming its output.
     let x = t(&[1.0, 2.0], &[1, 2]);
@@ -1116,50 +746,23 @@ fn shape_mismatches_are_errors_not_panics() {
     is_shape(ops::add_row(&r4, &r4), "add_row on a vector");
     is_shape(ops::matmul(&a, &a, false, false), "matmul [2,3] x [2,3]");
     is_shape(ops::matmul(&a, &r4, false, false), "matmul with a vector");
-    is_shape(
-        ops::linear(&a, &t(&randn(12, 4), &[3, 4]), &t(&[0.0; 3], &[3]), false),
-        "linear bias 3 for 4 outputs",
-    );
+    is_shape(ops::linear(&a, &t(&randn(12, 4), &[3, 4]), &t(&[0.0; 3], &[3]), false), "linear bias 3 for 4 outputs");
     is_shape(ops::sum_mid(&a, 2, 2, 2), "sum_mid of 6 values as [2,2,2]");
-    is_shape(
-        ops::expand_mid(&a, 2, 3, 2),
-        "expand_mid of 6 values as [2,1,2]",
-    );
+    is_shape(ops::expand_mid(&a, 2, 3, 2), "expand_mid of 6 values as [2,1,2]");
     is_shape(ops::sum_rows(&r4), "sum_rows of a vector");
     is_shape(ops::slice_cols(&a, 2, 2), "slice_cols past the end");
     is_shape(ops::pad_cols(&a, 1, 3), "pad_cols past the end");
     is_shape(ops::concat_cols(&[&a, &b]), "concat_cols with 2 and 3 rows");
     is_shape(ops::concat_cols(&[]), "concat_cols of nothing");
     is_shape(a.reshape(&[4, 2]), "reshape 6 values as [4,2]");
-    is_shape(
-        Tensor::from_f32(&[1.0, 2.0], &[3]),
-        "from_f32 with 2 values for [3]",
-    );
-    is_shape(
-        ops::relu(&Tensor::from_u32(&[1, 2], &[2]).unwrap()),
-        "relu of a u32 tensor",
-    );
-    assert!(
-        matches!(a.item(), Err(EngineError::Shape { .. })),
-        "item of [2,3]"
-    );
-    assert!(
-        matches!(a.write_f32(&[0.0; 5]), Err(EngineError::Shape { .. })),
-        "write_f32 with 5 values for 6"
-    );
+    is_shape(Tensor::from_f32(&[1.0, 2.0], &[3]), "from_f32 with 2 values for [3]");
+    is_shape(ops::relu(&Tensor::from_u32(&[1, 2], &[2]).unwrap()), "relu of a u32 tensor");
+    assert!(matches!(a.item(), Err(EngineError::Shape { .. })), "item of [2,3]");
+    assert!(matches!(a.write_f32(&[0.0; 5]), Err(EngineError::Shape { .. })), "write_f32 with 5 values for 6");
     let p = Tensor::param(&randn(6, 5), &[2, 3]).unwrap();
     let y = ops::square(&p).unwrap();
-    assert!(
-        matches!(
-            logan_engine::grad(&y, &[&p], false),
-            Err(EngineError::Shape { .. })
-        ),
-        "grad of a non-scalar"
-    );
-    assert!(
-        matches!(ops::max_mid(&a, 1, 4, 1), Err(EngineError::Shape { .. })),
-        "max_mid of 6 values as [1,4,1]"
-    );
+    assert!(matches!(logan_engine::grad(&y, &[&p], false), Err(EngineError::Shape { .. })), "grad of a non-scalar");
+    assert!(matches!(ops::max_mid(&a, 1, 4, 1), Err(EngineError::Shape { .. })), "max_mid of 6 values as [1,4,1]");
     // Nothing above left a device error behind.
     gpu().unwrap().sync().unwrap();
 }

@@ -5,8 +5,8 @@
 //! `... -- --ignored --nocapture` runs the timing/gap measurements at n = 1024..4096.
 
 use logan_engine::ops::emd::cpu::{
-    auction_cost, auction_cpu, auction_cpu_with_stats, eps_schedule, greedy_fill, is_bijection,
-    round, start_phase, AuctionParams, AuctionState, NONE,
+    auction_cost, auction_cpu, auction_cpu_with_stats, eps_schedule, greedy_fill, is_bijection, round, start_phase,
+    AuctionParams, AuctionState, NONE,
 };
 use logan_engine::ops::emd::exact::exact_assignment;
 use rand::rngs::StdRng;
@@ -16,15 +16,7 @@ use std::time::Instant;
 type Cloud = Vec<[f32; 3]>;
 
 fn uniform(n: usize, rng: &mut StdRng) -> Cloud {
-    (0..n)
-        .map(|_| {
-            [
-                rng.random::<f32>() - 0.5,
-                rng.random::<f32>() - 0.5,
-                rng.random::<f32>() - 0.5,
-            ]
-        })
-        .collect()
+    (0..n).map(|_| [rng.random::<f32>() - 0.5, rng.random::<f32>() - 0.5, rng.random::<f32>() - 0.5]).collect()
 }
 
 /// Points around `centers`, Gaussian-ish (sum of uniforms) with spread `sigma`; each
@@ -45,9 +37,7 @@ fn clustered(n: usize, centers: &[[f32; 3]], sigma: f32, rng: &mut StdRng) -> Cl
 
 /// n points drawn with replacement from `pool` (many exact duplicates).
 fn duplicated(n: usize, pool: &[[f32; 3]], rng: &mut StdRng) -> Cloud {
-    (0..n)
-        .map(|_| pool[rng.random_range(0..pool.len())])
-        .collect()
+    (0..n).map(|_| pool[rng.random_range(0..pool.len())]).collect()
 }
 
 fn dist(p: &[f32; 3], q: &[f32; 3]) -> f64 {
@@ -82,21 +72,11 @@ fn exact_is_bijection(assign: &[usize], n: usize) -> bool {
 fn check_auction(name: &str, a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) {
     let n = a.len();
     let (assign, opt) = exact_assignment(a, b);
-    assert!(
-        exact_is_bijection(&assign, n),
-        "{name}: exact not a bijection"
-    );
+    assert!(exact_is_bijection(&assign, n), "{name}: exact not a bijection");
     let (r, st) = auction_cpu_with_stats(a, b, params);
-    assert!(
-        is_bijection(&r.assign, n),
-        "{name}: auction not a bijection"
-    );
+    assert!(is_bijection(&r.assign, n), "{name}: auction not a bijection");
     assert!((r.cost - auction_cost(a, b, &r.assign)).abs() < 1e-9);
-    assert!(
-        r.cost >= opt - 1e-6 * (1.0 + opt),
-        "{name}: auction {} below exact optimum {opt}",
-        r.cost
-    );
+    assert!(r.cost >= opt - 1e-6 * (1.0 + opt), "{name}: auction {} below exact optimum {opt}", r.cost);
     assert_eq!(r.converged, st.fallback_assigned == 0);
     if params == AuctionParams::exhaustive() {
         assert!(r.converged, "{name}: exhaustive run did not converge");
@@ -105,11 +85,7 @@ fn check_auction(name: &str, a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionPara
     assert!(st.phase_rounds.iter().all(|&k| k <= params.max_rounds));
     if r.converged {
         let bound = n as f64 * params.eps_final as f64;
-        assert!(
-            r.cost - opt <= bound + 1e-5 * opt,
-            "{name}: gap {} above n*eps_final {bound}",
-            r.cost - opt
-        );
+        assert!(r.cost - opt <= bound + 1e-5 * opt, "{name}: gap {} above n*eps_final {bound}", r.cost - opt);
     }
     let rel = (r.cost - opt) / opt.max(1e-12);
     println!(
@@ -132,10 +108,7 @@ fn exact_matches_brute_force_small() {
             let (a, b) = if t % 3 == 2 {
                 // duplicates
                 let pool = uniform(2, &mut rng);
-                (
-                    duplicated(n, &pool, &mut rng),
-                    duplicated(n, &pool, &mut rng),
-                )
+                (duplicated(n, &pool, &mut rng), duplicated(n, &pool, &mut rng))
             } else {
                 (uniform(n, &mut rng), uniform(n, &mut rng))
             };
@@ -144,10 +117,7 @@ fn exact_matches_brute_force_small() {
             let direct: f64 = (0..n).map(|i| dist(&a[i], &b[assign[i]])).sum();
             assert!((direct - cost).abs() < 1e-12);
             let bf = brute_force(&a, &b);
-            assert!(
-                (cost - bf).abs() <= 1e-9 * (1.0 + bf),
-                "n={n}: exact {cost} vs brute force {bf}"
-            );
+            assert!((cost - bf).abs() <= 1e-9 * (1.0 + bf), "n={n}: exact {cost} vs brute force {bf}");
         }
     }
 }
@@ -264,10 +234,7 @@ fn auction_round_limit_repairs() {
     let b = uniform(256, &mut rng);
     let (_, opt) = exact_assignment(&a, &b);
     for cap in [0u32, 1, 3, 20] {
-        let p = AuctionParams {
-            max_rounds: cap,
-            ..AuctionParams::default()
-        };
+        let p = AuctionParams { max_rounds: cap, ..AuctionParams::default() };
         let (r, st) = auction_cpu_with_stats(&a, &b, p);
         assert!(!r.converged && st.fallback_assigned > 0, "cap {cap}");
         assert!(is_bijection(&r.assign, 256));
@@ -322,16 +289,8 @@ fn measure() {
         let pb = uniform(n / 8, &mut rng);
         let cases: Vec<(&str, Cloud, Cloud)> = vec![
             ("uniform", uniform(n, &mut rng), uniform(n, &mut rng)),
-            (
-                "clustered",
-                clustered(n, &centers, 0.01, &mut rng),
-                clustered(n, &centers, 0.01, &mut rng),
-            ),
-            (
-                "duplicated",
-                duplicated(n, &pa, &mut rng),
-                duplicated(n, &pb, &mut rng),
-            ),
+            ("clustered", clustered(n, &centers, 0.01, &mut rng), clustered(n, &centers, 0.01, &mut rng)),
+            ("duplicated", duplicated(n, &pa, &mut rng), duplicated(n, &pb, &mut rng)),
         ];
         for (name, a, b) in &cases {
             let t = Instant::now();

@@ -63,9 +63,7 @@ fn critic64(p: &[Vec<f64>], x: &[f64]) -> (Vec<f64>, Vec<f64>) {
             y[s * H + j] = (z[s * H + j] - mean) * inv * gamma[j] + beta[j];
         }
     }
-    let out = (0..B)
-        .map(|s| b2[0] + (0..H).map(|j| y[s * H + j].max(0.0) * w2[j]).sum::<f64>())
-        .collect();
+    let out = (0..B).map(|s| b2[0] + (0..H).map(|j| y[s * H + j].max(0.0) * w2[j]).sum::<f64>()).collect();
     (out, y)
 }
 
@@ -87,15 +85,7 @@ fn grad_x64(p: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
         let inv = 1.0 / (var + EPS).sqrt();
         let xn: Vec<f64> = (0..B).map(|s| (z[s * H + j] - mean) * inv).collect();
         // d sum(F) / d out_s = 1; through FC2 and the ReLU, then gamma.
-        let dxn: Vec<f64> = (0..B)
-            .map(|s| {
-                if y[s * H + j] > 0.0 {
-                    w2[j] * gamma[j]
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let dxn: Vec<f64> = (0..B).map(|s| if y[s * H + j] > 0.0 { w2[j] * gamma[j] } else { 0.0 }).collect();
         let sum_d: f64 = dxn.iter().sum();
         let sum_dx: f64 = dxn.iter().zip(&xn).map(|(d, v)| d * v).sum();
         for s in 0..B {
@@ -115,10 +105,7 @@ fn grad_x64(p: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
 /// The penalty in f64.
 fn penalty64(p: &[Vec<f64>], x: &[f64]) -> f64 {
     let g = grad_x64(p, x);
-    (0..B)
-        .map(|s| ((0..I).map(|k| g[s * I + k].powi(2)).sum::<f64>().sqrt() - 1.0).powi(2))
-        .sum::<f64>()
-        / B as f64
+    (0..B).map(|s| ((0..I).map(|k| g[s * I + k].powi(2)).sum::<f64>().sqrt() - 1.0).powi(2)).sum::<f64>() / B as f64
 }
 
 /// Gradients with respect to (every parameter, x).
@@ -157,10 +144,7 @@ fn cpu_reference_backprop_matches_finite_differences() {
     let (_, numeric) = fd(&|p, x| critic64(p, x).0.iter().sum(), &p, &x, 1e-6);
     for (i, (m, n)) in manual.iter().zip(&numeric).enumerate() {
         // Tolerance: 1e-7 absolute (f64 central differences with h = 1e-6).
-        assert!(
-            (m - n).abs() < 1e-7,
-            "d sum(F) / d x[{i}]: manual {m}, FD {n}"
-        );
+        assert!((m - n).abs() < 1e-7, "d sum(F) / d x[{i}]: manual {m}, FD {n}");
     }
 }
 
@@ -173,24 +157,13 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     // FD needs the ReLU inputs away from its kink at this seed.
     let (_, y) = critic64(&p64, &x64);
     let margin = y.iter().fold(f64::INFINITY, |m, v| m.min(v.abs()));
-    assert!(
-        margin > 1e-1,
-        "a ReLU input is {margin} from 0 at seed {SEED}: pick another seed"
-    );
+    assert!(margin > 1e-1, "a ReLU input is {margin} from 0 at seed {SEED}: pick another seed");
     let active = y.iter().filter(|&&v| v > 0.0).count();
-    assert!(
-        active > 0 && active < y.len(),
-        "the ReLU should be partly active ({active} of {})",
-        y.len()
-    );
+    assert!(active > 0 && active < y.len(), "the ReLU should be partly active ({active} of {})", y.len());
 
     // GPU: the critic on tracked parameters, xhat a tracked leaf.
     let shapes: [Vec<usize>; 6] = [vec![I, H], vec![H], vec![H], vec![H], vec![H, 1], vec![1]];
-    let params: Vec<Tensor> = pd
-        .iter()
-        .zip(&shapes)
-        .map(|(d, s)| Tensor::param(d, s).unwrap())
-        .collect();
+    let params: Vec<Tensor> = pd.iter().zip(&shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
     let xhat = Tensor::param(&xd, &[B, I]).unwrap();
     let mut bn = BatchNorm::new("critic.bn", H).unwrap();
     assert_eq!(bn.eps as f64, EPS);
@@ -211,27 +184,12 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     // The forward pieces first: outputs, d sum(F) / d xhat, the penalty.
     // Tolerance: abs 1e-5 + rel 1e-4.
     let (out64, _) = critic64(&p64, &x64);
-    assert_close_f64(
-        "critic outputs",
-        &out.to_vec_f32().unwrap(),
-        &out64,
-        1e-5,
-        1e-4,
-    );
+    assert_close_f64("critic outputs", &out.to_vec_f32().unwrap(), &out64, 1e-5, 1e-4);
     let g64 = grad_x64(&p64, &x64);
-    assert_close_f64(
-        "d sum(F) / d xhat",
-        &g.to_vec_f32().unwrap(),
-        &g64,
-        1e-5,
-        1e-4,
-    );
+    assert_close_f64("d sum(F) / d xhat", &g.to_vec_f32().unwrap(), &g64, 1e-5, 1e-4);
     let pen64 = penalty64(&p64, &x64);
     assert_close_f64("penalty", &[p.item().unwrap()], &[pen64], 1e-5, 1e-4);
-    assert!(
-        pen64 > 1e-2,
-        "a penalty this small ({pen64}) would make the check weak"
-    );
+    assert!(pen64 > 1e-2, "a penalty this small ({pen64}) would make the check weak");
 
     // dP / d every weight (and d xhat) against central differences of the f64 penalty.
     // Tolerance: abs 5e-6 + rel 5e-4 (two f32 backward passes through batch norm; FD
@@ -242,36 +200,23 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     for (k, name) in NAMES.iter().enumerate() {
         let got = grads[k].to_vec_f32().unwrap();
         let (ea, er) = max_errors_f64(&got, &num_p[k]);
-        report.push(format!(
-            "{name}: max abs err {ea:.2e}, max rel err {er:.2e}"
-        ));
+        report.push(format!("{name}: max abs err {ea:.2e}, max rel err {er:.2e}"));
         assert_close_f64(&format!("dP/d {name}"), &got, &num_p[k], 5e-6, 5e-4);
     }
     let got = grads[6].to_vec_f32().unwrap();
     let (ea, er) = max_errors_f64(&got, &num_x);
     report.push(format!("xhat: max abs err {ea:.2e}, max rel err {er:.2e}"));
     assert_close_f64("dP/d xhat", &got, &num_x, 5e-6, 5e-4);
-    eprintln!(
-        "gradient penalty: P = {pen64:.6}, margin {margin:.3}\n  {}",
-        report.join("\n  ")
-    );
+    eprintln!("gradient penalty: P = {pen64:.6}, margin {margin:.3}\n  {}", report.join("\n  "));
 
     // The gradient must carry signal: the weights that shape d F / d xhat (w1, gamma, w2)
     // get nonzero gradients. b1 (removed by batch norm's centring), beta (it only moves
     // the ReLU inputs, and the ReLU mask is locally constant) and b2 (a constant shift
     // of F) get exactly none, and the GPU must agree (checked above with abs 5e-6).
     for k in [0, 2, 4] {
-        assert!(
-            num_p[k].iter().any(|v| v.abs() > 1e-3),
-            "{}: FD gradient is all ~0",
-            NAMES[k]
-        );
+        assert!(num_p[k].iter().any(|v| v.abs() > 1e-3), "{}: FD gradient is all ~0", NAMES[k]);
     }
     for k in [1, 3, 5] {
-        assert!(
-            num_p[k].iter().all(|v| v.abs() < 1e-6),
-            "{}: FD gradient should vanish",
-            NAMES[k]
-        );
+        assert!(num_p[k].iter().all(|v| v.abs() < 1e-6), "{}: FD gradient should vanish", NAMES[k]);
     }
 }

@@ -60,15 +60,7 @@ fn bn64(x: &[f64], r: usize, c: usize, gamma: &[f64], beta: &[f64], eps: f64) ->
 }
 
 fn row_norms(x: &[f64], r: usize, c: usize) -> Vec<f64> {
-    (0..r)
-        .map(|i| {
-            x[i * c..(i + 1) * c]
-                .iter()
-                .map(|e| e * e)
-                .sum::<f64>()
-                .sqrt()
-        })
-        .collect()
+    (0..r).map(|i| x[i * c..(i + 1) * c].iter().map(|e| e * e).sum::<f64>().sqrt()).collect()
 }
 
 fn map(x: &[f64], f: impl Fn(f64) -> f64) -> Vec<f64> {
@@ -90,75 +82,29 @@ fn kinkless(n: usize, seed: u64) -> Vec<f32> {
 fn grad_relu() {
     let s = vec![vec![3, 7]];
     let d = vec![kinkless(21, 1)];
-    check_gradient_data(
-        "relu",
-        &s,
-        &d,
-        1,
-        &|p| ops::relu(&p[0]),
-        &|x| map(&x[0], |v| v.max(0.0)),
-        1e-4,
-        ABS,
-        REL,
-    );
+    check_gradient_data("relu", &s, &d, 1, &|p| ops::relu(&p[0]), &|x| map(&x[0], |v| v.max(0.0)), 1e-4, ABS, REL);
 }
 
 #[test]
 fn grad_sigmoid() {
-    check_gradient(
-        "sigmoid",
-        &[vec![3, 7]],
-        2,
-        &|p| ops::sigmoid(&p[0]),
-        &|x| map(&x[0], sig),
-        ABS,
-        REL,
-    );
+    check_gradient("sigmoid", &[vec![3, 7]], 2, &|p| ops::sigmoid(&p[0]), &|x| map(&x[0], sig), ABS, REL);
 }
 
 #[test]
 fn grad_abs() {
     let d = vec![kinkless(33, 3)];
-    check_gradient_data(
-        "abs",
-        &[vec![33]],
-        &d,
-        3,
-        &|p| ops::abs(&p[0]),
-        &|x| map(&x[0], f64::abs),
-        1e-4,
-        ABS,
-        REL,
-    );
+    check_gradient_data("abs", &[vec![33]], &d, 3, &|p| ops::abs(&p[0]), &|x| map(&x[0], f64::abs), 1e-4, ABS, REL);
 }
 
 #[test]
 fn grad_square() {
-    check_gradient(
-        "square",
-        &[vec![4, 5]],
-        4,
-        &|p| ops::square(&p[0]),
-        &|x| map(&x[0], |v| v * v),
-        ABS,
-        REL,
-    );
+    check_gradient("square", &[vec![4, 5]], 4, &|p| ops::square(&p[0]), &|x| map(&x[0], |v| v * v), ABS, REL);
 }
 
 #[test]
 fn grad_sqrt() {
     let d = vec![positive(20, 5)];
-    check_gradient_data(
-        "sqrt",
-        &[vec![20]],
-        &d,
-        5,
-        &|p| ops::sqrt(&p[0]),
-        &|x| map(&x[0], f64::sqrt),
-        1e-4,
-        ABS,
-        REL,
-    );
+    check_gradient_data("sqrt", &[vec![20]], &d, 5, &|p| ops::sqrt(&p[0]), &|x| map(&x[0], f64::sqrt), 1e-4, ABS, REL);
 }
 
 #[test]
@@ -188,15 +134,7 @@ fn grad_affine_and_scale() {
         ABS,
         REL,
     );
-    check_gradient(
-        "scale",
-        &[vec![7]],
-        8,
-        &|p| ops::scale(&p[0], 2.5),
-        &|x| map(&x[0], |v| 2.5 * v),
-        ABS,
-        REL,
-    );
+    check_gradient("scale", &[vec![7]], 8, &|p| ops::scale(&p[0], 2.5), &|x| map(&x[0], |v| 2.5 * v), ABS, REL);
 }
 
 #[test]
@@ -261,10 +199,7 @@ fn grad_binary_every_broadcast() {
         };
         for ys in yshapes {
             let yn: usize = ys.iter().product();
-            let d = vec![
-                randn(r * c, 20 + i as u64),
-                away_from_zero(&randn(yn, 40 + i as u64), 0.5),
-            ];
+            let d = vec![randn(r * c, 20 + i as u64), away_from_zero(&randn(yn, 40 + i as u64), 0.5)];
             check_gradient_data(
                 &format!("{name} y{ys:?}"),
                 &[vec![r, c], ys],
@@ -283,33 +218,15 @@ fn grad_binary_every_broadcast() {
 #[test]
 fn grad_binary_same_tensor_twice() {
     // x * x and x + x: both inputs are one tensor, so their gradients add.
-    check_gradient(
-        "x * x",
-        &[vec![5]],
-        70,
-        &|p| ops::mul(&p[0], &p[0]),
-        &|x| map(&x[0], |v| v * v),
-        ABS,
-        REL,
-    );
-    check_gradient(
-        "x + x",
-        &[vec![5]],
-        71,
-        &|p| ops::add(&p[0], &p[0]),
-        &|x| map(&x[0], |v| 2.0 * v),
-        ABS,
-        REL,
-    );
+    check_gradient("x * x", &[vec![5]], 70, &|p| ops::mul(&p[0], &p[0]), &|x| map(&x[0], |v| v * v), ABS, REL);
+    check_gradient("x + x", &[vec![5]], 71, &|p| ops::add(&p[0], &p[0]), &|x| map(&x[0], |v| 2.0 * v), ABS, REL);
 }
 
 // ---------------------------------------------------------------------------------
 // Reductions
 
 fn sum_mid64(x: &[f64], a: usize, k: usize, i: usize) -> Vec<f64> {
-    (0..a * i)
-        .map(|s| (0..k).map(|kk| x[((s / i) * k + kk) * i + s % i]).sum())
-        .collect()
+    (0..a * i).map(|s| (0..k).map(|kk| x[((s / i) * k + kk) * i + s % i]).sum()).collect()
 }
 
 #[test]
@@ -326,33 +243,9 @@ fn grad_sum_mid_rows_cols_all_means() {
         );
     }
     let (r, c) = (3, 5);
-    check_gradient(
-        "sum_rows",
-        &[vec![r, c]],
-        84,
-        &|p| ops::sum_rows(&p[0]),
-        &|x| sum_mid64(&x[0], 1, r, c),
-        ABS,
-        REL,
-    );
-    check_gradient(
-        "sum_cols",
-        &[vec![r, c]],
-        85,
-        &|p| ops::sum_cols(&p[0]),
-        &|x| sum_mid64(&x[0], r, c, 1),
-        ABS,
-        REL,
-    );
-    check_gradient(
-        "sum_all",
-        &[vec![r, c]],
-        86,
-        &|p| ops::sum_all(&p[0]),
-        &|x| vec![x[0].iter().sum()],
-        ABS,
-        REL,
-    );
+    check_gradient("sum_rows", &[vec![r, c]], 84, &|p| ops::sum_rows(&p[0]), &|x| sum_mid64(&x[0], 1, r, c), ABS, REL);
+    check_gradient("sum_cols", &[vec![r, c]], 85, &|p| ops::sum_cols(&p[0]), &|x| sum_mid64(&x[0], r, c, 1), ABS, REL);
+    check_gradient("sum_all", &[vec![r, c]], 86, &|p| ops::sum_all(&p[0]), &|x| vec![x[0].iter().sum()], ABS, REL);
     check_gradient(
         "mean_rows",
         &[vec![r, c]],
@@ -381,23 +274,11 @@ fn grad_expand_mid_and_repeat_rows() {
         &[vec![a, i]],
         90,
         &|p| ops::expand_mid(&p[0], a, k, i),
-        &|x| {
-            (0..a * k * i)
-                .map(|t| x[0][(t / (k * i)) * i + t % i])
-                .collect()
-        },
+        &|x| (0..a * k * i).map(|t| x[0][(t / (k * i)) * i + t % i]).collect(),
         ABS,
         REL,
     );
-    check_gradient(
-        "repeat_rows",
-        &[vec![5]],
-        91,
-        &|p| ops::repeat_rows(&p[0], 3),
-        &|x| x[0].repeat(3),
-        ABS,
-        REL,
-    );
+    check_gradient("repeat_rows", &[vec![5]], 91, &|p| ops::repeat_rows(&p[0], 3), &|x| x[0].repeat(3), ABS, REL);
 }
 
 #[test]
@@ -417,11 +298,7 @@ fn grad_max_mid_values() {
         &|p| Ok(ops::max_mid(&p[0], a, k, i)?.0),
         &|x| {
             (0..a * i)
-                .map(|s| {
-                    (0..k)
-                        .map(|kk| x[0][((s / i) * k + kk) * i + s % i])
-                        .fold(f64::NEG_INFINITY, f64::max)
-                })
+                .map(|s| (0..k).map(|kk| x[0][((s / i) * k + kk) * i + s % i]).fold(f64::NEG_INFINITY, f64::max))
                 .collect()
         },
         1e-4,
@@ -442,11 +319,7 @@ fn grad_gather_and_scatter_mid() {
         &[vec![a, k, i]],
         94,
         &|p| gather_mid(&p[0], &it, a, k, i),
-        &|x| {
-            (0..a * i)
-                .map(|s| x[0][((s / i) * k + idx2[s] as usize) * i + s % i])
-                .collect()
-        },
+        &|x| (0..a * i).map(|s| x[0][((s / i) * k + idx2[s] as usize) * i + s % i]).collect(),
         ABS,
         REL,
     );
@@ -478,10 +351,7 @@ fn grad_gather_and_scatter_mid() {
 #[test]
 fn grad_matmul_all_transposes() {
     let (m, n, k) = (3, 4, 5);
-    for (c, (ta, tb)) in [(false, false), (true, false), (false, true), (true, true)]
-        .into_iter()
-        .enumerate()
-    {
+    for (c, (ta, tb)) in [(false, false), (true, false), (false, true), (true, true)].into_iter().enumerate() {
         let sa = if ta { vec![k, m] } else { vec![m, k] };
         let sb = if tb { vec![n, k] } else { vec![k, n] };
         check_gradient(
@@ -512,15 +382,8 @@ fn grad_linear_with_and_without_relu() {
         false,
         false,
     );
-    let margin = z
-        .iter()
-        .enumerate()
-        .map(|(e, v)| (v + b[e % n] as f64).abs())
-        .fold(f64::INFINITY, f64::min);
-    assert!(
-        margin > 1e-2,
-        "pre-activation within {margin} of 0: pick another seed"
-    );
+    let margin = z.iter().enumerate().map(|(e, v)| (v + b[e % n] as f64).abs()).fold(f64::INFINITY, f64::min);
+    assert!(margin > 1e-2, "pre-activation within {margin} of 0: pick another seed");
     for relu in [false, true] {
         check_gradient_data(
             &format!("linear relu={relu}"),
@@ -530,10 +393,7 @@ fn grad_linear_with_and_without_relu() {
             &|p| ops::linear(&p[0], &p[1], &p[2], relu),
             &|p| {
                 let z = mm(&p[0], &p[1], m, n, k, false, false);
-                (0..m * n)
-                    .map(|e| z[e] + p[2][e % n])
-                    .map(|v| if relu { v.max(0.0) } else { v })
-                    .collect()
+                (0..m * n).map(|e| z[e] + p[2][e % n]).map(|v| if relu { v.max(0.0) } else { v }).collect()
             },
             1e-4,
             ABS,
@@ -553,11 +413,7 @@ fn grad_slice_pad_concat_cols() {
         &[vec![r, c]],
         120,
         &|p| ops::slice_cols(&p[0], 1, 3),
-        &|x| {
-            (0..r)
-                .flat_map(|i| x[0][i * c + 1..i * c + 4].to_vec())
-                .collect()
-        },
+        &|x| (0..r).flat_map(|i| x[0][i * c + 1..i * c + 4].to_vec()).collect(),
         ABS,
         REL,
     );
@@ -602,11 +458,7 @@ fn grad_slice_pad_concat_cols() {
         &[vec![r, 2]],
         123,
         &|p| ops::concat_cols(&[&p[0], &p[0]]),
-        &|x| {
-            (0..r)
-                .flat_map(|i| [&x[0][i * 2..i * 2 + 2], &x[0][i * 2..i * 2 + 2]].concat())
-                .collect()
-        },
+        &|x| (0..r).flat_map(|i| [&x[0][i * 2..i * 2 + 2], &x[0][i * 2..i * 2 + 2]].concat()).collect(),
         ABS,
         REL,
     );
@@ -623,13 +475,7 @@ fn grad_dropout() {
         &|x| {
             x[0].iter()
                 .enumerate()
-                .map(|(i, &v)| {
-                    if dropout_keep_cpu(seed, i as u32, p) {
-                        v / (1.0 - p as f64)
-                    } else {
-                        0.0
-                    }
-                })
+                .map(|(i, &v)| if dropout_keep_cpu(seed, i as u32, p) { v / (1.0 - p as f64) } else { 0.0 })
                 .collect()
         },
         ABS,
@@ -640,11 +486,7 @@ fn grad_dropout() {
 #[test]
 fn grad_batch_norm_train() {
     let (r, c) = (6, 3);
-    let x: Vec<f32> = randn(r * c, 140)
-        .iter()
-        .enumerate()
-        .map(|(e, v)| 2.0 * v + (e % c) as f32)
-        .collect();
+    let x: Vec<f32> = randn(r * c, 140).iter().enumerate().map(|(e, v)| 2.0 * v + (e % c) as f32).collect();
     let gamma: Vec<f32> = randn(c, 141).iter().map(|g| 1.0 + 0.5 * g).collect();
     let beta = randn(c, 142);
     check_gradient_data(
@@ -677,15 +519,7 @@ fn grad_l1_and_mse_loss() {
         &[a.clone(), b.clone()],
         152,
         &|p| ops::l1_loss(&p[0], &p[1]),
-        &|p| {
-            vec![
-                p[0].iter()
-                    .zip(&p[1])
-                    .map(|(x, y)| (x - y).abs())
-                    .sum::<f64>()
-                    / n as f64,
-            ]
-        },
+        &|p| vec![p[0].iter().zip(&p[1]).map(|(x, y)| (x - y).abs()).sum::<f64>() / n as f64],
         1e-4,
         ABS,
         REL,
@@ -696,15 +530,7 @@ fn grad_l1_and_mse_loss() {
         &[a, b],
         153,
         &|p| ops::mse_loss(&p[0], &p[1]),
-        &|p| {
-            vec![
-                p[0].iter()
-                    .zip(&p[1])
-                    .map(|(x, y)| (x - y).powi(2))
-                    .sum::<f64>()
-                    / n as f64,
-            ]
-        },
+        &|p| vec![p[0].iter().zip(&p[1]).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / n as f64],
         1e-4,
         ABS,
         REL,
@@ -714,15 +540,7 @@ fn grad_l1_and_mse_loss() {
 #[test]
 fn grad_row_norm() {
     let (r, c) = (4, 3);
-    check_gradient(
-        "row_norm",
-        &[vec![r, c]],
-        160,
-        &|p| ops::row_norm(&p[0]),
-        &|x| row_norms(&x[0], r, c),
-        ABS,
-        REL,
-    );
+    check_gradient("row_norm", &[vec![r, c]], 160, &|p| ops::row_norm(&p[0]), &|x| row_norms(&x[0], r, c), ABS, REL);
 }
 
 // ---------------------------------------------------------------------------------
@@ -745,11 +563,7 @@ fn check_second_order(
     tol_rel: f64,
 ) {
     device();
-    let params: Vec<Tensor> = inputs
-        .iter()
-        .zip(shapes)
-        .map(|(d, s)| Tensor::param(d, s).unwrap())
-        .collect();
+    let params: Vec<Tensor> = inputs.iter().zip(shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
     let f = gpu_f(&params).unwrap();
     assert_eq!(f.numel(), 1, "{what}: F must be a scalar");
     let g = grad(&f, &[&params[x_index]], true).unwrap().remove(0);
@@ -759,18 +573,9 @@ fn check_second_order(
     let refs: Vec<&Tensor> = params.iter().collect();
     let h = grad(&l, &refs, false).unwrap();
 
-    let in64: Vec<Vec<f64>> = inputs
-        .iter()
-        .map(|d| d.iter().map(|&e| e as f64).collect())
-        .collect();
+    let in64: Vec<Vec<f64>> = inputs.iter().map(|d| d.iter().map(|&e| e as f64).collect()).collect();
     let g64 = cpu_grad(&in64);
-    assert_close_f64(
-        &format!("{what}: first-order gradient"),
-        &g.to_vec_f32().unwrap(),
-        &g64,
-        tol_abs,
-        tol_rel,
-    );
+    assert_close_f64(&format!("{what}: first-order gradient"), &g.to_vec_f32().unwrap(), &g64, tol_abs, tol_rel);
     let v64: Vec<f64> = v.iter().map(|&e| e as f64).collect();
     let num = fd_grad(&|x| cpu_grad(x), &in64, &v64, 1e-4);
     for (i, (hi, ni)) in h.iter().zip(&num).enumerate() {
@@ -806,17 +611,10 @@ fn second_order_sigmoid_square_matmul() {
         &[randn(b * i, 200), randn(i * o, 201)],
         0,
         202,
-        &|p| {
-            ops::sum_all(&ops::square(&ops::sigmoid(&ops::matmul(
-                &p[0], &p[1], false, false,
-            )?)?)?)
-        },
+        &|p| ops::sum_all(&ops::square(&ops::sigmoid(&ops::matmul(&p[0], &p[1], false, false)?)?)?),
         &|p| {
             let z = mm(&p[0], &p[1], b, o, i, false, false);
-            let dz: Vec<f64> = z
-                .iter()
-                .map(|&v| 2.0 * sig(v) * sig(v) * (1.0 - sig(v)))
-                .collect();
+            let dz: Vec<f64> = z.iter().map(|&v| 2.0 * sig(v) * sig(v) * (1.0 - sig(v))).collect();
             mm(&dz, &p[1], b, i, o, false, true)
         },
         ABS2,
@@ -835,17 +633,7 @@ fn second_order_fd(
     gpu_f: &dyn Fn(&[Tensor]) -> Result<Tensor>,
     cpu_f: &dyn Fn(&[Vec<f64>]) -> f64,
 ) {
-    check_second_order(
-        what,
-        shapes,
-        inputs,
-        x_index,
-        seed,
-        gpu_f,
-        &|p| fd_scalar_grad(cpu_f, p, x_index),
-        ABS2,
-        REL2,
-    );
+    check_second_order(what, shapes, inputs, x_index, seed, gpu_f, &|p| fd_scalar_grad(cpu_f, p, x_index), ABS2, REL2);
 }
 
 #[test]
@@ -867,9 +655,7 @@ fn second_order_sqrt_and_rsqrt() {
         },
         &|p| {
             let z = mm(&p[0], &p[1], b, o, i, false, false);
-            z.iter()
-                .map(|v| (v * v + 1.0).sqrt() + v / (v * v + 0.5).sqrt())
-                .sum()
+            z.iter().map(|v| (v * v + 1.0).sqrt() + v / (v * v + 0.5).sqrt()).sum()
         },
     );
 }
@@ -889,18 +675,9 @@ fn second_order_div_and_broadcasts() {
         224,
         &|p| {
             let z = ops::matmul(&p[0], &p[1], false, false)?;
-            let a = ops::sum_all(&ops::div(
-                &ops::sigmoid(&z)?,
-                &ops::affine(&ops::square(&z)?, 1.0, 1.0)?,
-            )?)?;
-            let c = ops::sum_all(&ops::square(&ops::mul_col(
-                &ops::mul_row(&z, &p[2])?,
-                &p[3],
-            )?)?)?;
-            let d = ops::sum_all(&ops::mul(
-                &ops::square(&ops::sub_row(&z, &p[2])?)?,
-                &ops::sub_col(&z, &p[3])?,
-            )?)?;
+            let a = ops::sum_all(&ops::div(&ops::sigmoid(&z)?, &ops::affine(&ops::square(&z)?, 1.0, 1.0)?)?)?;
+            let c = ops::sum_all(&ops::square(&ops::mul_col(&ops::mul_row(&z, &p[2])?, &p[3])?)?)?;
+            let d = ops::sum_all(&ops::mul(&ops::square(&ops::sub_row(&z, &p[2])?)?, &ops::sub_col(&z, &p[3])?)?)?;
             ops::add(&ops::add(&a, &c)?, &d)
         },
         &|p| {
@@ -908,9 +685,7 @@ fn second_order_div_and_broadcasts() {
             (0..b * o)
                 .map(|e| {
                     let (r, c) = (p[2][e % o], p[3][e / o]);
-                    sig(z[e]) / (z[e] * z[e] + 1.0)
-                        + (z[e] * r * c).powi(2)
-                        + (z[e] - r).powi(2) * (z[e] - c)
+                    sig(z[e]) / (z[e] * z[e] + 1.0) + (z[e] * r * c).powi(2) + (z[e] - r).powi(2) * (z[e] - c)
                 })
                 .sum()
         },
@@ -925,17 +700,12 @@ fn second_order_div_and_broadcasts() {
         &|p| {
             let a = ops::sum_all(&ops::square(&ops::mul_row(&p[0], &p[1])?)?)?;
             let s = ops::sum_all(&p[1])?;
-            let c = ops::sum_all(&ops::div(
-                &p[0],
-                &ops::affine(&ops::square(&s)?, 1.0, 1.0)?,
-            )?)?;
+            let c = ops::sum_all(&ops::div(&p[0], &ops::affine(&ops::square(&s)?, 1.0, 1.0)?)?)?;
             ops::add(&a, &c)
         },
         &|p| {
             let s: f64 = p[1].iter().sum();
-            (0..b * o)
-                .map(|e| (p[0][e] * p[1][e % o]).powi(2) + p[0][e] / (s * s + 1.0))
-                .sum()
+            (0..b * o).map(|e| (p[0][e] * p[1][e % o]).powi(2) + p[0][e] / (s * s + 1.0)).sum()
         },
     );
 }
@@ -951,26 +721,15 @@ fn second_order_linear_relu_batch_norm() {
     let forward64 = move |p: &[Vec<f64>], relu_first: bool| -> Vec<f64> {
         let z = mm(&p[0], &p[1], b, o, i, false, false);
         let z: Vec<f64> = (0..b * o).map(|e| z[e] + p[2][e % o]).collect();
-        let z = if relu_first {
-            map(&z, |v| v.max(0.0))
-        } else {
-            z
-        };
+        let z = if relu_first { map(&z, |v| v.max(0.0)) } else { z };
         bn64(&z, b, o, &p[3], &p[4], 1e-5)
     };
     // The ReLU's inputs away from 0 at this seed (checked).
-    let p64: Vec<Vec<f64>> = [&x, &w, &bias, &gamma, &beta]
-        .iter()
-        .map(|d| d.iter().map(|&v| v as f64).collect())
-        .collect();
+    let p64: Vec<Vec<f64>> =
+        [&x, &w, &bias, &gamma, &beta].iter().map(|d| d.iter().map(|&v| v as f64).collect()).collect();
     let z = mm(&p64[0], &p64[1], b, o, i, false, false);
-    let margin = (0..b * o)
-        .map(|e| (z[e] + p64[2][e % o]).abs())
-        .fold(f64::INFINITY, f64::min);
-    assert!(
-        margin > 1e-2,
-        "pre-activation within {margin} of 0: pick another seed"
-    );
+    let margin = (0..b * o).map(|e| (z[e] + p64[2][e % o]).abs()).fold(f64::INFINITY, f64::min);
+    assert!(margin > 1e-2, "pre-activation within {margin} of 0: pick another seed");
     let bn_gpu = |p: &[Tensor], z: &Tensor| -> Result<Tensor> {
         let mut bn = BatchNorm::new("bn", o)?;
         bn.gamma = p[3].clone();
@@ -984,12 +743,7 @@ fn second_order_linear_relu_batch_norm() {
         &[x, w, bias, gamma, beta],
         0,
         235,
-        &|p| {
-            ops::sum_all(&ops::square(&ops::sigmoid(&bn_gpu(
-                p,
-                &ops::linear(&p[0], &p[1], &p[2], true)?,
-            )?)?)?)
-        },
+        &|p| ops::sum_all(&ops::square(&ops::sigmoid(&bn_gpu(p, &ops::linear(&p[0], &p[1], &p[2], true)?)?)?)?),
         &|p| forward64(p, true).iter().map(|&v| sig(v).powi(2)).sum(),
     );
 }
@@ -1004,10 +758,7 @@ fn second_order_linear_ops_and_reductions() {
     //   + sum(sum_mid(expand_mid(sigmoid(z)))^2) + sum(max_mid(z)^2) + sum(reshape(z)^3-ish)
     let f_gpu = |p: &[Tensor]| -> Result<Tensor> {
         let z = ops::matmul(&p[0], &p[1], false, false)?;
-        let cat = ops::concat_cols(&[
-            &ops::slice_cols(&z, 0, 1)?,
-            &ops::pad_cols(&ops::slice_cols(&z, 1, 2)?, 1, 4)?,
-        ])?;
+        let cat = ops::concat_cols(&[&ops::slice_cols(&z, 0, 1)?, &ops::pad_cols(&ops::slice_cols(&z, 1, 2)?, 1, 4)?])?;
         let a = ops::scale(&ops::sum_all(&ops::square(&cat)?)?, 0.5)?;
         let e = ops::sum_mid(&ops::expand_mid(&ops::sigmoid(&z)?, b, 2, o)?, b, 2, o)?;
         let c = ops::sum_all(&ops::square(&e)?)?;
@@ -1021,15 +772,8 @@ fn second_order_linear_ops_and_reductions() {
         let z = mm(&p[0], &p[1], b, o, i, false, false);
         let a = 0.5 * z.iter().map(|v| v * v).sum::<f64>();
         let c: f64 = z.iter().map(|&v| (2.0 * sig(v)).powi(2)).sum();
-        let d: f64 = (0..b)
-            .map(|r| {
-                z[r * o..(r + 1) * o]
-                    .iter()
-                    .cloned()
-                    .fold(f64::NEG_INFINITY, f64::max)
-                    .powi(2)
-            })
-            .sum();
+        let d: f64 =
+            (0..b).map(|r| z[r * o..(r + 1) * o].iter().cloned().fold(f64::NEG_INFINITY, f64::max).powi(2)).sum();
         let q: f64 = z.iter().map(|&v| v * v * sig(v)).sum();
         a + c + d + q
     };
@@ -1057,15 +801,7 @@ fn second_order_linear_ops_and_reductions() {
         &f_gpu,
         &f_cpu,
     );
-    second_order_fd(
-        "... d/dW",
-        &[vec![b, i], vec![i, o]],
-        &[x, w],
-        1,
-        243,
-        &f_gpu,
-        &f_cpu,
-    );
+    second_order_fd("... d/dW", &[vec![b, i], vec![i, o]], &[x, w], 1, 243, &f_gpu, &f_cpu);
 }
 
 #[test]
@@ -1086,11 +822,7 @@ fn second_order_row_norm_l1_dropout() {
         false,
         false,
     );
-    let margin = z
-        .iter()
-        .zip(&target)
-        .map(|(a, t)| (a - *t as f64).abs())
-        .fold(f64::INFINITY, f64::min);
+    let margin = z.iter().zip(&target).map(|(a, t)| (a - *t as f64).abs()).fold(f64::INFINITY, f64::min);
     assert!(margin > 1e-2, "l1 residual within {margin} of 0");
     // F = sum(row_norm(z)) + l1(z, t) * sum(W^2) + sum(dropout(z)^2)
     second_order_fd(
@@ -1102,34 +834,26 @@ fn second_order_row_norm_l1_dropout() {
         &|p| {
             let z = ops::matmul(&p[0], &p[1], false, false)?;
             let a = ops::sum_all(&ops::row_norm(&z)?)?;
-            let c = ops::mul(
-                &ops::l1_loss(&z, &tt)?,
-                &ops::sum_all(&ops::square(&p[1])?)?,
-            )?;
+            let c = ops::mul(&ops::l1_loss(&z, &tt)?, &ops::sum_all(&ops::square(&p[1])?)?)?;
             let d = ops::sum_all(&ops::square(&ops::dropout(&z, p_drop, seed)?)?)?;
             ops::add(&ops::add(&a, &c)?, &d)
         },
         &|p| {
             let z = mm(&p[0], &p[1], b, o, i, false, false);
             let a: f64 = row_norms(&z, b, o).iter().sum();
-            let l1 = z
-                .iter()
-                .zip(&target)
-                .map(|(a, t)| (a - *t as f64).abs())
-                .sum::<f64>()
-                / (b * o) as f64;
+            let l1 = z.iter().zip(&target).map(|(a, t)| (a - *t as f64).abs()).sum::<f64>() / (b * o) as f64;
             let w2: f64 = p[1].iter().map(|v| v * v).sum();
-            let d: f64 = z
-                .iter()
-                .enumerate()
-                .map(|(e, v)| {
-                    if dropout_keep_cpu(seed, e as u32, p_drop) {
-                        (v / (1.0 - p_drop as f64)).powi(2)
-                    } else {
-                        0.0
-                    }
-                })
-                .sum();
+            let d: f64 =
+                z.iter()
+                    .enumerate()
+                    .map(|(e, v)| {
+                        if dropout_keep_cpu(seed, e as u32, p_drop) {
+                            (v / (1.0 - p_drop as f64)).powi(2)
+                        } else {
+                            0.0
+                        }
+                    })
+                    .sum();
             a + l1 * w2 + d
         },
     );

@@ -19,55 +19,32 @@ use std::path::PathBuf;
 const CAPS: Capabilities = Capabilities::empty();
 
 /// Files the engine's kernels are built from; the directory must hold at least these.
-const KNOWN: &[&str] = &[
-    "adam.wgsl",
-    "columns.wgsl",
-    "elementwise.wgsl",
-    "matmul.wgsl",
-    "reduce.wgsl",
-];
+const KNOWN: &[&str] = &["adam.wgsl", "columns.wgsl", "elementwise.wgsl", "matmul.wgsl", "reduce.wgsl"];
 
 fn shader_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("shaders")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shaders")
 }
 
 fn wgsl_files() -> BTreeMap<String, String> {
     let dir = shader_dir();
     let mut out = BTreeMap::new();
-    for entry in
-        std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("reading {}: {e}", dir.display()))
-    {
+    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("reading {}: {e}", dir.display())) {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "wgsl") && path.is_file() {
             let name = path.file_name().unwrap().to_string_lossy().into_owned();
-            let src = std::fs::read_to_string(&path)
-                .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+            let src = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
             out.insert(name, src);
         }
     }
     out
 }
 
-fn parse_and_validate(
-    name: &str,
-    src: &str,
-) -> Result<(naga::Module, naga::valid::ModuleInfo), String> {
-    let module = naga::front::wgsl::parse_str(src).map_err(|e| {
-        format!(
-            "{name}: parse error:\n{}",
-            e.emit_to_string_with_path(src, name)
-        )
-    })?;
+fn parse_and_validate(name: &str, src: &str) -> Result<(naga::Module, naga::valid::ModuleInfo), String> {
+    let module = naga::front::wgsl::parse_str(src)
+        .map_err(|e| format!("{name}: parse error:\n{}", e.emit_to_string_with_path(src, name)))?;
     let info = Validator::new(ValidationFlags::all(), CAPS)
         .validate(&module)
-        .map_err(|e| {
-            format!(
-                "{name}: validation error:\n{}",
-                e.emit_to_string_with_path(src, name)
-            )
-        })?;
+        .map_err(|e| format!("{name}: validation error:\n{}", e.emit_to_string_with_path(src, name)))?;
     Ok((module, info))
 }
 
@@ -87,11 +64,7 @@ fn shader_directory_holds_the_known_files() {
 #[test]
 fn every_shader_parses_and_validates() {
     let files = wgsl_files();
-    assert!(
-        !files.is_empty(),
-        "no .wgsl files in {}",
-        shader_dir().display()
-    );
+    assert!(!files.is_empty(), "no .wgsl files in {}", shader_dir().display());
     let mut failures = Vec::new();
     for (name, src) in &files {
         match parse_and_validate(name, src) {
@@ -99,12 +72,7 @@ fn every_shader_parses_and_validates() {
             Err(e) => failures.push(e),
         }
     }
-    assert!(
-        failures.is_empty(),
-        "{} shader(s) failed:\n{}",
-        failures.len(),
-        failures.join("\n\n")
-    );
+    assert!(failures.is_empty(), "{} shader(s) failed:\n{}", failures.len(), failures.join("\n\n"));
 }
 
 /// The override values the engine uses per file (see src/engine/src/ops/*.rs); every
@@ -117,11 +85,7 @@ fn override_sets(file: &str) -> Vec<Vec<(&'static str, f64)>> {
             for u in 0..=11 {
                 for b in 0..=3 {
                     for bc in 0..=3 {
-                        sets.push(vec![
-                            ("UNARY", u as f64),
-                            ("BINARY", b as f64),
-                            ("BROADCAST", bc as f64),
-                        ]);
+                        sets.push(vec![("UNARY", u as f64), ("BINARY", b as f64), ("BROADCAST", bc as f64)]);
                     }
                 }
             }
@@ -153,11 +117,7 @@ fn every_entry_point_validates_with_overrides_resolved() {
         for set in override_sets(name) {
             let mut constants = naga::back::PipelineConstants::default();
             for (k, v) in &set {
-                if module
-                    .overrides
-                    .iter()
-                    .any(|(_, o)| o.name.as_deref() == Some(*k))
-                {
+                if module.overrides.iter().any(|(_, o)| o.name.as_deref() == Some(*k)) {
                     constants.insert(k.to_string(), *v);
                 }
             }
@@ -170,13 +130,11 @@ fn every_entry_point_validates_with_overrides_resolved() {
                     &constants,
                 ) {
                     Ok((resolved, _)) => {
-                        if let Err(e) = Validator::new(ValidationFlags::all(), CAPS)
-                            .validate_resolved_overrides(&resolved)
+                        if let Err(e) =
+                            Validator::new(ValidationFlags::all(), CAPS).validate_resolved_overrides(&resolved)
                         {
-                            failures.push(format!(
-                                "{what}: validation error:\n{}",
-                                e.emit_to_string_with_path(src, name)
-                            ));
+                            failures
+                                .push(format!("{what}: validation error:\n{}", e.emit_to_string_with_path(src, name)));
                         }
                     }
                     Err(e) => failures.push(format!("{what}: override processing failed: {e}")),
@@ -186,10 +144,5 @@ fn every_entry_point_validates_with_overrides_resolved() {
         }
     }
     assert!(checked > 0, "nothing was checked");
-    assert!(
-        failures.is_empty(),
-        "{} specialisation(s) failed:\n{}",
-        failures.len(),
-        failures.join("\n\n")
-    );
+    assert!(failures.is_empty(), "{} specialisation(s) failed:\n{}", failures.len(), failures.join("\n\n"));
 }

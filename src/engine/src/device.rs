@@ -77,9 +77,7 @@ static GPU: OnceLock<std::result::Result<Gpu, EngineError>> = OnceLock::new();
 
 /// Creates the device with these options; later calls return the existing one.
 pub fn init(opts: &DeviceOptions) -> Result<&'static Gpu> {
-    GPU.get_or_init(|| Gpu::new(opts))
-        .as_ref()
-        .map_err(|e| e.clone())
+    GPU.get_or_init(|| Gpu::new(opts)).as_ref().map_err(|e| e.clone())
 }
 
 /// The process's device (created with default options on first use).
@@ -102,10 +100,7 @@ fn type_rank(t: wgpu::DeviceType) -> u32 {
 /// Names of all adapters wgpu can see, for `logan-gpu info` and error messages.
 pub fn list_adapters() -> Vec<wgpu::AdapterInfo> {
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
-        .iter()
-        .map(|a| a.get_info())
-        .collect()
+    pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all())).iter().map(|a| a.get_info()).collect()
 }
 
 impl Gpu {
@@ -128,11 +123,7 @@ impl Gpu {
         if adapters.is_empty() {
             return Err(EngineError::NoAdapter(NO_ADAPTER.into()));
         }
-        let wanted = opts
-            .adapter
-            .clone()
-            .or_else(|| std::env::var("LOGAN_ADAPTER").ok())
-            .filter(|s| !s.is_empty());
+        let wanted = opts.adapter.clone().or_else(|| std::env::var("LOGAN_ADAPTER").ok()).filter(|s| !s.is_empty());
         if let Some(w) = &wanted {
             let w = w.to_lowercase();
             adapters.retain(|a| a.get_info().name.to_lowercase().contains(&w));
@@ -361,10 +352,8 @@ impl Gpu {
             self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
         });
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(k.name),
-                timestamp_writes: None,
-            });
+            let mut pass =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(k.name), timestamp_writes: None });
             pass.set_pipeline(&pipeline);
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
@@ -411,9 +400,7 @@ impl Gpu {
     /// Submits and waits for the device to finish; reports captured errors.
     pub fn sync(&self) -> Result<()> {
         self.flush();
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| EngineError::DeviceLost(e.to_string()))?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| EngineError::DeviceLost(e.to_string()))?;
         self.check()
     }
 
@@ -439,9 +426,7 @@ impl Gpu {
         staging.map_async(wgpu::MapMode::Read, 0..bytes.div_ceil(4) * 4, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| EngineError::DeviceLost(e.to_string()))?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| EngineError::DeviceLost(e.to_string()))?;
         self.check()?;
         let mapped = rx
             .recv()

@@ -49,7 +49,10 @@ impl Adam {
         let bc2 = 1.0 - (self.cfg.beta2 as f64).powi(t);
         for ((p, g), (m, v)) in self.params.iter().zip(grads).zip(self.m.iter().zip(&self.v)) {
             if g.shape() != p.tensor.shape() {
-                return shape_err("adam", format!("gradient {:?} for parameter '{}' {:?}", g.shape(), p.name, p.tensor.shape()));
+                return shape_err(
+                    "adam",
+                    format!("gradient {:?} for parameter '{}' {:?}", g.shape(), p.name, p.tensor.shape()),
+                );
             }
             let n = p.tensor.numel();
             gpu()?.dispatch(

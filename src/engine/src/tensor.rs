@@ -87,14 +87,7 @@ impl Tensor {
     }
 
     fn wrap(shape: Vec<usize>, dtype: DType, storage: Rc<Storage>, node: Option<Node>, param: bool) -> Tensor {
-        Tensor(Rc::new(Inner {
-            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
-            shape,
-            dtype,
-            storage,
-            node,
-            param,
-        }))
+        Tensor(Rc::new(Inner { id: NEXT_ID.fetch_add(1, Ordering::Relaxed), shape, dtype, storage, node, param }))
     }
 
     pub fn zeros(shape: &[usize]) -> Result<Tensor> {

@@ -5,9 +5,9 @@
 //! the old one, so a crash mid-write leaves the previous checkpoint intact.
 
 use crate::error::{Context, Error, Result};
+use crate::io::ply::write_atomic;
 use logan_engine::nn::Param;
 use std::collections::BTreeMap;
-use crate::io::ply::write_atomic;
 use std::path::Path;
 
 pub struct Checkpoint {
@@ -66,7 +66,10 @@ impl Checkpoint {
         for p in params {
             let key = format!("{prefix}{}", p.name);
             let Some((shape, data)) = self.tensors.get(&key) else {
-                return Err(Error::new(format!("{}: checkpoint has no tensor '{key}' (a checkpoint of another model?)", file.display())));
+                return Err(Error::new(format!(
+                    "{}: checkpoint has no tensor '{key}' (a checkpoint of another model?)",
+                    file.display()
+                )));
             };
             if shape != p.tensor.shape() {
                 return Err(Error::new(format!(
@@ -93,14 +96,16 @@ impl Checkpoint {
             })
             .collect::<Result<_>>()?;
         let meta: std::collections::HashMap<String, String> = self.meta.clone().into_iter().collect();
-        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
+        let bytes =
+            safetensors::serialize(views, Some(meta)).map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
         write_atomic(path, &bytes)
     }
 
     pub fn load(path: &Path) -> Result<Checkpoint> {
         let bytes = std::fs::read(path).ctx(path.display())?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
-            .map_err(|e| Error::new(format!("{}: not a valid checkpoint (truncated or corrupt): {e}", path.display())))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+            Error::new(format!("{}: not a valid checkpoint (truncated or corrupt): {e}", path.display()))
+        })?;
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| Error::new(format!("{}: unreadable checkpoint header: {e}", path.display())))?;
         let meta: BTreeMap<String, String> = header.metadata().clone().unwrap_or_default().into_iter().collect();
@@ -109,7 +114,8 @@ impl Checkpoint {
             if view.dtype() != safetensors::Dtype::F32 {
                 return Err(Error::new(format!("{}: tensor '{name}' is not f32", path.display())));
             }
-            let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let data: Vec<f32> =
+                view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
             tensors.insert(name, (view.shape().to_vec(), data));
         }
         let ck = Checkpoint { meta, tensors };
@@ -121,10 +127,9 @@ impl Checkpoint {
     }
 
     pub fn get(&self, key: &str, file: &Path) -> Result<&str> {
-        self.meta
-            .get(key)
-            .map(|s| s.as_str())
-            .ok_or_else(|| Error::new(format!("{}: checkpoint has no '{key}' entry (a checkpoint of another model?)", file.display())))
+        self.meta.get(key).map(|s| s.as_str()).ok_or_else(|| {
+            Error::new(format!("{}: checkpoint has no '{key}' entry (a checkpoint of another model?)", file.display()))
+        })
     }
 }
 

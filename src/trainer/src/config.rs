@@ -110,7 +110,15 @@ pub struct AeTrainConfig {
 
 impl Default for AeTrainConfig {
     fn default() -> Self {
-        AeTrainConfig { epochs: 400, batch: 32, lr: 5e-4, seed: 1, checkpoint_every: 10, emd_eps: 0.005, emd_rounds: 2000 }
+        AeTrainConfig {
+            epochs: 400,
+            batch: 32,
+            lr: 5e-4,
+            seed: 1,
+            checkpoint_every: 10,
+            emd_eps: 0.005,
+            emd_rounds: 2000,
+        }
     }
 }
 

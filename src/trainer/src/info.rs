@@ -14,10 +14,19 @@ pub fn print_info() -> Result<()> {
     println!("type:     {:?}", i.device_type);
     println!("driver:   {} {}", i.driver, i.driver_info);
     let l = &g.limits;
-    println!("limits:   max storage binding {} bytes, max buffer {} bytes, {} storage buffers per stage,", l.max_storage_buffer_binding_size, l.max_buffer_size, l.max_storage_buffers_per_shader_stage);
-    println!("          {} invocations per workgroup, {} bytes workgroup memory, {} workgroups per dimension", l.max_compute_invocations_per_workgroup, l.max_compute_workgroup_storage_size, l.max_compute_workgroups_per_dimension);
+    println!(
+        "limits:   max storage binding {} bytes, max buffer {} bytes, {} storage buffers per stage,",
+        l.max_storage_buffer_binding_size, l.max_buffer_size, l.max_storage_buffers_per_shader_stage
+    );
+    println!(
+        "          {} invocations per workgroup, {} bytes workgroup memory, {} workgroups per dimension",
+        l.max_compute_invocations_per_workgroup,
+        l.max_compute_workgroup_storage_size,
+        l.max_compute_workgroups_per_dimension
+    );
     println!("features: {:?}", g.features);
-    let others: Vec<String> = logan_engine::device::list_adapters().into_iter().map(|a| format!("{} ({:?})", a.name, a.backend)).collect();
+    let others: Vec<String> =
+        logan_engine::device::list_adapters().into_iter().map(|a| format!("{} ({:?})", a.name, a.backend)).collect();
     println!("all adapters: {}", others.join(", "));
     Ok(())
 }
@@ -35,7 +44,13 @@ fn tensor(p: &[[f32; 3]]) -> Result<Tensor> {
 pub fn emd_command(a: &Path, b: &Path, exact: bool, eps: Option<f32>, max_rounds: Option<u32>) -> Result<()> {
     let (pa, pb) = pair(a, b)?;
     if pa.len() != pb.len() {
-        return Err(Error::new(format!("{} has {} points but {} has {}: EMD needs clouds of the same size", a.display(), pa.len(), b.display(), pb.len())));
+        return Err(Error::new(format!(
+            "{} has {} points but {} has {}: EMD needs clouds of the same size",
+            a.display(),
+            pa.len(),
+            b.display(),
+            pb.len()
+        )));
     }
     let mut params = AuctionParams::default();
     if let Some(e) = eps {
@@ -55,7 +70,12 @@ pub fn emd_command(a: &Path, b: &Path, exact: bool, eps: Option<f32>, max_rounds
     if exact {
         let t1 = std::time::Instant::now();
         let (_, opt) = emd::exact::exact_assignment(&pa, &pb);
-        println!("exact optimum {opt:.6} (per point {:.6}) in {:.1} ms on the CPU; gap {:.4}%", opt / n.max(1) as f64, t1.elapsed().as_secs_f64() * 1e3, if opt > 0.0 { (cost - opt) / opt * 100.0 } else { 0.0 });
+        println!(
+            "exact optimum {opt:.6} (per point {:.6}) in {:.1} ms on the CPU; gap {:.4}%",
+            opt / n.max(1) as f64,
+            t1.elapsed().as_secs_f64() * 1e3,
+            if opt > 0.0 { (cost - opt) / opt * 100.0 } else { 0.0 }
+        );
     }
     Ok(())
 }
@@ -67,6 +87,10 @@ pub fn chamfer_command(a: &Path, b: &Path) -> Result<()> {
     }
     let (ta, tb) = (tensor(&pa)?, tensor(&pb)?);
     let c = logan_engine::no_grad(|| logan_engine::ops::chamfer::chamfer(&ta, &tb))?.item()?;
-    println!("Chamfer {c:.6} (mean squared nearest-neighbour distance, both directions summed) for {} vs {} points", pa.len(), pb.len());
+    println!(
+        "Chamfer {c:.6} (mean squared nearest-neighbour distance, both directions summed) for {} vs {} points",
+        pa.len(),
+        pb.len()
+    );
     Ok(())
 }

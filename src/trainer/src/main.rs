@@ -230,7 +230,14 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     Ok((model, train))
 }
 
-fn gan_config(epochs: Option<usize>, batch: Option<usize>, lr: Option<f32>, seed: Option<u64>, no_fp: bool, no_cy: bool) -> TranslatorConfig {
+fn gan_config(
+    epochs: Option<usize>,
+    batch: Option<usize>,
+    lr: Option<f32>,
+    seed: Option<u64>,
+    no_fp: bool,
+    no_cy: bool,
+) -> TranslatorConfig {
     let mut c = TranslatorConfig::default();
     c.epochs = epochs.unwrap_or(c.epochs);
     c.batch = batch.unwrap_or(c.batch);
@@ -247,7 +254,17 @@ fn run(cli: Cli) -> Result<()> {
     }
     match cli.cmd {
         Cmd::Data(DataCmd::Fonts { list, font_dirs, pair, letters, points, max_fonts, out, work_dir, seed }) => {
-            let mut args = logan_gpu::data::fonts::FontsArgs { list, font_dirs, pair, letters, points, max_fonts, out, seed, ..Default::default() };
+            let mut args = logan_gpu::data::fonts::FontsArgs {
+                list,
+                font_dirs,
+                pair,
+                letters,
+                points,
+                max_fonts,
+                out,
+                seed,
+                ..Default::default()
+            };
             if let Some(w) = work_dir {
                 args.work_dir = w;
             }
@@ -255,7 +272,8 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Data(DataCmd::Furniture { out, work_dir, points, dense_points, test_fraction, seed }) => {
             let work = work_dir.unwrap_or_else(|| std::env::temp_dir().join("logan-furniture"));
-            let report = logan_gpu::data::furniture::build_furniture(&out, &work, points, dense_points, test_fraction, seed)?;
+            let report =
+                logan_gpu::data::furniture::build_furniture(&out, &work, points, dense_points, test_fraction, seed)?;
             eprintln!("{report}");
             Ok(())
         }
@@ -263,7 +281,8 @@ fn run(cli: Cli) -> Result<()> {
             use rand::SeedableRng;
             let m = logan_gpu::io::mesh::read_mesh(&mesh)?;
             let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-            let mut pts = logan_gpu::io::mesh::sample_surface(&m, points, &mut rng).map_err(|e| e.context(mesh.display()))?;
+            let mut pts =
+                logan_gpu::io::mesh::sample_surface(&m, points, &mut rng).map_err(|e| e.context(mesh.display()))?;
             logan_gpu::io::mesh::normalize_unit_diagonal(&mut pts);
             logan_gpu::io::ply::write_ply(&out, &pts)?;
             eprintln!("wrote {points} points sampled from {} to {}", mesh.display(), out.display());
@@ -272,13 +291,31 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Info => logan_gpu::info::print_info(),
         Cmd::TrainAe(a) => {
             let (model, train) = ae_configs(&a)?;
-            let opts = stage_ae::AeOptions { data: a.data, out: a.out, model, train, resume: a.resume, force: a.force, skip_bad: a.skip_bad, limit: a.limit };
+            let opts = stage_ae::AeOptions {
+                data: a.data,
+                out: a.out,
+                model,
+                train,
+                resume: a.resume,
+                force: a.force,
+                skip_bad: a.skip_bad,
+                limit: a.limit,
+            };
             stage_ae::train_ae(&opts).map(|_| ())
         }
         Cmd::Train(a) => {
             let (model, train) = ae_configs(&a)?;
             let ae_done = a.out.join(logan_gpu::run::AE_CKPT).exists() && a.resume;
-            let opts = stage_ae::AeOptions { data: a.data.clone(), out: a.out.clone(), model, train: train.clone(), resume: a.resume, force: a.force, skip_bad: a.skip_bad, limit: a.limit };
+            let opts = stage_ae::AeOptions {
+                data: a.data.clone(),
+                out: a.out.clone(),
+                model,
+                train: train.clone(),
+                resume: a.resume,
+                force: a.force,
+                skip_bad: a.skip_bad,
+                limit: a.limit,
+            };
             if ae_done {
                 eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
             } else {
@@ -293,7 +330,10 @@ fn run(cli: Cli) -> Result<()> {
                 cfg.epochs = 300;
                 cfg.lr_halve_every = 100;
             }
-            stage_gan::train_translator(&a.out, &stage_gan::GanOptions { cfg, resume: a.resume, force: a.force || !a.resume })?;
+            stage_gan::train_translator(
+                &a.out,
+                &stage_gan::GanOptions { cfg, resume: a.resume, force: a.force || !a.resume },
+            )?;
             eprintln!("done: run `logan-gpu translate --run {} --test-set`", a.out.display());
             Ok(())
         }
@@ -301,18 +341,26 @@ fn run(cli: Cli) -> Result<()> {
             let data = match data {
                 Some(d) => d,
                 None => PathBuf::from(
-                    logan_gpu::run::read_json(&run.join("run.json"))?.get("data").and_then(|d| d.as_str()).unwrap_or_default(),
+                    logan_gpu::run::read_json(&run.join("run.json"))?
+                        .get("data")
+                        .and_then(|d| d.as_str())
+                        .unwrap_or_default(),
                 ),
             };
             let (_, ck) = stage_ae::load_ae(&run, None)?;
-            let train: AeTrainConfig = serde_json::from_str(ck.get("train", &run.join(logan_gpu::run::AE_CKPT))?).unwrap_or_default();
+            let train: AeTrainConfig =
+                serde_json::from_str(ck.get("train", &run.join(logan_gpu::run::AE_CKPT))?).unwrap_or_default();
             stage_encode::encode(&run, &data, skip_bad, &stage_ae::emd_params(&train)).map(|_| ())
         }
         Cmd::Reconstruct { run, inputs, out } => {
             let mut files = Vec::new();
             for i in inputs {
                 if i.is_dir() {
-                    let mut v: Vec<PathBuf> = std::fs::read_dir(&i).map_err(|e| Error::new(format!("{}: {e}", i.display())))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "ply")).collect();
+                    let mut v: Vec<PathBuf> = std::fs::read_dir(&i)
+                        .map_err(|e| Error::new(format!("{}: {e}", i.display())))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|p| p.extension().is_some_and(|x| x == "ply"))
+                        .collect();
                     v.sort();
                     files.extend(v);
                 } else {
@@ -334,7 +382,13 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Translate { run, to, input, out, test_set, no_retrieval } => {
             if test_set {
                 let out = out.unwrap_or_else(|| run.join("translations"));
-                stage_translate::translate_test_set(&run, &out, !no_retrieval, &logan_engine::ops::emd::AuctionParams::default()).map(|_| ())
+                stage_translate::translate_test_set(
+                    &run,
+                    &out,
+                    !no_retrieval,
+                    &logan_engine::ops::emd::AuctionParams::default(),
+                )
+                .map(|_| ())
             } else {
                 let (Some(to), Some(input), Some(out)) = (to, input, out) else {
                     return Err(Error::new("translate: give --to DOMAIN INPUT --out DIR, or --test-set"));

@@ -79,7 +79,10 @@ fn save(ae: &Autoencoder, adam: &Adam, opts: &AeOptions, epoch: usize, hash: u64
 pub fn load_ae(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Autoencoder, Checkpoint)> {
     let path = run_dir.join(AE_CKPT);
     if !path.exists() {
-        return Err(Error::new(format!("{}: no autoencoder checkpoint (run `logan-gpu train-ae` first)", path.display())));
+        return Err(Error::new(format!(
+            "{}: no autoencoder checkpoint (run `logan-gpu train-ae` first)",
+            path.display()
+        )));
     }
     let ck = Checkpoint::load(&path)?;
     if ck.get("kind", &path)? != "logan-autoencoder" {
@@ -90,7 +93,11 @@ pub fn load_ae(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Autoencoder
     if let Some(want) = expect {
         let d = diff_configs(want, &cfg);
         if !d.is_empty() {
-            return Err(Error::new(format!("{}: checkpoint was made with another model config ({})", path.display(), d.join("; "))));
+            return Err(Error::new(format!(
+                "{}: checkpoint was made with another model config ({})",
+                path.display(),
+                d.join("; ")
+            )));
         }
     }
     let ae = Autoencoder::new(&cfg, 0)?;
@@ -114,27 +121,51 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
     let ck_path = opts.out.join(AE_CKPT);
     if opts.resume && ck_path.exists() {
         let (loaded, ck) = load_ae(&opts.out, Some(&opts.model))?;
-        let train: AeTrainConfig = serde_json::from_str(ck.get("train", &ck_path)?).map_err(|e| Error::new(e.to_string()))?;
+        let train: AeTrainConfig =
+            serde_json::from_str(ck.get("train", &ck_path)?).map_err(|e| Error::new(e.to_string()))?;
         let d = diff_configs(&opts.train, &train);
         if !d.is_empty() {
-            return Err(Error::new(format!("{}: checkpoint was trained with other settings ({})", ck_path.display(), d.join("; "))));
+            return Err(Error::new(format!(
+                "{}: checkpoint was trained with other settings ({})",
+                ck_path.display(),
+                d.join("; ")
+            )));
         }
         if ck.get("data_hash", &ck_path)? != format!("{hash:016x}") {
-            return Err(Error::new(format!("{}: checkpoint was trained on other data than {}", ck_path.display(), opts.data.display())));
+            return Err(Error::new(format!(
+                "{}: checkpoint was trained on other data than {}",
+                ck_path.display(),
+                opts.data.display()
+            )));
         }
         for (dst, src) in ae.params().iter().chain(&ae.buffers()).zip(loaded.params().iter().chain(&loaded.buffers())) {
             logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
         }
-        ck.restore_params("adam.m.", &adam.params.iter().zip(&adam.m).map(|(p, m)| logan_engine::nn::Param { name: p.name.clone(), tensor: m.clone() }).collect::<Vec<_>>(), &ck_path)?;
-        ck.restore_params("adam.v.", &adam.params.iter().zip(&adam.v).map(|(p, v)| logan_engine::nn::Param { name: p.name.clone(), tensor: v.clone() }).collect::<Vec<_>>(), &ck_path)?;
+        ck.restore_params(
+            "adam.m.",
+            &adam
+                .params
+                .iter()
+                .zip(&adam.m)
+                .map(|(p, m)| logan_engine::nn::Param { name: p.name.clone(), tensor: m.clone() })
+                .collect::<Vec<_>>(),
+            &ck_path,
+        )?;
+        ck.restore_params(
+            "adam.v.",
+            &adam
+                .params
+                .iter()
+                .zip(&adam.v)
+                .map(|(p, v)| logan_engine::nn::Param { name: p.name.clone(), tensor: v.clone() })
+                .collect::<Vec<_>>(),
+            &ck_path,
+        )?;
         adam.step = ck.get("adam_step", &ck_path)?.parse().unwrap_or(0);
         start = ck.get("epoch", &ck_path)?.parse().unwrap_or(0);
         eprintln!("resuming autoencoder training at epoch {start}");
     }
-    run::write_json(
-        &opts.out.join("run.json"),
-        &json!({"data": opts.data, "ae": opts.model, "ae_train": opts.train}),
-    )?;
+    run::write_json(&opts.out.join("run.json"), &json!({"data": opts.data, "ae": opts.model, "ae_train": opts.train}))?;
     let log = JsonLog::open(opts.out.join("ae_log.jsonl"), Some(start))?;
     let batch = opts.train.batch.min(set.clouds.len());
     let steps = set.clouds.len() / batch;
@@ -153,7 +184,9 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         let t0 = Instant::now();
         // The shuffle depends only on (seed, epoch), so a resumed run sees the same batches.
         let mut order: Vec<usize> = (0..set.clouds.len()).collect();
-        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(opts.train.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64)));
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
+            opts.train.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+        ));
         let bar = run::progress(steps as u64, format!("ae epoch {}/{}", epoch + 1, opts.train.epochs));
         // Batches are assembled on another thread while the device runs the previous step.
         let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<f32>>(2);
@@ -163,7 +196,8 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         std::thread::scope(|s| -> Result<()> {
             s.spawn(move || {
                 for step in 0..steps {
-                    let refs: Vec<&Vec<[f32; 3]>> = order[step * batch..(step + 1) * batch].iter().map(|&i| &clouds[i]).collect();
+                    let refs: Vec<&Vec<[f32; 3]>> =
+                        order[step * batch..(step + 1) * batch].iter().map(|&i| &clouds[i]).collect();
                     if tx.send(flatten(&refs)).is_err() {
                         break;
                     }
@@ -192,7 +226,10 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
             None => f32::NAN,
         };
         if !loss.is_finite() {
-            return Err(Error::new(format!("autoencoder loss became {loss} at epoch {} (try a lower --lr)", epoch + 1)));
+            return Err(Error::new(format!(
+                "autoencoder loss became {loss} at epoch {} (try a lower --lr)",
+                epoch + 1
+            )));
         }
         let secs = t0.elapsed().as_secs_f64();
         eprintln!(
@@ -210,6 +247,10 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         }
     }
     let curve = log.column("loss");
-    crate::render::plot_curves(&[("autoencoder loss", &curve)], "autoencoder loss per epoch", &opts.out.join("ae_loss.png"))?;
+    crate::render::plot_curves(
+        &[("autoencoder loss", &curve)],
+        "autoencoder loss per epoch",
+        &opts.out.join("ae_loss.png"),
+    )?;
     Ok(losses)
 }

@@ -88,7 +88,12 @@ pub fn encode(run_dir: &Path, data: &Path, skip_bad: bool, emd: &AuctionParams) 
                     chamfers.extend(c);
                 }
                 let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
-                eprintln!("{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes", mean(&emds), mean(&chamfers), emds.len());
+                eprintln!(
+                    "{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes",
+                    mean(&emds),
+                    mean(&chamfers),
+                    emds.len()
+                );
                 metrics.insert(
                     name,
                     json!({"emd_per_point_mean": mean(&emds), "chamfer_mean": mean(&chamfers),

@@ -52,7 +52,10 @@ fn net_state(g: &LatentGan) -> Vec<Param> {
 pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(LatentGan, Checkpoint)> {
     let path = run_dir.join(GAN_CKPT);
     if !path.exists() {
-        return Err(Error::new(format!("{}: no translator checkpoint (run `logan-gpu train-translator` first)", path.display())));
+        return Err(Error::new(format!(
+            "{}: no translator checkpoint (run `logan-gpu train-translator` first)",
+            path.display()
+        )));
     }
     let ck = Checkpoint::load(&path)?;
     if ck.get("kind", &path)? != "logan-translator" {
@@ -63,7 +66,11 @@ pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(La
     if let Some(want) = expect {
         let d = diff_configs(want, &cfg);
         if !d.is_empty() {
-            return Err(Error::new(format!("{}: checkpoint was made with other settings ({})", path.display(), d.join("; "))));
+            return Err(Error::new(format!(
+                "{}: checkpoint was made with other settings ({})",
+                path.display(),
+                d.join("; ")
+            )));
         }
     }
     let gan = LatentGan::new(&cfg)?;
@@ -75,7 +82,10 @@ pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(La
 fn sample(codes: &[f32], dim: usize, batch: usize, rng: &mut impl Rng) -> Result<Tensor> {
     let n = codes.len() / dim;
     let mut data = Vec::with_capacity(batch * dim);
-    for i in rand::seq::index::sample(rng, n, batch.min(n)).into_iter().chain(std::iter::repeat_with(|| 0).take(batch.saturating_sub(n))) {
+    for i in rand::seq::index::sample(rng, n, batch.min(n))
+        .into_iter()
+        .chain(std::iter::repeat_with(|| 0).take(batch.saturating_sub(n)))
+    {
         data.extend_from_slice(&codes[i * dim..(i + 1) * dim]);
     }
     Ok(Tensor::from_f32(&data, &[batch, dim])?)
@@ -166,16 +176,23 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
             let fake_b = gan.t_ab.forward(&ra, true, s)?;
             let fake_a = gan.t_ba.forward(&rb, true, s + 1)?;
             let adv = ops::scale(
-                &ops::add(&ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?, &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?)?,
+                &ops::add(
+                    &ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?,
+                    &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?,
+                )?,
                 -1.0,
             )?;
             let mut total = adv;
             if cfg.feature_loss {
-                let fp = ops::add(&feature_preservation(&gan.t_ab, &rb, s + 4)?, &feature_preservation(&gan.t_ba, &ra, s + 5)?)?;
+                let fp = ops::add(
+                    &feature_preservation(&gan.t_ab, &rb, s + 4)?,
+                    &feature_preservation(&gan.t_ba, &ra, s + 5)?,
+                )?;
                 total = ops::add(&total, &ops::scale(&fp, cfg.alpha)?)?;
             }
             if cfg.cycle_loss {
-                let cy = ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
+                let cy =
+                    ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
                 total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
             }
             opt_t.step(&grad(&total, &t_params.iter().collect::<Vec<_>>(), false)?)?;
@@ -183,14 +200,23 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
             bar.inc(1);
         }
         bar.finish_and_clear();
-        let mean = |t: &Option<Tensor>| -> Result<f32> { Ok(t.as_ref().map(|t| t.item()).transpose()?.unwrap_or(f32::NAN) / iters as f32) };
+        let mean = |t: &Option<Tensor>| -> Result<f32> {
+            Ok(t.as_ref().map(|t| t.item()).transpose()?.unwrap_or(f32::NAN) / iters as f32)
+        };
         let (cl, tl, wd) = (mean(&c_sum)?, mean(&t_sum)?, mean(&w_sum)?);
         if !cl.is_finite() || !tl.is_finite() {
-            return Err(Error::new(format!("translator losses became non-finite at epoch {} (try a lower --lr)", epoch + 1)));
+            return Err(Error::new(format!(
+                "translator losses became non-finite at epoch {} (try a lower --lr)",
+                epoch + 1
+            )));
         }
         let secs = t0.elapsed().as_secs_f64();
         if (epoch + 1) % 10 == 0 || epoch == start || epoch + 1 == cfg.epochs {
-            eprintln!("translator epoch {}/{}: critic {cl:.4}, translator {tl:.4}, Wasserstein {wd:.4}, lr {lr}, {secs:.2}s", epoch + 1, cfg.epochs);
+            eprintln!(
+                "translator epoch {}/{}: critic {cl:.4}, translator {tl:.4}, Wasserstein {wd:.4}, lr {lr}, {secs:.2}s",
+                epoch + 1,
+                cfg.epochs
+            );
         }
         log.append(&json!({"epoch": epoch, "critic_loss": cl, "translator_loss": tl, "wasserstein": wd, "lr": lr, "seconds": secs}))?;
         let done = epoch + 1;
@@ -207,7 +233,11 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
         }
     }
     let (c, t, w) = (log.column("critic_loss"), log.column("translator_loss"), log.column("wasserstein"));
-    crate::render::plot_curves(&[("critic", &c), ("translator", &t), ("Wasserstein", &w)], "translator training", &run_dir.join("gan_loss.png"))?;
+    crate::render::plot_curves(
+        &[("critic", &c), ("translator", &t), ("Wasserstein", &w)],
+        "translator training",
+        &run_dir.join("gan_loss.png"),
+    )?;
     Ok(())
 }
 

@@ -64,7 +64,8 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path) -> 
     for ((cloud, file), y) in clouds.iter().zip(&used).zip(&outputs) {
         let stem = file_stem(file);
         write_ply(&out.join(format!("{stem}.ply")), y)?;
-        side_by_side(&[render_cloud(cloud, 256), render_cloud(y, 256)], &["input", "output"]).save_png(&out.join(format!("{stem}.png")))?;
+        side_by_side(&[render_cloud(cloud, 256), render_cloud(y, 256)], &["input", "output"])
+            .save_png(&out.join(format!("{stem}.png")))?;
     }
     eprintln!("translated {} shapes into {}", used.len(), out.display());
     Ok(used.len())
@@ -92,7 +93,12 @@ fn nearest(query: &[[f32; 3]], pool: &[Vec<[f32; 3]>], emd: &AuctionParams) -> R
 
 /// The whole test split in both directions: outputs, contact sheets, retrieval check and
 /// latent analysis, under `<out>` (default `<run>/translations`).
-pub fn translate_test_set(run_dir: &Path, out: &Path, retrieval: bool, emd: &AuctionParams) -> Result<serde_json::Value> {
+pub fn translate_test_set(
+    run_dir: &Path,
+    out: &Path,
+    retrieval: bool,
+    emd: &AuctionParams,
+) -> Result<serde_json::Value> {
     let (ae, _) = load_ae(run_dir, None)?;
     let (gan, _) = load_gan(run_dir, None)?;
     let run = run::read_json(&run_dir.join("run.json"))?;

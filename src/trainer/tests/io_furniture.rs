@@ -70,27 +70,17 @@ fn catalog_entries_and_rotation() {
     let p = parse_properties(SAMPLE);
     let (entries, skipped) = catalog_entries(&p, "test.sh3f");
     let ids: Vec<&str> = entries.iter().map(|e| e.id.as_str()).collect();
-    assert_eq!(
-        ids,
-        ["Test#chair1", "Test#table1", "Test#lamp", "Test#euro"]
-    );
+    assert_eq!(ids, ["Test#chair1", "Test#table1", "Test#lamp", "Test#euro"]);
     let chair = &entries[0];
     assert_eq!(chair.model, "/test/chair1/chair1.obj");
     assert_eq!(chair.category, "Living room");
-    assert_eq!(
-        chair.model_rotation,
-        Some([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-    );
+    assert_eq!(chair.model_rotation, Some([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]));
     assert_eq!(chair.size, Some([40.0, 90.0, 40.0]));
     assert_eq!(entries[1].model_rotation, None);
     assert_eq!(entries[1].size, None);
     let sk: Vec<&str> = skipped.iter().map(|s| s.id.as_str()).collect();
     assert_eq!(sk, ["Test#broken", "Test#nomodel"]);
-    assert!(
-        skipped[0].reason.contains("modelRotation"),
-        "{}",
-        skipped[0].reason
-    );
+    assert!(skipped[0].reason.contains("modelRotation"), "{}", skipped[0].reason);
     assert!(parse_rotation("1 0 0 0 1 0 0 0 x").is_err());
     assert!(parse_rotation("1 0 0 0 1 0 0 0 NaN").is_err());
 }
@@ -143,10 +133,7 @@ fn deterministic_split() {
         let j = rev.iter().position(|r| r == id).unwrap();
         assert_eq!(a[i], b[j]);
     }
-    assert_eq!(
-        split_test(&refs[..2], 0.01).iter().filter(|&&t| t).count(),
-        1
-    );
+    assert_eq!(split_test(&refs[..2], 0.01).iter().filter(|&&t| t).count(), 1);
     assert_eq!(split_test(&refs[..1], 0.5), vec![false]);
     assert!(split_test(&refs, 0.0).iter().all(|&t| !t));
     assert_eq!(file_stem("Scopia#bed 1/x"), "Scopia_bed_1_x");
@@ -163,9 +150,7 @@ fn cube_obj(w: f32, h: f32, d: f32) -> String {
     }
     s.push_str("vt 0 0\nvn 0 0 1\nusemtl wood\n");
     // Vertex index = 1 + 4x + 2y + z.
-    for f in [
-        "1 2 4 3", "5 7 8 6", "1 5 6 2", "3 4 8 7", "1 3 7 5", "2 6 8 4",
-    ] {
+    for f in ["1 2 4 3", "5 7 8 6", "1 5 6 2", "3 4 8 7", "1 3 7 5", "2 6 8 4"] {
         let corners: Vec<String> = f.split(' ').map(|v| format!("{v}/1/1")).collect();
         s.push_str(&format!("f {}\n", corners.join(" ")));
     }
@@ -175,13 +160,10 @@ fn cube_obj(w: f32, h: f32, d: f32) -> String {
 fn write_sh3f(path: &Path, props: &str, files: &[(&str, Vec<u8>)]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
-    let opts = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Deflated);
-    z.start_file("PluginFurnitureCatalog.properties", opts)
-        .unwrap();
+    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+    z.start_file("PluginFurnitureCatalog.properties", opts).unwrap();
     z.write_all(props.as_bytes()).unwrap();
-    z.start_file("PluginFurnitureCatalog_fr.properties", opts)
-        .unwrap();
+    z.start_file("PluginFurnitureCatalog_fr.properties", opts).unwrap();
     z.write_all(b"name#1=Chaise\n").unwrap();
     for (name, bytes) in files {
         z.start_file(*name, opts).unwrap();
@@ -203,10 +185,7 @@ fn build_from_synthetic_catalog() {
         props.push_str(&format!(
             "id#{n}=Test#m{n}\nname#{n}={name}\ncategory#{n}=Living room\nmodel#{n}=/test/m{n}.obj\n"
         ));
-        files.push((
-            format!("test/m{n}.obj"),
-            cube_obj(1.0 + i as f32, 2.0, 3.0).into_bytes(),
-        ));
+        files.push((format!("test/m{n}.obj"), cube_obj(1.0 + i as f32, 2.0, 3.0).into_bytes()));
     }
     // A duplicate model, an unreadable model, a missing model, an unsupported format.
     props.push_str("id#8=Test#dup\nname#8=Chair\nmodel#8=/test/m1.obj\n");
@@ -220,10 +199,7 @@ fn build_from_synthetic_catalog() {
         "id#12=Test#rot\nname#12=Bar stool\nmodel#12=/test/m12.obj\nmodelRotation#12=1 0 0 0 0 1 0 -1 0\n\
          width#12=10\nheight#12=10\ndepth#12=10\n",
     );
-    files.push((
-        "test/m12.obj".to_string(),
-        cube_obj(1.0, 2.0, 3.0).into_bytes(),
-    ));
+    files.push(("test/m12.obj".to_string(), cube_obj(1.0, 2.0, 3.0).into_bytes()));
     let refs: Vec<(&str, Vec<u8>)> = files.iter().map(|(n, b)| (n.as_str(), b.clone())).collect();
     write_sh3f(&ext.join("Test.sh3f"), &props, &refs);
     // An archive that is not a zip is passed over.
@@ -238,29 +214,14 @@ fn build_from_synthetic_catalog() {
     assert_eq!(r.written[&FurnitureClass::Sofa], [1, 0]);
     assert_eq!(r.written[&FurnitureClass::Bed], [1, 0]);
     let sk: Vec<&str> = r.skipped.iter().map(|s| s.id.as_str()).collect();
-    assert_eq!(
-        sk,
-        ["Test#dup", "Test#bad", "Test#missing", "Test#3ds"],
-        "{:?}",
-        r.skipped
-    );
-    assert!(
-        r.skipped[1].reason.contains("bad.obj"),
-        "{}",
-        r.skipped[1].reason
-    );
-    assert!(
-        r.skipped[3].reason.contains("unsupported"),
-        "{}",
-        r.skipped[3].reason
-    );
+    assert_eq!(sk, ["Test#dup", "Test#bad", "Test#missing", "Test#3ds"], "{:?}", r.skipped);
+    assert!(r.skipped[1].reason.contains("bad.obj"), "{}", r.skipped[1].reason);
+    assert!(r.skipped[3].reason.contains("unsupported"), "{}", r.skipped[3].reason);
 
     let ct = PairLayout::open(&out.join("chair-table")).unwrap();
     assert_eq!((ct.a.as_str(), ct.b.as_str()), ("chair", "table"));
-    let chairs: Vec<PathBuf> = [Split::Train, Split::Test]
-        .iter()
-        .flat_map(|&s| ct.files(Domain::A, s).unwrap())
-        .collect();
+    let chairs: Vec<PathBuf> =
+        [Split::Train, Split::Test].iter().flat_map(|&s| ct.files(Domain::A, s).unwrap()).collect();
     assert_eq!(chairs.len(), 3);
     for f in &chairs {
         let p = read_ply(f).unwrap();
@@ -273,10 +234,7 @@ fn build_from_synthetic_catalog() {
         }
     }
     // The rotated, rescaled stool is a cube: equal extents.
-    let stool = chairs
-        .iter()
-        .find(|f| f.to_string_lossy().contains("Test_rot"))
-        .unwrap();
+    let stool = chairs.iter().find(|f| f.to_string_lossy().contains("Test_rot")).unwrap();
     let p = read_ply(stool).unwrap();
     let (lo, hi) = logan_gpu::io::mesh::bounding_box(&p).unwrap();
     for k in 0..3 {
@@ -309,22 +267,11 @@ fn build_from_synthetic_catalog() {
 #[test]
 #[ignore]
 fn build_real_furniture() {
-    let out = PathBuf::from(
-        std::env::var("LOGAN_FURNITURE_OUT").unwrap_or_else(|_| "/tmp/logan-furniture".into()),
-    );
-    let work =
-        PathBuf::from(std::env::var("LOGAN_FURNITURE_WORK").unwrap_or_else(|_| "/tmp/furn".into()));
-    let points = std::env::var("LOGAN_FURNITURE_POINTS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2048);
-    let dense = std::env::var("LOGAN_FURNITURE_DENSE")
-        .ok()
-        .and_then(|s| s.parse().ok());
-    let frac = std::env::var("LOGAN_FURNITURE_TEST_FRACTION")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0.2);
+    let out = PathBuf::from(std::env::var("LOGAN_FURNITURE_OUT").unwrap_or_else(|_| "/tmp/logan-furniture".into()));
+    let work = PathBuf::from(std::env::var("LOGAN_FURNITURE_WORK").unwrap_or_else(|_| "/tmp/furn".into()));
+    let points = std::env::var("LOGAN_FURNITURE_POINTS").ok().and_then(|s| s.parse().ok()).unwrap_or(2048);
+    let dense = std::env::var("LOGAN_FURNITURE_DENSE").ok().and_then(|s| s.parse().ok());
+    let frac = std::env::var("LOGAN_FURNITURE_TEST_FRACTION").ok().and_then(|s| s.parse().ok()).unwrap_or(0.2);
     let r = build_furniture(&out, &work, points, dense, frac, 1).unwrap();
     println!("{r}");
     for s in &r.skipped {

@@ -27,8 +27,7 @@ fn obj(text: &str) -> logan_gpu::Result<Mesh> {
 fn obj_quirks() {
     // n-gon fan, v/vt/vn, v//vn, v/vt, negative indices, a bad vt index, no normals,
     // CRLF, comments, groups, materials, lines, a continuation, a 2-corner face.
-    let m = obj(
-        "# comment\r\nmtllib x.mtl\r\no thing\r\ng part\r\nusemtl wood\r\n\
+    let m = obj("# comment\r\nmtllib x.mtl\r\no thing\r\ng part\r\nusemtl wood\r\n\
                  v 0 0 0\r\nv 1 0 0\r\nv 1 1 0\r\nv 0.5 1.5 0\r\nv 0 1 0 1.0\r\n\
                  vt 0 0\r\nvn 0 0 1\r\ns off\r\n\
                  f 1/1/1 2/1/1 3/1/1 4/1/1 5/1/1\r\n\
@@ -36,36 +35,18 @@ fn obj_quirks() {
                  f -5/1 -4/1 -3/1\r\n\
                  f 1/99/42 2/0/0 3\r\n\
                  l 1 2\r\nf 1 2\r\n\
-                 f 3 \\\r\n  4 5\r\n",
-    )
+                 f 3 \\\r\n  4 5\r\n")
     .unwrap();
     assert_eq!(m.vertices.len(), 5);
     assert_eq!(m.vertices[3], [0.5, 1.5, 0.0]);
-    assert_eq!(
-        m.triangles,
-        vec![
-            [0, 1, 2],
-            [0, 2, 3],
-            [0, 3, 4],
-            [0, 1, 2],
-            [0, 1, 2],
-            [0, 1, 2],
-            [2, 3, 4]
-        ]
-    );
+    assert_eq!(m.triangles, vec![[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 1, 2], [0, 1, 2], [0, 1, 2], [2, 3, 4]]);
     // Negative indices are relative to the vertices defined so far.
     let m = obj("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 5 5 5\nf -4 -3 -1\n").unwrap();
     assert_eq!(m.triangles, vec![[0, 1, 2], [0, 1, 3]]);
     // Non-UTF-8 names do not matter.
     let mut bytes = b"usemtl caf\xe9\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".to_vec();
     bytes.extend_from_slice(b"# \xff\xfe\n");
-    assert_eq!(
-        parse_obj(Cursor::new(bytes), "x.obj")
-            .unwrap()
-            .triangles
-            .len(),
-        1
-    );
+    assert_eq!(parse_obj(Cursor::new(bytes), "x.obj").unwrap().triangles.len(), 1);
 }
 
 #[test]
@@ -101,11 +82,7 @@ fn read_mesh_dispatch() {
     );
     assert_eq!(read_mesh(&p).unwrap().triangles.len(), 2);
     for (name, want) in [("x.off", "unsupported"), ("absent.obj", "absent.obj")] {
-        let path = if name == "absent.obj" {
-            d.join(name)
-        } else {
-            put(&d, name, b"OFF\n")
-        };
+        let path = if name == "absent.obj" { d.join(name) } else { put(&d, name, b"OFF\n") };
         let e = read_mesh(&path).unwrap_err().to_string();
         assert!(e.contains(name) && e.contains(want), "{e}");
     }
@@ -145,42 +122,21 @@ fn stl_ascii_and_binary() {
     assert_eq!(m.vertices[4], [1.0, 1.0, 0.0]);
     let tris = [[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]]];
     // A binary header that starts with "solid" is still binary (size decides).
-    for (name, head) in [
-        ("b.stl", &b"binary"[..]),
-        ("solid.stl", &b"solid but binary"[..]),
-    ] {
+    for (name, head) in [("b.stl", &b"binary"[..]), ("solid.stl", &b"solid but binary"[..])] {
         let m = read_mesh(&put(&d, name, &stl_binary(&tris, head))).unwrap();
-        assert_eq!(
-            m.vertices,
-            vec![[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]]
-        );
+        assert_eq!(m.vertices, vec![[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]]);
         assert_eq!(m.triangles, vec![[0, 1, 2]]);
     }
     let mut trunc = stl_binary(&tris, b"binary");
     trunc.truncate(trunc.len() - 3);
-    let nan = stl_binary(
-        &[[[f32::NAN, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]],
-        b"x",
-    );
+    let nan = stl_binary(&[[[f32::NAN, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]], b"x");
     for (name, bytes, want) in [
         ("trunc.stl", trunc, "claims 1 triangles"),
         ("tiny.stl", b"abc".to_vec(), "not an STL"),
         ("nan.stl", nan, "non-finite"),
-        (
-            "open.stl",
-            b"solid x\nfacet\nouter loop\nvertex 0 0 0\n".to_vec(),
-            "endloop",
-        ),
-        (
-            "word.stl",
-            b"solid x\nouter loop\nvertex 0 a 0\n".to_vec(),
-            "line 3",
-        ),
-        (
-            "none.stl",
-            b"solid x\nendsolid x\n".to_vec(),
-            "no triangles",
-        ),
+        ("open.stl", b"solid x\nfacet\nouter loop\nvertex 0 0 0\n".to_vec(), "endloop"),
+        ("word.stl", b"solid x\nouter loop\nvertex 0 a 0\n".to_vec(), "line 3"),
+        ("none.stl", b"solid x\nendsolid x\n".to_vec(), "no triangles"),
     ] {
         let e = read_mesh(&put(&d, name, &bytes)).unwrap_err().to_string();
         assert!(e.contains(name) && e.contains(want), "{e}");
@@ -193,13 +149,7 @@ fn sample_unit_square_uniform() {
     // A unit square as one large and three small triangles (a fan from a corner of
     // unequal pieces): uniform density must not depend on how it is cut.
     let m = Mesh {
-        vertices: vec![
-            [0.0, 0.0, 0.0],
-            [1.0, 0.0, 0.0],
-            [1.0, 1.0, 0.0],
-            [0.0, 1.0, 0.0],
-            [1.0, 0.1, 0.0],
-        ],
+        vertices: vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.1, 0.0]],
         triangles: vec![[0, 1, 4], [0, 4, 2], [0, 2, 3]],
     };
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
@@ -208,10 +158,7 @@ fn sample_unit_square_uniform() {
     assert_eq!(pts.len(), n);
     let mut grid = [[0usize; 4]; 4];
     for p in &pts {
-        assert!(
-            p[2] == 0.0 && (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1]),
-            "{p:?}"
-        );
+        assert!(p[2] == 0.0 && (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1]), "{p:?}");
         grid[(p[0] * 4.0).min(3.0) as usize][(p[1] * 4.0).min(3.0) as usize] += 1;
     }
     let want = n as f64 / 16.0;
@@ -221,20 +168,11 @@ fn sample_unit_square_uniform() {
         }
     }
     // Degenerate triangles are never chosen, zero area overall is an error, bad indices too.
-    let flat = Mesh {
-        vertices: vec![[0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]],
-        triangles: vec![[0, 1, 2]],
-    };
-    assert!(sample_surface(&flat, 10, &mut rng)
-        .unwrap_err()
-        .to_string()
-        .contains("zero surface area"));
+    let flat = Mesh { vertices: vec![[0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], triangles: vec![[0, 1, 2]] };
+    assert!(sample_surface(&flat, 10, &mut rng).unwrap_err().to_string().contains("zero surface area"));
     let empty = Mesh::default();
     assert!(sample_surface(&empty, 10, &mut rng).is_err());
-    let bad = Mesh {
-        vertices: vec![[0.0; 3]],
-        triangles: vec![[0, 1, 2]],
-    };
+    let bad = Mesh { vertices: vec![[0.0; 3]], triangles: vec![[0, 1, 2]] };
     assert!(sample_surface(&bad, 10, &mut rng).is_err());
     let mut with_flat = m.clone();
     with_flat.vertices.push([5.0, 5.0, 5.0]);
@@ -259,10 +197,7 @@ fn normalise_and_rotate() {
     normalize_unit_diagonal(&mut []);
 
     // 90 degrees about z: x -> y.
-    let mut m = Mesh {
-        vertices: vec![[1.0, 0.0, 0.0], [0.0, 2.0, 3.0]],
-        triangles: vec![],
-    };
+    let mut m = Mesh { vertices: vec![[1.0, 0.0, 0.0], [0.0, 2.0, 3.0]], triangles: vec![] };
     apply_rotation(&mut m, [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]);
     assert_eq!(m.vertices, vec![[0.0, 1.0, 0.0], [-2.0, 0.0, 3.0]]);
 

@@ -22,10 +22,7 @@ fn layout_create_open_files() {
     let d = tmpdir("layout");
     let l = PairLayout::create(&d, "chair", "table").unwrap();
     assert_eq!(l.root, d.join("chair-table"));
-    assert_eq!(
-        l.dir(Domain::B, Split::Test),
-        d.join("chair-table/table_test")
-    );
+    assert_eq!(l.dir(Domain::B, Split::Test), d.join("chair-table/table_test"));
     for name in ["b.ply", "a.ply", "c.PLY", ".hidden.ply", "notes.txt"] {
         std::fs::write(l.dir(Domain::A, Split::Train).join(name), b"x").unwrap();
     }
@@ -55,15 +52,10 @@ fn layout_create_open_files() {
     // Missing folders are named.
     std::fs::remove_dir_all(l.dir(Domain::B, Split::Test)).unwrap();
     let e = PairLayout::open(&l.root).unwrap_err().to_string();
-    assert!(
-        e.contains("missing table_test") && e.contains("chair-table"),
-        "{e}"
-    );
+    assert!(e.contains("missing table_test") && e.contains("chair-table"), "{e}");
     let e = PairLayout::open(&d).unwrap_err().to_string();
     assert!(e.contains("<A>-<B>") || e.contains("missing"), "{e}");
-    let e = PairLayout::open(&d.join("nope-nope"))
-        .unwrap_err()
-        .to_string();
+    let e = PairLayout::open(&d.join("nope-nope")).unwrap_err().to_string();
     assert!(e.contains("nope-nope") && e.contains("not a folder"), "{e}");
     assert!(PairLayout::create(&d, "a/b", "c").is_err());
     let _ = std::fs::remove_dir_all(&d);
@@ -82,9 +74,7 @@ fn load_clouds_resample_and_skip() {
     std::fs::write(&bad, b"ply\nformat ascii 1.0\nend_header\n").unwrap();
     files.push(bad.clone());
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
-    let e = load_clouds(&files, 2048, false, &mut rng)
-        .unwrap_err()
-        .to_string();
+    let e = load_clouds(&files, 2048, false, &mut rng).unwrap_err().to_string();
     assert!(e.contains("s9_bad.ply"), "{e}");
     let (clouds, used, skipped) = load_clouds(&files, 2048, true, &mut rng).unwrap();
     assert_eq!(skipped, 1);

@@ -26,10 +26,7 @@ fn fails(p: &Path, cause: &str) {
     eprintln!("{msg}");
     let name = p.file_name().unwrap().to_string_lossy().into_owned();
     assert!(msg.contains(&name), "'{msg}' does not name {name}");
-    assert!(
-        msg.to_lowercase().contains(&cause.to_lowercase()),
-        "'{msg}' does not say '{cause}'"
-    );
+    assert!(msg.to_lowercase().contains(&cause.to_lowercase()), "'{msg}' does not say '{cause}'");
     assert!(!msg.contains('\n'));
 }
 
@@ -52,19 +49,15 @@ fn le_cloud(pts: &[[f32; 3]]) -> Vec<u8> {
 #[test]
 fn binary_round_trip() {
     let d = tmpdir("rt");
-    let pts: Vec<[f32; 3]> = (0..1000)
-        .map(|i| [i as f32 * 0.001, -(i as f32), 1e-30 * i as f32])
-        .collect();
+    let pts: Vec<[f32; 3]> = (0..1000).map(|i| [i as f32 * 0.001, -(i as f32), 1e-30 * i as f32]).collect();
     let p = d.join("cloud.ply");
     write_ply(&p, &pts).unwrap();
     assert_eq!(read_ply(&p).unwrap(), pts);
     // Overwrite in place; no temp file left behind.
     write_ply(&p, &pts[..10]).unwrap();
     assert_eq!(read_ply(&p).unwrap(), &pts[..10]);
-    let names: Vec<String> = std::fs::read_dir(&d)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let names: Vec<String> =
+        std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(names, ["cloud.ply"]);
     let head = std::fs::read(&p).unwrap();
     assert!(head.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
@@ -91,15 +84,7 @@ fn ascii_with_extra_properties_and_faces() {
         \r\n1 0 1 0 12 1 3\r\n0 0 1 0 1 0\r\n4 0 1 2 3 9\r\n";
     let p = put(&d, "extra.ply", text.as_bytes());
     let v = read_ply(&p).unwrap();
-    assert_eq!(
-        v,
-        vec![
-            [0.0, 0.0, 0.0],
-            [1e-5, 0.5, -25.0],
-            [1.0, 1.0, 0.0],
-            [0.0, 1.0, 0.0]
-        ]
-    );
+    assert_eq!(v, vec![[0.0, 0.0, 0.0], [1e-5, 0.5, -25.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]]);
     let (v2, f) = read_ply_mesh(&p).unwrap();
     assert_eq!(v2, v);
     assert_eq!(f, vec![[0, 1, 2], [0, 2, 3]]);
@@ -125,10 +110,7 @@ fn big_endian_double_with_faces() {
     }
     let p = put(&d, "be.ply", &b);
     let v = read_ply(&p).unwrap();
-    assert_eq!(
-        v,
-        vec![[1.5, -2.0, 3.25], [0.0, 0.0, 0.0], [1e3, 2e3, -3e3]]
-    );
+    assert_eq!(v, vec![[1.5, -2.0, 3.25], [0.0, 0.0, 0.0], [1e3, 2e3, -3e3]]);
     let (_, f) = read_ply_mesh(&p).unwrap();
     assert_eq!(f, vec![[2, 1, 0]]);
     let _ = std::fs::remove_dir_all(&d);
@@ -140,10 +122,7 @@ fn malformed_files_are_errors_naming_the_file() {
     let good = le_cloud(&[[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 7.0, 8.0]]);
 
     // Truncated binary data.
-    fails(
-        &put(&d, "truncated.ply", &good[..good.len() - 5]),
-        "truncated",
-    );
+    fails(&put(&d, "truncated.ply", &good[..good.len() - 5]), "truncated");
     // The header claims more or fewer vertices than the data holds.
     let hl = good.len() - 36;
     let mut more = bin_header("binary_little_endian", 4, XYZ_F);
@@ -153,88 +132,30 @@ fn malformed_files_are_errors_naming_the_file() {
     fewer.extend_from_slice(&good[hl..]);
     fails(&put(&d, "count_low.ply", &fewer), "after the last element");
     let ascii_low = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n2 2 2\n";
-    fails(
-        &put(&d, "ascii_count_low.ply", ascii_low.as_bytes()),
-        "after the last element",
-    );
+    fails(&put(&d, "ascii_count_low.ply", ascii_low.as_bytes()), "after the last element");
     let ascii_high = ascii_low.replace("vertex 2", "vertex 5");
-    fails(
-        &put(&d, "ascii_count_high.ply", ascii_high.as_bytes()),
-        "vertex",
-    );
+    fails(&put(&d, "ascii_count_high.ply", ascii_high.as_bytes()), "vertex");
 
     // ASCII: missing columns, too many columns, non-numeric, NaN, infinity.
-    let ascii =
-        |rows: &str| format!("ply\nformat ascii 1.0\nelement vertex 2\n{XYZ_F}end_header\n{rows}");
-    fails(
-        &put(
-            &d,
-            "missing_col.ply",
-            ascii("0 0 0\n1 1       \n").as_bytes(),
-        ),
-        "missing value",
-    );
-    fails(
-        &put(&d, "extra_col.ply", ascii("0 0 0\n1 1 1 1\n").as_bytes()),
-        "more values",
-    );
-    fails(
-        &put(&d, "word.ply", ascii("0 0 0\n1 abc 1\n").as_bytes()),
-        "not a number",
-    );
-    fails(
-        &put(&d, "nan_ascii.ply", ascii("0 0 0\n1 nan 1\n").as_bytes()),
-        "vertex 1",
-    );
-    fails(
-        &put(&d, "inf_ascii.ply", ascii("0 0 0\n1 1 -inf\n").as_bytes()),
-        "non-finite",
-    );
-    fails(
-        &put(&d, "bigval.ply", ascii("0 0 0\n1e300 1 1\n").as_bytes()),
-        "out of float range",
-    );
+    let ascii = |rows: &str| format!("ply\nformat ascii 1.0\nelement vertex 2\n{XYZ_F}end_header\n{rows}");
+    fails(&put(&d, "missing_col.ply", ascii("0 0 0\n1 1       \n").as_bytes()), "missing value");
+    fails(&put(&d, "extra_col.ply", ascii("0 0 0\n1 1 1 1\n").as_bytes()), "more values");
+    fails(&put(&d, "word.ply", ascii("0 0 0\n1 abc 1\n").as_bytes()), "not a number");
+    fails(&put(&d, "nan_ascii.ply", ascii("0 0 0\n1 nan 1\n").as_bytes()), "vertex 1");
+    fails(&put(&d, "inf_ascii.ply", ascii("0 0 0\n1 1 -inf\n").as_bytes()), "non-finite");
+    fails(&put(&d, "bigval.ply", ascii("0 0 0\n1e300 1 1\n").as_bytes()), "out of float range");
     // Binary NaN and infinity, reported with the vertex.
-    fails(
-        &put(
-            &d,
-            "nan_bin.ply",
-            &le_cloud(&[[0.0; 3], [0.0, f32::NAN, 0.0]]),
-        ),
-        "vertex 1",
-    );
-    fails(
-        &put(&d, "inf_bin.ply", &le_cloud(&[[f32::INFINITY, 0.0, 0.0]])),
-        "vertex 0 has a non-finite",
-    );
+    fails(&put(&d, "nan_bin.ply", &le_cloud(&[[0.0; 3], [0.0, f32::NAN, 0.0]])), "vertex 1");
+    fails(&put(&d, "inf_bin.ply", &le_cloud(&[[f32::INFINITY, 0.0, 0.0]])), "vertex 0 has a non-finite");
 
     // No vertices, no vertex element, no y property.
+    fails(&put(&d, "zero.ply", &bin_header("binary_little_endian", 0, XYZ_F)), "zero vertices");
     fails(
-        &put(
-            &d,
-            "zero.ply",
-            &bin_header("binary_little_endian", 0, XYZ_F),
-        ),
-        "zero vertices",
-    );
-    fails(
-        &put(
-            &d,
-            "novertex.ply",
-            b"ply\nformat ascii 1.0\nelement point 1\nproperty float x\nend_header\n1\n",
-        ),
+        &put(&d, "novertex.ply", b"ply\nformat ascii 1.0\nelement point 1\nproperty float x\nend_header\n1\n"),
         "no 'vertex' element",
     );
     fails(
-        &put(
-            &d,
-            "noy.ply",
-            &bin_header(
-                "binary_little_endian",
-                1,
-                "property float x\nproperty float z\n",
-            ),
-        ),
+        &put(&d, "noy.ply", &bin_header("binary_little_endian", 1, "property float x\nproperty float z\n")),
         "no 'y' property",
     );
 
@@ -247,10 +168,7 @@ fn malformed_files_are_errors_naming_the_file() {
     fails(&put(&d, "huge_ascii.ply", huge_ascii.as_bytes()), "claims");
     // A count past u64 (ply-rs itself would panic on it).
     let over = ascii("0 0 0\n").replace("vertex 2", "vertex 99999999999999999999999");
-    fails(
-        &put(&d, "overflow.ply", over.as_bytes()),
-        "bad element line",
-    );
+    fails(&put(&d, "overflow.ply", over.as_bytes()), "bad element line");
     // A list length that claims far more than the file holds.
     let mut list = b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uint int vertex_indices\nend_header\n".to_vec();
     list.extend_from_slice(&[0u8; 12]);
@@ -263,47 +181,18 @@ fn malformed_files_are_errors_naming_the_file() {
     fails(&put(&d, "text.ply", b"hello world\n"), "not a PLY file");
     fails(&put(&d, "empty.ply", b""), "not a PLY file");
     fails(&put(&d, "junk.ply", &[0xffu8; 4096]), "not a PLY file");
+    fails(&put(&d, "noend.ply", b"ply\nformat ascii 1.0\nelement vertex 1\n"), "end_header");
+    fails(&put(&d, "noformat.ply", b"ply\nelement vertex 1\nproperty float x\nend_header\n1\n"), "format");
+    fails(&put(&d, "badformat.ply", b"ply\nformat ascii 99999999999999999999.0\nend_header\n"), "format");
     fails(
-        &put(
-            &d,
-            "noend.ply",
-            b"ply\nformat ascii 1.0\nelement vertex 1\n",
-        ),
-        "end_header",
-    );
-    fails(
-        &put(
-            &d,
-            "noformat.ply",
-            b"ply\nelement vertex 1\nproperty float x\nend_header\n1\n",
-        ),
-        "format",
-    );
-    fails(
-        &put(
-            &d,
-            "badformat.ply",
-            b"ply\nformat ascii 99999999999999999999.0\nend_header\n",
-        ),
-        "format",
-    );
-    fails(
-        &put(
-            &d,
-            "badheader.ply",
-            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float\nend_header\n1\n",
-        ),
+        &put(&d, "badheader.ply", b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float\nend_header\n1\n"),
         "header",
     );
     fails(
         &put(
             &d,
             "dupprop.ply",
-            &bin_header(
-                "ascii",
-                1,
-                "property float x\nproperty float x\nproperty float y\nproperty float z\n",
-            ),
+            &bin_header("ascii", 1, "property float x\nproperty float x\nproperty float y\nproperty float z\n"),
         ),
         "twice",
     );
@@ -320,9 +209,7 @@ fn malformed_files_are_errors_naming_the_file() {
     assert_eq!(read_ply(&p).unwrap().len(), 3);
     let e = read_ply_mesh(&p).unwrap_err().to_string();
     assert!(e.contains("face_range.ply") && e.contains("face 0"), "{e}");
-    let e = read_ply_mesh(&put(&d, "cloud.ply", &good))
-        .unwrap_err()
-        .to_string();
+    let e = read_ply_mesh(&put(&d, "cloud.ply", &good)).unwrap_err().to_string();
     assert!(e.contains("cloud.ply") && e.contains("no faces"), "{e}");
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -344,11 +231,7 @@ fn non_utf8_file_name() {
 
 #[test]
 fn flat_2d() {
-    assert!(is_flat_2d(&[
-        [0.0, 0.0, 0.0],
-        [1.0, 2.0, 0.0],
-        [0.5, 0.1, 0.0]
-    ]));
+    assert!(is_flat_2d(&[[0.0, 0.0, 0.0], [1.0, 2.0, 0.0], [0.5, 0.1, 0.0]]));
     assert!(is_flat_2d(&[[0.0, 0.0, 0.25], [1.0, 2.0, 0.25]]));
     assert!(!is_flat_2d(&[[0.0, 0.0, 0.0], [1.0, 2.0, 0.01]]));
     assert!(!is_flat_2d(&[]));

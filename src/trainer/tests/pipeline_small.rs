@@ -62,8 +62,18 @@ fn autoencoder_learns_and_translators_move_codes() {
     let _ = std::fs::remove_dir_all(&tmp);
     let data = make_pair(&tmp, 24, 128);
     let run = tmp.join("run");
-    let train = AeTrainConfig { epochs: 8, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 4, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions { data: data.clone(), out: run.clone(), model: tiny_model(128), train: train.clone(), resume: false, force: false, skip_bad: false, limit: None };
+    let train =
+        AeTrainConfig { epochs: 8, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 4, ..AeTrainConfig::default() };
+    let opts = stage_ae::AeOptions {
+        data: data.clone(),
+        out: run.clone(),
+        model: tiny_model(128),
+        train: train.clone(),
+        resume: false,
+        force: false,
+        skip_bad: false,
+        limit: None,
+    };
     let losses = stage_ae::train_ae(&opts).unwrap();
     let (first, last) = (losses[0], *losses.last().unwrap());
     // A clear margin, not a timing: the loss must fall by at least a quarter.
@@ -82,12 +92,21 @@ fn autoencoder_learns_and_translators_move_codes() {
     let layout = PairLayout::open(&data).unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let load = |d, rng: &mut rand::rngs::StdRng| {
-        logan_gpu::data::pairs::load_clouds(&layout.files(d, logan_gpu::data::pairs::Split::Test).unwrap(), 128, false, rng).unwrap().0
+        logan_gpu::data::pairs::load_clouds(
+            &layout.files(d, logan_gpu::data::pairs::Split::Test).unwrap(),
+            128,
+            false,
+            rng,
+        )
+        .unwrap()
+        .0
     };
     let rings = load(logan_gpu::data::pairs::Domain::A, &mut rng);
     let squares = load(logan_gpu::data::pairs::Domain::B, &mut rng);
     let emd_n = |x: &[[f32; 3]], y: &[[f32; 3]]| -> f32 {
-        let t = |p: &[[f32; 3]]| logan_engine::Tensor::from_f32(&p.iter().flatten().copied().collect::<Vec<_>>(), &[1, p.len(), 3]).unwrap();
+        let t = |p: &[[f32; 3]]| {
+            logan_engine::Tensor::from_f32(&p.iter().flatten().copied().collect::<Vec<_>>(), &[1, p.len(), 3]).unwrap()
+        };
         let p = logan_engine::ops::emd::AuctionParams::default();
         logan_engine::ops::emd::emd(&t(x), &t(y), &p).unwrap().cost.item().unwrap() / x.len() as f32
     };
@@ -97,7 +116,10 @@ fn autoencoder_learns_and_translators_move_codes() {
         for (r, x) in recon.iter().zip(own.iter()) {
             let to_own = emd_n(r, x);
             let to_other = other.iter().map(|o| emd_n(r, o)).fold(f32::INFINITY, f32::min);
-            assert!(to_own < to_other, "a reconstruction is nearer the other class ({to_other}) than its input ({to_own})");
+            assert!(
+                to_own < to_other,
+                "a reconstruction is nearer the other class ({to_other}) than its input ({to_own})"
+            );
         }
     }
 
@@ -117,7 +139,9 @@ fn translator_maps_cluster_a_onto_cluster_b() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(9);
     let centre = |sign: f32| -> Vec<f32> { (0..dim).map(|k| if k < 4 { sign } else { 0.2 }).collect() };
     let (ca, cb) = (centre(1.0), centre(-1.0));
-    let mut set = |c: &Vec<f32>, n: usize| -> Vec<f32> { (0..n).flat_map(|_| c.iter().map(|v| v + rng.random_range(-0.15f32..0.15)).collect::<Vec<_>>()).collect() };
+    let mut set = |c: &Vec<f32>, n: usize| -> Vec<f32> {
+        (0..n).flat_map(|_| c.iter().map(|v| v + rng.random_range(-0.15f32..0.15)).collect::<Vec<_>>()).collect()
+    };
     let mut ck = Checkpoint::new();
     ck.meta.insert("kind".into(), "logan-codes".into());
     ck.meta.insert("a".into(), "A".into());
@@ -145,7 +169,8 @@ fn translator_maps_cluster_a_onto_cluster_b() {
     let moved = stage_gan::translate_codes(&gan, a_test, dim, true).unwrap();
     let kept = stage_gan::translate_codes(&gan, b_test, dim, true).unwrap();
     let mean_dist = |x: &[f32], c: &[f32]| -> f32 {
-        x.chunks(dim).map(|r| r.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt()).sum::<f32>() / (x.len() / dim) as f32
+        x.chunks(dim).map(|r| r.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt()).sum::<f32>()
+            / (x.len() / dim) as f32
     };
     let to_b = mean_dist(&moved, &cb);
     let to_a = mean_dist(&moved, &ca);

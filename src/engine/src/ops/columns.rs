@@ -30,11 +30,7 @@ pub fn slice_cols(x: &Tensor, start: usize, len: usize) -> Result<Tensor> {
     }
     let out = Tensor::empty(&[r, len], DType::F32, "slice_cols")?;
     copy_cols(x, &out, start, 0, len)?;
-    Ok(out.record(
-        "slice_cols",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(pad_cols(g, start, c)?)])),
-    ))
+    Ok(out.record("slice_cols", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(pad_cols(g, start, c)?)]))))
 }
 
 /// `x` placed at columns `start ..` of a zero matrix `total` columns wide.
@@ -45,11 +41,7 @@ pub fn pad_cols(x: &Tensor, start: usize, total: usize) -> Result<Tensor> {
     }
     let out = Tensor::zeros(&[r, total])?;
     copy_cols(x, &out, 0, start, c)?;
-    Ok(out.record(
-        "pad_cols",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(slice_cols(g, start, c)?)])),
-    ))
+    Ok(out.record("pad_cols", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(slice_cols(g, start, c)?)]))))
 }
 
 /// `[x0 | x1 | ...]` along columns.
@@ -62,7 +54,10 @@ pub fn concat_cols(xs: &[&Tensor]) -> Result<Tensor> {
     for x in xs {
         let (r, c) = dims2("concat_cols", x)?;
         if Some(r) != rows || x.dtype() != DType::F32 {
-            return shape_err("concat_cols", format!("row counts differ: {:?}", xs.iter().map(|t| t.shape().to_vec()).collect::<Vec<_>>()));
+            return shape_err(
+                "concat_cols",
+                format!("row counts differ: {:?}", xs.iter().map(|t| t.shape().to_vec()).collect::<Vec<_>>()),
+            );
         }
         widths.push(c);
     }

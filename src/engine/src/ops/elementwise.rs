@@ -152,32 +152,20 @@ pub fn abs(x: &Tensor) -> Result<Tensor> {
 pub fn square(x: &Tensor) -> Result<Tensor> {
     let out = unary_raw(x, Unary::Square, 0.0, 0.0)?;
     let xs = x.clone();
-    Ok(out.record(
-        "square",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(scale(&mul(g, &xs)?, 2.0)?)])),
-    ))
+    Ok(out.record("square", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scale(&mul(g, &xs)?, 2.0)?)]))))
 }
 
 /// Square root; its gradient 1 / (2 sqrt x) is taken as 0 where x = 0.
 pub fn sqrt(x: &Tensor) -> Result<Tensor> {
     let out = unary_raw(x, Unary::Sqrt, 0.0, 0.0)?;
-    Ok(out.record(
-        "sqrt",
-        vec![x.clone()],
-        Box::new(|y, g| Ok(vec![Some(scale(&mul(g, &safe_recip(y)?)?, 0.5)?)])),
-    ))
+    Ok(out.record("sqrt", vec![x.clone()], Box::new(|y, g| Ok(vec![Some(scale(&mul(g, &safe_recip(y)?)?, 0.5)?)]))))
 }
 
 /// 1 / x, taken as 0 where x = 0; differentiable (-1 / x^2, 0 at 0), so gradient rules
 /// built on it can be differentiated again.
 pub fn safe_recip(x: &Tensor) -> Result<Tensor> {
     let out = unary_raw(x, Unary::SafeRecip, 0.0, 0.0)?;
-    Ok(out.record(
-        "safe_recip",
-        vec![x.clone()],
-        Box::new(|r, g| Ok(vec![Some(scale(&mul(g, &mul(r, r)?)?, -1.0)?)])),
-    ))
+    Ok(out.record("safe_recip", vec![x.clone()], Box::new(|r, g| Ok(vec![Some(scale(&mul(g, &mul(r, r)?)?, -1.0)?)]))))
 }
 
 /// 1 / sqrt(x).
@@ -261,7 +249,11 @@ fn binary_op(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, name: &'static str) 
                 Binary::Div => {
                     // d(x/y)/dx = 1/y; d(x/y)/dy = -x/y^2
                     let gx = binary_op(g, &ys, Binary::Div, bc, "div")?;
-                    let gy = unbroadcast(&scale(&mul(&gx, &binary_op(&xs, &ys, Binary::Div, bc, "div")?)?, -1.0)?, bc, &y_shape)?;
+                    let gy = unbroadcast(
+                        &scale(&mul(&gx, &binary_op(&xs, &ys, Binary::Div, bc, "div")?)?, -1.0)?,
+                        bc,
+                        &y_shape,
+                    )?;
                     (Some(gx), Some(gy))
                 }
             };
@@ -333,11 +325,7 @@ pub fn dropout(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {
         return shape_err("dropout", format!("probability {p} not in [0, 1)"));
     }
     let out = dropout_raw(x, p, seed)?;
-    Ok(out.record(
-        "dropout",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(dropout(g, p, seed)?)])),
-    ))
+    Ok(out.record("dropout", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(dropout(g, p, seed)?)]))))
 }
 
 fn dropout_raw(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {

@@ -19,7 +19,16 @@ fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, 
     let (m, k) = if ta { (a.dim(1), a.dim(0)) } else { (a.dim(0), a.dim(1)) };
     let (k2, n) = if tb { (b.dim(1), b.dim(0)) } else { (b.dim(0), b.dim(1)) };
     if k != k2 {
-        return shape_err(op, format!("inner sizes differ: {:?}{} x {:?}{}", a.shape(), if ta { "^T" } else { "" }, b.shape(), if tb { "^T" } else { "" }));
+        return shape_err(
+            op,
+            format!(
+                "inner sizes differ: {:?}{} x {:?}{}",
+                a.shape(),
+                if ta { "^T" } else { "" },
+                b.shape(),
+                if tb { "^T" } else { "" }
+            ),
+        );
     }
     Ok((m, n, k))
 }
@@ -97,7 +106,17 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> 
 
 /// CPU reference of op(a) op(b) (+bias, relu) in f64 accumulation.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul_cpu(a: &[f32], b: &[f32], bias: Option<&[f32]>, m: usize, n: usize, k: usize, ta: bool, tb: bool, relu: bool) -> Vec<f32> {
+pub fn matmul_cpu(
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    relu: bool,
+) -> Vec<f32> {
     let mut c = vec![0f32; m * n];
     for i in 0..m {
         for j in 0..n {

@@ -10,8 +10,8 @@ pub mod reduce;
 
 pub use columns::{concat_cols, pad_cols, slice_cols};
 pub use elementwise::{
-    abs, add, add_row, affine, div, dropout, full, mul, mul_col, mul_row, relu, rsqrt, scale, sigmoid, sqrt, square, sub,
-    sub_col, sub_row,
+    abs, add, add_row, affine, div, dropout, full, mul, mul_col, mul_row, relu, rsqrt, scale, sigmoid, sqrt, square,
+    sub, sub_col, sub_row,
 };
 pub use loss::{l1_loss, mse_loss, row_norm};
 pub use matmul::{linear, matmul};

@@ -34,11 +34,7 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     }
     // Long axes are always chunked: llvmpipe stops an invocation's loops after 65,535
     // trips in all, silently, so no invocation may loop that long.
-    let chunk = if a * i < WIDE && k > CHUNK {
-        CHUNK
-    } else {
-        k.min(MAX_LOOP)
-    };
+    let chunk = if a * i < WIDE && k > CHUNK { CHUNK } else { k.min(MAX_LOOP) };
     let chunks = k.div_ceil(chunk);
     let out = Tensor::empty(&[a, chunks, i], DType::F32, "sum")?;
     gpu()?.dispatch(

@@ -59,31 +59,18 @@ impl fmt::Display for FurnitureClass {
 }
 
 /// The pairs built: (folder name, domain A, domain B).
-pub const PAIRS: [(FurnitureClass, FurnitureClass); 2] = [
-    (FurnitureClass::Chair, FurnitureClass::Table),
-    (FurnitureClass::Sofa, FurnitureClass::Bed),
-];
+pub const PAIRS: [(FurnitureClass, FurnitureClass); 2] =
+    [(FurnitureClass::Chair, FurnitureClass::Table), (FurnitureClass::Sofa, FurnitureClass::Bed)];
 
 /// Classifies a catalog entry by its (English) name. Categories are rooms, so they do not
 /// help. A name that matches two classes ("sofa bed", "table and chairs") gives `None`.
 pub fn classify(name: &str) -> Option<FurnitureClass> {
     let lower = name.to_lowercase();
-    let words: Vec<&str> = lower
-        .split(|c: char| !c.is_alphanumeric())
-        .filter(|w| !w.is_empty())
-        .collect();
+    let words: Vec<&str> = lower.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).collect();
     let any = |set: &[&str]| words.iter().any(|w| set.contains(w));
     let mut found = Vec::new();
     // Chairs: not baby high chairs (a tray on stilts).
-    if any(&[
-        "chair",
-        "chairs",
-        "armchair",
-        "armchairs",
-        "stool",
-        "stools",
-    ]) && !any(&["high", "baby"])
-    {
+    if any(&["chair", "chairs", "armchair", "armchairs", "stool", "stools"]) && !any(&["high", "baby"]) {
         found.push(FurnitureClass::Chair);
     }
     // Tables: not lamps or fans standing on one, not games played on one, not cabinets
@@ -141,9 +128,7 @@ fn unescape(s: &str) -> String {
             Some('r') => out.push('\r'),
             Some('f') => out.push('\u{c}'),
             Some('u') => {
-                let hex: String = (0..4)
-                    .filter_map(|_| it.next_if(|c| c.is_ascii_hexdigit()))
-                    .collect();
+                let hex: String = (0..4).filter_map(|_| it.next_if(|c| c.is_ascii_hexdigit())).collect();
                 match u32::from_str_radix(&hex, 16).ok().and_then(char::from_u32) {
                     Some(ch) if hex.len() == 4 => out.push(ch),
                     _ => {
@@ -167,8 +152,7 @@ pub fn parse_properties(text: &str) -> BTreeMap<String, String> {
     let mut logical = String::new();
     for first in text.lines() {
         let line = first.trim_start();
-        if logical.is_empty() && (line.is_empty() || line.starts_with('#') || line.starts_with('!'))
-        {
+        if logical.is_empty() && (line.is_empty() || line.starts_with('#') || line.starts_with('!')) {
             continue;
         }
         let trailing = line.chars().rev().take_while(|&c| c == '\\').count();
@@ -235,15 +219,10 @@ pub struct Skipped {
 pub fn parse_rotation(s: &str) -> Result<[[f32; 3]; 3]> {
     let v: Vec<f32> = s
         .split_whitespace()
-        .map(|t| {
-            t.parse::<f32>()
-                .map_err(|_| Error::new(format!("modelRotation: '{t}' is not a number")))
-        })
+        .map(|t| t.parse::<f32>().map_err(|_| Error::new(format!("modelRotation: '{t}' is not a number"))))
         .collect::<Result<_>>()?;
     if v.len() != 9 || !v.iter().all(|x| x.is_finite()) {
-        return Err(Error::new(format!(
-            "modelRotation: want 9 finite numbers, got '{s}'"
-        )));
+        return Err(Error::new(format!("modelRotation: want 9 finite numbers, got '{s}'")));
     }
     Ok([[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]])
 }
@@ -251,10 +230,7 @@ pub fn parse_rotation(s: &str) -> Result<[[f32; 3]; 3]> {
 /// The pieces of a parsed catalog, in index order. Entries without a name or model, or
 /// with a malformed rotation, are returned as skipped. `catalog` names the catalog in ids
 /// made up for entries that have none.
-pub fn catalog_entries(
-    props: &BTreeMap<String, String>,
-    catalog: &str,
-) -> (Vec<CatalogEntry>, Vec<Skipped>) {
+pub fn catalog_entries(props: &BTreeMap<String, String>, catalog: &str) -> (Vec<CatalogEntry>, Vec<Skipped>) {
     let mut idx: Vec<u32> = props
         .keys()
         .filter_map(|k| {
@@ -278,10 +254,7 @@ pub fn catalog_entries(
         };
         let (name, model) = (get("name"), get("model"));
         if name.is_empty() || model.is_empty() {
-            skipped.push(Skipped {
-                id,
-                reason: format!("entry {n} has no name or no model"),
-            });
+            skipped.push(Skipped { id, reason: format!("entry {n} has no name or no model") });
             continue;
         }
         let model_rotation = match props.get(&format!("modelRotation#{n}")) {
@@ -289,21 +262,12 @@ pub fn catalog_entries(
             Some(s) => match parse_rotation(s) {
                 Ok(m) => Some(m),
                 Err(e) => {
-                    skipped.push(Skipped {
-                        id,
-                        reason: e.to_string(),
-                    });
+                    skipped.push(Skipped { id, reason: e.to_string() });
                     continue;
                 }
             },
         };
-        let num = |k: &str| {
-            get(k)
-                .trim()
-                .parse::<f32>()
-                .ok()
-                .filter(|v| v.is_finite() && *v > 0.0)
-        };
+        let num = |k: &str| get(k).trim().parse::<f32>().ok().filter(|v| v.is_finite() && *v > 0.0);
         let size = match (num("width"), num("height"), num("depth")) {
             (Some(w), Some(h), Some(d)) => Some([w, h, d]),
             _ => None,
@@ -341,12 +305,7 @@ pub struct Report {
 
 impl fmt::Display for Report {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{} catalogs, {} entries;",
-            self.catalogs.len(),
-            self.entries
-        )?;
+        write!(f, "{} catalogs, {} entries;", self.catalogs.len(), self.entries)?;
         for (c, [tr, te]) in &self.written {
             let found = self.found.get(c).copied().unwrap_or(0);
             write!(f, " {c}: {found} found, {tr} train + {te} test;")?;
@@ -356,27 +315,12 @@ impl fmt::Display for Report {
 }
 
 fn run(cmd: &mut Command, what: &str) -> Result<()> {
-    let out = cmd
-        .output()
-        .map_err(|e| Error::new(format!("cannot run {what}: {e}")))?;
+    let out = cmd.output().map_err(|e| Error::new(format!("cannot run {what}: {e}")))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        let last = err
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or("")
-            .trim()
-            .to_string();
-        let hint = if what.starts_with("apt-get") {
-            " (run apt-get update first?)"
-        } else {
-            ""
-        };
-        return Err(Error::new(format!(
-            "{what} failed ({}): {last}{hint}",
-            out.status
-        )));
+        let last = err.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim().to_string();
+        let hint = if what.starts_with("apt-get") { " (run apt-get update first?)" } else { "" };
+        return Err(Error::new(format!("{what} failed ({}): {last}{hint}", out.status)));
     }
     Ok(())
 }
@@ -384,17 +328,13 @@ fn run(cmd: &mut Command, what: &str) -> Result<()> {
 /// Downloads (unless already there) and extracts the two packages into `work_dir`.
 /// Returns the extraction folder.
 pub fn fetch_packages(work_dir: &Path) -> Result<PathBuf> {
-    fs::create_dir_all(work_dir)
-        .map_err(|e| Error::new(format!("{}: cannot create: {e}", work_dir.display())))?;
+    fs::create_dir_all(work_dir).map_err(|e| Error::new(format!("{}: cannot create: {e}", work_dir.display())))?;
     let debs = |dir: &Path| -> Result<Vec<PathBuf>> {
         let mut v: Vec<PathBuf> = fs::read_dir(dir)
             .map_err(|e| Error::new(format!("{}: {e}", dir.display())))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                let n = p
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
+                let n = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                 n.starts_with("sweethome3d") && n.ends_with(".deb")
             })
             .collect();
@@ -403,28 +343,18 @@ pub fn fetch_packages(work_dir: &Path) -> Result<PathBuf> {
     };
     let have = debs(work_dir)?;
     let has = |pkg: &str| {
-        have.iter().any(|p| {
-            p.file_name()
-                .map(|n| n.to_string_lossy().starts_with(&format!("{pkg}_")))
-                .unwrap_or(false)
-        })
+        have.iter().any(|p| p.file_name().map(|n| n.to_string_lossy().starts_with(&format!("{pkg}_"))).unwrap_or(false))
     };
     if !(has("sweethome3d") && has("sweethome3d-furniture")) {
         run(
-            Command::new("apt-get")
-                .args(["download", "sweethome3d-furniture", "sweethome3d"])
-                .current_dir(work_dir),
+            Command::new("apt-get").args(["download", "sweethome3d-furniture", "sweethome3d"]).current_dir(work_dir),
             "apt-get download sweethome3d-furniture sweethome3d",
         )?;
     }
     let extracted = work_dir.join("extracted");
-    fs::create_dir_all(&extracted)
-        .map_err(|e| Error::new(format!("{}: cannot create: {e}", extracted.display())))?;
+    fs::create_dir_all(&extracted).map_err(|e| Error::new(format!("{}: cannot create: {e}", extracted.display())))?;
     for deb in debs(work_dir)? {
-        run(
-            Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&extracted),
-            &format!("dpkg-deb -x {}", deb.display()),
-        )?;
+        run(Command::new("dpkg-deb").arg("-x").arg(&deb).arg(&extracted), &format!("dpkg-deb -x {}", deb.display()))?;
     }
     Ok(extracted)
 }
@@ -441,10 +371,7 @@ fn find_archives(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
         if meta.is_dir() {
             find_archives(&p, out)?;
         } else if meta.is_file() {
-            let ext = p
-                .extension()
-                .map(|e| e.to_string_lossy().to_ascii_lowercase())
-                .unwrap_or_default();
+            let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
             if matches!(ext.as_str(), "sh3f" | "jar" | "zip") {
                 out.push(p);
             }
@@ -462,12 +389,9 @@ fn is_catalog_name(entry: &str) -> bool {
 type Zip = zip::ZipArchive<fs::File>;
 
 fn zip_read(z: &mut Zip, name: &str, what: &str) -> Result<Vec<u8>> {
-    let mut f = z
-        .by_name(name)
-        .map_err(|e| Error::new(format!("{what}: no entry '{name}': {e}")))?;
+    let mut f = z.by_name(name).map_err(|e| Error::new(format!("{what}: no entry '{name}': {e}")))?;
     let mut buf = Vec::with_capacity(f.size().min(1 << 30) as usize);
-    f.read_to_end(&mut buf)
-        .map_err(|e| Error::new(format!("{what}: cannot read '{name}': {e}")))?;
+    f.read_to_end(&mut buf).map_err(|e| Error::new(format!("{what}: cannot read '{name}': {e}")))?;
     Ok(buf)
 }
 
@@ -484,11 +408,7 @@ fn resolve_model(model: &str, catalog_entry: &str) -> Option<String> {
         return Some(abs.to_string());
     }
     let dir = catalog_entry.rsplit_once('/').map(|(d, _)| d).unwrap_or("");
-    Some(if dir.is_empty() {
-        m.to_string()
-    } else {
-        format!("{dir}/{m}")
-    })
+    Some(if dir.is_empty() { m.to_string() } else { format!("{dir}/{m}") })
 }
 
 /// Reads an OBJ model (or the first OBJ in a nested .zip model) from an archive.
@@ -508,44 +428,27 @@ fn load_model(z: &mut Zip, entry: &str, what: &str) -> Result<Mesh> {
             .filter(|n| n.to_ascii_lowercase().ends_with(".obj"))
             .min()
             .ok_or_else(|| Error::new(format!("{name}: no .obj inside")))?;
-        let mut f = inner
-            .by_name(&obj)
-            .map_err(|e| Error::new(format!("{name}!{obj}: {e}")))?;
+        let mut f = inner.by_name(&obj).map_err(|e| Error::new(format!("{name}!{obj}: {e}")))?;
         let mut b = Vec::new();
-        f.read_to_end(&mut b)
-            .map_err(|e| Error::new(format!("{name}!{obj}: {e}")))?;
+        f.read_to_end(&mut b).map_err(|e| Error::new(format!("{name}!{obj}: {e}")))?;
         return parse_obj(Cursor::new(b), &format!("{name}!{obj}"));
     }
     let ext = lower.rsplit('.').next().unwrap_or("");
-    Err(Error::new(format!(
-        "{name}: unsupported model format '.{ext}' (only OBJ is read)"
-    )))
+    Err(Error::new(format!("{name}: unsupported model format '.{ext}' (only OBJ is read)")))
 }
 
 /// Rotation, unused vertices dropped, per-axis scale to the catalog size, unit diagonal.
-pub fn prepare_mesh(
-    mesh: &mut Mesh,
-    rotation: Option<[[f32; 3]; 3]>,
-    size: Option<[f32; 3]>,
-) -> Result<()> {
+pub fn prepare_mesh(mesh: &mut Mesh, rotation: Option<[[f32; 3]; 3]>, size: Option<[f32; 3]>) -> Result<()> {
     if let Some(m) = rotation {
         apply_rotation(mesh, m);
     }
     compact(mesh);
-    let (lo, hi) =
-        bounding_box(&mesh.vertices).ok_or_else(|| Error::new("mesh has no used vertices"))?;
+    let (lo, hi) = bounding_box(&mesh.vertices).ok_or_else(|| Error::new("mesh has no used vertices"))?;
     if let Some(s) = size {
         let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         let diag = (ext[0].powi(2) + ext[1].powi(2) + ext[2].powi(2)).sqrt();
-        let k: Vec<f32> = (0..3)
-            .map(|a| {
-                if ext[a] > 1e-6 * diag && ext[a] > 0.0 {
-                    s[a] / ext[a]
-                } else {
-                    1.0
-                }
-            })
-            .collect();
+        let k: Vec<f32> =
+            (0..3).map(|a| if ext[a] > 1e-6 * diag && ext[a] > 0.0 { s[a] / ext[a] } else { 1.0 }).collect();
         for v in mesh.vertices.iter_mut() {
             for a in 0..3 {
                 v[a] *= k[a];
@@ -558,15 +461,7 @@ pub fn prepare_mesh(
 
 /// A file name from a model id: `Scopia#bed1` -> `Scopia_bed1`.
 pub fn file_stem(id: &str) -> String {
-    id.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect()
+    id.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' }).collect()
 }
 
 /// Deterministic split: sorted by FNV-1a of the id, the first round(fraction x n) are test
@@ -601,14 +496,9 @@ fn clear_ply(dir: &Path) -> Result<()> {
     if let Ok(rd) = fs::read_dir(dir) {
         for e in rd.flatten() {
             let p = e.path();
-            if p.extension()
-                .map(|x| x.eq_ignore_ascii_case("ply"))
-                .unwrap_or(false)
-                && p.is_file()
-            {
-                fs::remove_file(&p).map_err(|er| {
-                    Error::new(format!("{}: cannot remove old file: {er}", p.display()))
-                })?;
+            if p.extension().map(|x| x.eq_ignore_ascii_case("ply")).unwrap_or(false) && p.is_file() {
+                fs::remove_file(&p)
+                    .map_err(|er| Error::new(format!("{}: cannot remove old file: {er}", p.display())))?;
             }
         }
     }
@@ -630,24 +520,13 @@ pub fn build_furniture(
     seed: u64,
 ) -> Result<Report> {
     if points == 0 || dense_points == Some(0) {
-        return Err(Error::new(
-            "build_furniture: the point counts must be positive",
-        ));
+        return Err(Error::new("build_furniture: the point counts must be positive"));
     }
     if !(0.0..1.0).contains(&test_fraction) {
-        return Err(Error::new(format!(
-            "build_furniture: test fraction {test_fraction} is not in [0, 1)"
-        )));
+        return Err(Error::new(format!("build_furniture: test fraction {test_fraction} is not in [0, 1)")));
     }
     let extracted = fetch_packages(work_dir)?;
-    build_furniture_from(
-        &extracted,
-        out_root,
-        points,
-        dense_points,
-        test_fraction,
-        seed,
-    )
+    build_furniture_from(&extracted, out_root, points, dense_points, test_fraction, seed)
 }
 
 /// `build_furniture` on an already extracted tree (or any folder holding catalog
@@ -678,11 +557,8 @@ pub fn build_furniture_from(
         let Ok(mut z) = zip::ZipArchive::new(file) else {
             continue;
         };
-        let cats: Vec<String> = z
-            .file_names()
-            .filter_map(|n| n.ok().map(|n| n.into_owned()))
-            .filter(|n| is_catalog_name(n))
-            .collect();
+        let cats: Vec<String> =
+            z.file_names().filter_map(|n| n.ok().map(|n| n.into_owned())).filter(|n| is_catalog_name(n)).collect();
         for cat in cats {
             let what = arch.display().to_string();
             let text = match zip_read(&mut z, &cat, &what) {
@@ -692,10 +568,7 @@ pub fn build_furniture_from(
                     continue;
                 }
             };
-            let arch_name = arch
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
+            let arch_name = arch.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             report.catalogs.push(format!("{}!{cat}", arch.display()));
             let props = parse_properties(&text);
             let (entries, bad) = catalog_entries(&props, &arch_name);
@@ -708,27 +581,17 @@ pub fn build_furniture_from(
                 *report.found.entry(class).or_default() += 1;
                 let mut skip = |reason: String| {
                     eprintln!("warning: skipping {} ({}): {reason}", e.id, e.name);
-                    report.skipped.push(Skipped {
-                        id: e.id.clone(),
-                        reason,
-                    });
+                    report.skipped.push(Skipped { id: e.id.clone(), reason });
                 };
                 if let Some(first) = seen_ids.get(&e.id) {
                     skip(format!("duplicate id (first in {first})"));
                     continue;
                 }
                 let Some(entry) = resolve_model(&e.model, &cat) else {
-                    skip(format!(
-                        "model '{}' is not inside the catalog archive",
-                        e.model
-                    ));
+                    skip(format!("model '{}' is not inside the catalog archive", e.model));
                     continue;
                 };
-                let key = (
-                    arch.clone(),
-                    entry.clone(),
-                    format!("{:?}", e.model_rotation),
-                );
+                let key = (arch.clone(), entry.clone(), format!("{:?}", e.model_rotation));
                 if let Some(first) = seen_models.get(&key) {
                     skip(format!("same model as {first}"));
                     continue;
@@ -756,9 +619,7 @@ pub fn build_furniture_from(
                 let dense = match dense_points {
                     None => None,
                     Some(nd) => {
-                        let mut rng = rand::rngs::StdRng::seed_from_u64(
-                            seed ^ h.rotate_left(17) ^ 0x9e37_79b9,
-                        );
+                        let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ h.rotate_left(17) ^ 0x9e37_79b9);
                         match sample_surface(&mesh, nd, &mut rng) {
                             Ok(p) => Some(p),
                             Err(er) => {
@@ -796,8 +657,7 @@ pub fn build_furniture_from(
         )));
     }
 
-    fs::create_dir_all(out_root)
-        .map_err(|e| Error::new(format!("{}: cannot create: {e}", out_root.display())))?;
+    fs::create_dir_all(out_root).map_err(|e| Error::new(format!("{}: cannot create: {e}", out_root.display())))?;
     let mut tsv = String::from("file\tclass\tsplit\tid\tname\tcatalog\tcreator\n");
     let mut stems: HashMap<String, usize> = HashMap::new();
     for (ca, cb) in PAIRS {
@@ -810,16 +670,13 @@ pub fn build_furniture_from(
             for c in [ca, cb] {
                 for s in ["train", "test"] {
                     let d = root.join(format!("{c}_{s}"));
-                    fs::create_dir_all(&d)
-                        .map_err(|e| Error::new(format!("{}: cannot create: {e}", d.display())))?;
+                    fs::create_dir_all(&d).map_err(|e| Error::new(format!("{}: cannot create: {e}", d.display())))?;
                     clear_ply(&d)?;
                 }
             }
         }
         for c in [ca, cb] {
-            let idx: Vec<usize> = (0..shapes.len())
-                .filter(|&i| shapes[i].class == c)
-                .collect();
+            let idx: Vec<usize> = (0..shapes.len()).filter(|&i| shapes[i].class == c).collect();
             let ids: Vec<&str> = idx.iter().map(|&i| shapes[i].id.as_str()).collect();
             let test = split_test(&ids, test_fraction);
             let counts = report.written.entry(c).or_insert([0, 0]);
@@ -834,11 +691,7 @@ pub fn build_furniture_from(
                 }
                 let rel = format!("{c}_{split}/{stem}.ply");
                 for (root, dense) in &trees {
-                    let cloud = if *dense {
-                        sh.dense.as_ref().unwrap_or(&sh.points)
-                    } else {
-                        &sh.points
-                    };
+                    let cloud = if *dense { sh.dense.as_ref().unwrap_or(&sh.points) } else { &sh.points };
                     write_ply(&root.join(&rel), cloud)?;
                 }
                 counts[test[k] as usize] += 1;

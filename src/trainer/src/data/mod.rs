@@ -1,4 +1,4 @@
 //! Data sets: the domain-pair layout, builders for fonts and furniture.
 pub mod fonts;
-pub mod pairs;
 pub mod furniture;
+pub mod pairs;

@@ -62,10 +62,7 @@ impl PairLayout {
         if !dir.is_dir() {
             return Err(Error::new(format!("{}: not a folder", dir.display())));
         }
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let parts: Vec<&str> = name.split('-').collect();
         if parts.len() < 2 || parts.iter().any(|p| p.is_empty()) {
             return Err(Error::new(format!(
@@ -82,23 +79,14 @@ impl PairLayout {
         }
         for (a, b) in &cands {
             if subdirs(dir, a, b).iter().all(|d| d.is_dir()) {
-                return Ok(PairLayout {
-                    root: dir.to_path_buf(),
-                    a: a.clone(),
-                    b: b.clone(),
-                });
+                return Ok(PairLayout { root: dir.to_path_buf(), a: a.clone(), b: b.clone() });
             }
         }
         let (a, b) = (parts[0].to_string(), parts[1..].join("-"));
         let missing: Vec<String> = subdirs(dir, &a, &b)
             .iter()
             .filter(|d| !d.is_dir())
-            .map(|d| {
-                d.file_name()
-                    .unwrap_or_default()
-                    .to_string_lossy()
-                    .into_owned()
-            })
+            .map(|d| d.file_name().unwrap_or_default().to_string_lossy().into_owned())
             .collect();
         Err(Error::new(format!(
             "{}: not a pair folder: missing {} (want {a}_train, {a}_test, {b}_train, {b}_test)",
@@ -116,14 +104,9 @@ impl PairLayout {
         }
         let root = parent.join(format!("{a}-{b}"));
         for d in subdirs(&root, a, b) {
-            fs::create_dir_all(&d)
-                .map_err(|e| Error::new(format!("{}: cannot create folder: {e}", d.display())))?;
+            fs::create_dir_all(&d).map_err(|e| Error::new(format!("{}: cannot create folder: {e}", d.display())))?;
         }
-        Ok(PairLayout {
-            root,
-            a: a.to_string(),
-            b: b.to_string(),
-        })
+        Ok(PairLayout { root, a: a.to_string(), b: b.to_string() })
     }
 
     /// The domain's name.
@@ -143,31 +126,23 @@ impl PairLayout {
     /// skipped. An empty folder is an error naming it.
     pub fn files(&self, domain: Domain, split: Split) -> Result<Vec<PathBuf>> {
         let dir = self.dir(domain, split);
-        let rd = fs::read_dir(&dir)
-            .map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
+        let rd = fs::read_dir(&dir).map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
         let mut out = Vec::new();
         for ent in rd {
-            let ent =
-                ent.map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
+            let ent = ent.map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
             let p = ent.path();
             let name = ent.file_name();
             let name = name.to_string_lossy();
             if name.starts_with('.') {
                 continue;
             }
-            let is_ply = p
-                .extension()
-                .map(|e| e.eq_ignore_ascii_case("ply"))
-                .unwrap_or(false);
+            let is_ply = p.extension().map(|e| e.eq_ignore_ascii_case("ply")).unwrap_or(false);
             if is_ply && p.is_file() {
                 out.push(p);
             }
         }
         if out.is_empty() {
-            return Err(Error::new(format!(
-                "{}: no .ply files in this folder",
-                dir.display()
-            )));
+            return Err(Error::new(format!("{}: no .ply files in this folder", dir.display())));
         }
         out.sort();
         Ok(out)
@@ -247,20 +222,14 @@ pub fn data_hash(files: &[PathBuf]) -> Result<u64> {
     let mut h = FNV_OFFSET;
     let mut buf = vec![0u8; 1 << 16];
     for f in files {
-        let name = f
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         h = fnv(h, name.as_bytes());
         h = fnv(h, &[0]);
-        let mut file =
-            fs::File::open(f).map_err(|e| Error::new(format!("{}: {e}", f.display())))?;
+        let mut file = fs::File::open(f).map_err(|e| Error::new(format!("{}: {e}", f.display())))?;
         let len = file.metadata().map(|m| m.len()).unwrap_or(0);
         h = fnv(h, &len.to_le_bytes());
         loop {
-            let k = file
-                .read(&mut buf)
-                .map_err(|e| Error::new(format!("{}: {e}", f.display())))?;
+            let k = file.read(&mut buf).map_err(|e| Error::new(format!("{}: {e}", f.display())))?;
             if k == 0 {
                 break;
             }

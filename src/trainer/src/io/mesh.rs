@@ -27,32 +27,21 @@ pub fn read_mesh(path: &Path) -> Result<Mesh> {
     if meta.is_dir() {
         return Err(ferr(path.display(), "is a directory, not a mesh file"));
     }
-    let ext = path
-        .extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase())
-        .unwrap_or_default();
+    let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
     match ext.as_str() {
         "obj" => {
-            let f =
-                fs::File::open(path).map_err(|e| ferr(path.display(), one_line(&e.to_string())))?;
+            let f = fs::File::open(path).map_err(|e| ferr(path.display(), one_line(&e.to_string())))?;
             parse_obj(std::io::BufReader::new(f), &path.display().to_string())
         }
         "stl" => {
-            let bytes =
-                fs::read(path).map_err(|e| ferr(path.display(), one_line(&e.to_string())))?;
+            let bytes = fs::read(path).map_err(|e| ferr(path.display(), one_line(&e.to_string())))?;
             parse_stl(&bytes, &path.display().to_string())
         }
         "ply" => {
             let (vertices, triangles) = super::ply::read_ply_mesh(path)?;
-            Ok(Mesh {
-                vertices,
-                triangles,
-            })
+            Ok(Mesh { vertices, triangles })
         }
-        _ => Err(ferr(
-            path.display(),
-            format!("unsupported mesh format '.{ext}' (want .obj, .stl or .ply)"),
-        )),
+        _ => Err(ferr(path.display(), format!("unsupported mesh format '.{ext}' (want .obj, .stl or .ply)"))),
     }
 }
 
@@ -72,15 +61,9 @@ pub fn parse_obj<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh> {
     let mut pending = String::new();
     loop {
         raw.clear();
-        let n = reader.read_until(b'\n', &mut raw).map_err(|e| {
-            ferr(
-                name,
-                format!(
-                    "read error after line {lineno}: {}",
-                    one_line(&e.to_string())
-                ),
-            )
-        })?;
+        let n = reader
+            .read_until(b'\n', &mut raw)
+            .map_err(|e| ferr(name, format!("read error after line {lineno}: {}", one_line(&e.to_string()))))?;
         if n == 0 {
             break;
         }
@@ -107,20 +90,12 @@ pub fn parse_obj<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh> {
             Some("v") => {
                 let mut p = [0f32; 3];
                 for (k, slot) in p.iter_mut().enumerate() {
-                    let t = toks.next().ok_or_else(|| {
-                        ferr(
-                            name,
-                            format!("line {lineno}: vertex has {k} coordinates, want 3"),
-                        )
-                    })?;
-                    let v: f32 = t
-                        .parse()
-                        .map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
+                    let t = toks
+                        .next()
+                        .ok_or_else(|| ferr(name, format!("line {lineno}: vertex has {k} coordinates, want 3")))?;
+                    let v: f32 = t.parse().map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
                     if !v.is_finite() {
-                        return Err(ferr(
-                            name,
-                            format!("line {lineno}: non-finite vertex coordinate '{t}'"),
-                        ));
+                        return Err(ferr(name, format!("line {lineno}: non-finite vertex coordinate '{t}'")));
                     }
                     *slot = v;
                 }
@@ -131,9 +106,8 @@ pub fn parse_obj<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh> {
                 let nv = mesh.vertices.len() as i64;
                 for t in toks {
                     let vpart = t.split('/').next().unwrap_or("");
-                    let i: i64 = vpart
-                        .parse()
-                        .map_err(|_| ferr(name, format!("line {lineno}: bad face corner '{t}'")))?;
+                    let i: i64 =
+                        vpart.parse().map_err(|_| ferr(name, format!("line {lineno}: bad face corner '{t}'")))?;
                     let idx = if i > 0 { i - 1 } else { nv + i };
                     if i == 0 || idx < 0 || idx >= nv || idx > u32::MAX as i64 {
                         return Err(ferr(
@@ -146,8 +120,7 @@ pub fn parse_obj<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh> {
                     corners.push(idx as u32);
                 }
                 for k in 1..corners.len().saturating_sub(1) {
-                    mesh.triangles
-                        .push([corners[0], corners[k], corners[k + 1]]);
+                    mesh.triangles.push([corners[0], corners[k], corners[k + 1]]);
                 }
             }
             _ => {}
@@ -187,20 +160,14 @@ pub fn parse_stl(bytes: &[u8], name: &str) -> Result<Mesh> {
             ),
         ));
     }
-    Err(ferr(
-        name,
-        format!("not an STL file ({} bytes, no 'solid')", bytes.len()),
-    ))
+    Err(ferr(name, format!("not an STL file ({} bytes, no 'solid')", bytes.len())))
 }
 
 fn parse_stl_binary(bytes: &[u8], count: usize, name: &str) -> Result<Mesh> {
     if count == 0 {
         return Err(ferr(name, "binary STL with zero triangles"));
     }
-    let mut mesh = Mesh {
-        vertices: Vec::with_capacity(count * 3),
-        triangles: Vec::with_capacity(count),
-    };
+    let mut mesh = Mesh { vertices: Vec::with_capacity(count * 3), triangles: Vec::with_capacity(count) };
     for t in 0..count {
         let rec = &bytes[84 + 50 * t..84 + 50 * t + 50];
         for c in 0..3 {
@@ -210,10 +177,7 @@ fn parse_stl_binary(bytes: &[u8], count: usize, name: &str) -> Result<Mesh> {
                 *slot = f32::from_le_bytes([rec[o], rec[o + 1], rec[o + 2], rec[o + 3]]);
             }
             if !p.iter().all(|v| v.is_finite()) {
-                return Err(ferr(
-                    name,
-                    format!("triangle {t} has a non-finite vertex {p:?}"),
-                ));
+                return Err(ferr(name, format!("triangle {t} has a non-finite vertex {p:?}")));
             }
             mesh.vertices.push(p);
         }
@@ -234,39 +198,25 @@ fn parse_stl_ascii(bytes: &[u8], name: &str) -> Result<Mesh> {
             Some("outer") => loop_start = Some(mesh.vertices.len()),
             Some("vertex") => {
                 if loop_start.is_none() {
-                    return Err(ferr(
-                        name,
-                        format!("line {lineno}: 'vertex' outside 'outer loop'"),
-                    ));
+                    return Err(ferr(name, format!("line {lineno}: 'vertex' outside 'outer loop'")));
                 }
                 let mut p = [0f32; 3];
                 for (k, slot) in p.iter_mut().enumerate() {
-                    let t = toks.next().ok_or_else(|| {
-                        ferr(
-                            name,
-                            format!("line {lineno}: vertex has {k} coordinates, want 3"),
-                        )
-                    })?;
-                    let v: f32 = t
-                        .parse()
-                        .map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
+                    let t = toks
+                        .next()
+                        .ok_or_else(|| ferr(name, format!("line {lineno}: vertex has {k} coordinates, want 3")))?;
+                    let v: f32 = t.parse().map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
                     if !v.is_finite() {
-                        return Err(ferr(
-                            name,
-                            format!("line {lineno}: non-finite coordinate '{t}'"),
-                        ));
+                        return Err(ferr(name, format!("line {lineno}: non-finite coordinate '{t}'")));
                     }
                     *slot = v;
                 }
                 mesh.vertices.push(p);
             }
             Some("endloop") => {
-                let s = loop_start.take().ok_or_else(|| {
-                    ferr(
-                        name,
-                        format!("line {lineno}: 'endloop' without 'outer loop'"),
-                    )
-                })?;
+                let s = loop_start
+                    .take()
+                    .ok_or_else(|| ferr(name, format!("line {lineno}: 'endloop' without 'outer loop'")))?;
                 let e = mesh.vertices.len();
                 for k in s + 1..e.saturating_sub(1) {
                     mesh.triangles.push([s as u32, k as u32, k as u32 + 1]);
@@ -285,16 +235,8 @@ fn parse_stl_ascii(bytes: &[u8], name: &str) -> Result<Mesh> {
 }
 
 fn tri_area(a: [f32; 3], b: [f32; 3], c: [f32; 3]) -> f64 {
-    let u = [
-        (b[0] - a[0]) as f64,
-        (b[1] - a[1]) as f64,
-        (b[2] - a[2]) as f64,
-    ];
-    let v = [
-        (c[0] - a[0]) as f64,
-        (c[1] - a[1]) as f64,
-        (c[2] - a[2]) as f64,
-    ];
+    let u = [(b[0] - a[0]) as f64, (b[1] - a[1]) as f64, (b[2] - a[2]) as f64];
+    let v = [(c[0] - a[0]) as f64, (c[1] - a[1]) as f64, (c[2] - a[2]) as f64];
     let x = u[1] * v[2] - u[2] * v[1];
     let y = u[2] * v[0] - u[0] * v[2];
     let z = u[0] * v[1] - u[1] * v[0];
@@ -315,11 +257,8 @@ pub fn sample_surface(mesh: &Mesh, n: usize, rng: &mut impl rand::Rng) -> Result
                 tri
             )));
         }
-        let a = tri_area(
-            mesh.vertices[tri[0] as usize],
-            mesh.vertices[tri[1] as usize],
-            mesh.vertices[tri[2] as usize],
-        );
+        let a =
+            tri_area(mesh.vertices[tri[0] as usize], mesh.vertices[tri[1] as usize], mesh.vertices[tri[2] as usize]);
         if a.is_finite() {
             total += a;
         }
@@ -371,18 +310,9 @@ pub fn normalize_unit_diagonal(points: &mut [[f32; 3]]) {
     let Some((lo, hi)) = bounding_box(points) else {
         return;
     };
-    let c: Vec<f64> = (0..3)
-        .map(|k| (lo[k] as f64 + hi[k] as f64) / 2.0)
-        .collect();
-    let d = (0..3)
-        .map(|k| (hi[k] as f64 - lo[k] as f64).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    let s = if d > 0.0 && d.is_finite() {
-        1.0 / d
-    } else {
-        1.0
-    };
+    let c: Vec<f64> = (0..3).map(|k| (lo[k] as f64 + hi[k] as f64) / 2.0).collect();
+    let d = (0..3).map(|k| (hi[k] as f64 - lo[k] as f64).powi(2)).sum::<f64>().sqrt();
+    let s = if d > 0.0 && d.is_finite() { 1.0 / d } else { 1.0 };
     for p in points.iter_mut() {
         for k in 0..3 {
             p[k] = ((p[k] as f64 - c[k]) * s) as f32;
@@ -404,8 +334,7 @@ pub fn apply_rotation(mesh: &mut Mesh, m: [[f32; 3]; 3]) {
 /// Triangles that index past the vertices are dropped too.
 pub fn compact(mesh: &mut Mesh) {
     let nv = mesh.vertices.len();
-    mesh.triangles
-        .retain(|t| t.iter().all(|&i| (i as usize) < nv));
+    mesh.triangles.retain(|t| t.iter().all(|&i| (i as usize) < nv));
     let mut map = vec![u32::MAX; mesh.vertices.len()];
     let mut verts = Vec::new();
     for tri in mesh.triangles.iter_mut() {

@@ -1,4 +1,4 @@
 //! Reading and writing point clouds and meshes.
 
-pub mod ply;
 pub mod mesh;
+pub mod ply;

@@ -126,19 +126,12 @@ fn split_header<'a>(path: &Path, bytes: &'a [u8]) -> Result<(&'a str, usize)> {
     let end = match end {
         Some(e) => e,
         None if pos >= MAX_HEADER_BYTES => {
-            return Err(ferr(
-                path,
-                "no 'end_header' in the first 1 MiB (not a PLY file?)",
-            ))
+            return Err(ferr(path, "no 'end_header' in the first 1 MiB (not a PLY file?)"))
         }
         None => return Err(ferr(path, "truncated header: no 'end_header' line")),
     };
-    let header = std::str::from_utf8(&bytes[..end]).map_err(|_| {
-        ferr(
-            path,
-            "the header is not text (bad bytes before 'end_header')",
-        )
-    })?;
+    let header = std::str::from_utf8(&bytes[..end])
+        .map_err(|_| ferr(path, "the header is not text (bad bytes before 'end_header')"))?;
 
     let mut elements = HashSet::new();
     let mut props: HashSet<String> = HashSet::new();
@@ -156,10 +149,7 @@ fn split_header<'a>(path: &Path, bytes: &'a [u8]) -> Result<(&'a str, usize)> {
                     a == Some(true) && b == Some(true) && parts.next().is_none()
                 };
                 if !ok {
-                    return Err(ferr(
-                        path,
-                        format!("header line {lineno}: bad format line '{line}'"),
-                    ));
+                    return Err(ferr(path, format!("header line {lineno}: bad format line '{line}'")));
                 }
             }
             Some("element") => {
@@ -170,10 +160,7 @@ fn split_header<'a>(path: &Path, bytes: &'a [u8]) -> Result<(&'a str, usize)> {
                     ));
                 }
                 if !elements.insert(toks[1].to_string()) {
-                    return Err(ferr(
-                        path,
-                        format!("header line {lineno}: element '{}' declared twice", toks[1]),
-                    ));
+                    return Err(ferr(path, format!("header line {lineno}: element '{}' declared twice", toks[1])));
                 }
                 props.clear();
             }
@@ -223,34 +210,19 @@ fn check_coord(path: &Path, i: usize, xyz: [f64; 3]) -> Result<[f32; 3]> {
     for k in 0..3 {
         if !p[k].is_finite() {
             let name = ["x", "y", "z"][k];
-            let what = if xyz[k].is_finite() {
-                format!("{:e}, out of float range", xyz[k])
-            } else {
-                format!("{}", xyz[k])
-            };
-            return Err(ferr(
-                path,
-                format!("vertex {i} has a non-finite coordinate ({name} = {what})"),
-            ));
+            let what =
+                if xyz[k].is_finite() { format!("{:e}, out of float range", xyz[k]) } else { format!("{}", xyz[k]) };
+            return Err(ferr(path, format!("vertex {i} has a non-finite coordinate ({name} = {what})")));
         }
     }
     Ok(p)
 }
 
-fn push_face(
-    path: &Path,
-    fi: usize,
-    list: &[f64],
-    nverts: usize,
-    out: &mut Vec<[u32; 3]>,
-) -> Result<()> {
+fn push_face(path: &Path, fi: usize, list: &[f64], nverts: usize, out: &mut Vec<[u32; 3]>) -> Result<()> {
     let mut idx = Vec::with_capacity(list.len());
     for &v in list {
         if !(v >= 0.0 && v.fract() == 0.0 && v < nverts as f64) {
-            return Err(ferr(
-                path,
-                format!("face {fi} refers to vertex {v}, but there are {nverts} vertices"),
-            ));
+            return Err(ferr(path, format!("face {fi} refers to vertex {v}, but there are {nverts} vertices")));
         }
         idx.push(v as u32);
     }
@@ -269,42 +241,23 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
     let bytes = fs::read(path).map_err(|e| ferr(path, one_line(&e.to_string())))?;
     let (header_text, data_start) = split_header(path, &bytes)?;
     let parser = Parser::<Elem>::new();
-    let header = parser
-        .read_header(&mut Cursor::new(header_text.as_bytes()))
-        .map_err(|e| {
-            ferr(
-                path,
-                // ply-rs appends its parser's debug dump: the line and text are enough.
-                format!(
-                    "bad PLY header: {}",
-                    one_line(&e.to_string())
-                        .split(" Error: ParseError")
-                        .next()
-                        .unwrap_or("")
-                ),
-            )
-        })?;
+    let header = parser.read_header(&mut Cursor::new(header_text.as_bytes())).map_err(|e| {
+        ferr(
+            path,
+            // ply-rs appends its parser's debug dump: the line and text are enough.
+            format!("bad PLY header: {}", one_line(&e.to_string()).split(" Error: ParseError").next().unwrap_or("")),
+        )
+    })?;
 
-    let vdef = header
-        .elements
-        .get("vertex")
-        .ok_or_else(|| ferr(path, "no 'vertex' element in the header"))?;
+    let vdef = header.elements.get("vertex").ok_or_else(|| ferr(path, "no 'vertex' element in the header"))?;
     if vdef.count == 0 {
         return Err(ferr(path, "zero vertices"));
     }
     for axis in ["x", "y", "z"] {
         match vdef.properties.get(axis) {
-            None => {
-                return Err(ferr(
-                    path,
-                    format!("the vertex element has no '{axis}' property"),
-                ))
-            }
+            None => return Err(ferr(path, format!("the vertex element has no '{axis}' property"))),
             Some(p) if matches!(p.data_type, PropertyType::List(..)) => {
-                return Err(ferr(
-                    path,
-                    format!("vertex property '{axis}' is a list, not a number"),
-                ))
+                return Err(ferr(path, format!("vertex property '{axis}' is a list, not a number")))
             }
             Some(_) => {}
         }
@@ -333,12 +286,9 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
     let mut faces: Vec<[u32; 3]> = Vec::new();
     let face_name = "face";
     let face_list_prop = header.elements.get(face_name).and_then(|d| {
-        ["vertex_indices", "vertex_index"].into_iter().find(|k| {
-            matches!(
-                d.properties.get(*k).map(|p| &p.data_type),
-                Some(PropertyType::List(..))
-            )
-        })
+        ["vertex_indices", "vertex_index"]
+            .into_iter()
+            .find(|k| matches!(d.properties.get(*k).map(|p| &p.data_type), Some(PropertyType::List(..))))
     });
     if want_faces {
         if let Some(d) = header.elements.get(face_name) {
@@ -375,8 +325,7 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
                         }
                     };
                     let lineno = header_lines + li + 1;
-                    let line = std::str::from_utf8(line)
-                        .map_err(|_| ferr(path, format!("line {lineno}: not text")))?;
+                    let line = std::str::from_utf8(line).map_err(|_| ferr(path, format!("line {lineno}: not text")))?;
                     let mut toks = line.split_whitespace();
                     let mut xyz = [0f64; 3];
                     let mut list: Option<Vec<f64>> = None;
@@ -385,12 +334,7 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
                         let mut next = |what: &str| -> Result<f64> {
                             col += 1;
                             let t = toks.next().ok_or_else(|| {
-                                ferr(
-                                    path,
-                                    format!(
-                                        "line {lineno} ({ename} {i}): missing value {col} ({what})"
-                                    ),
-                                )
+                                ferr(path, format!("line {lineno} ({ename} {i}): missing value {col} ({what})"))
                             })?;
                             t.parse::<f64>().map_err(|_| {
                                 ferr(path, format!("line {lineno} ({ename} {i}): '{t}' is not a number ({what})"))
@@ -483,10 +427,7 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
                             } else {
                                 one_line(&e.to_string())
                             };
-                            return Err(ferr(
-                                path,
-                                format!("{ename} {i} of {}: {cause}", def.count),
-                            ));
+                            return Err(ferr(path, format!("{ename} {i} of {}: {cause}", def.count)));
                         }
                     };
                     if is_vertex {
@@ -515,11 +456,7 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
 
 /// The temp name used for atomic writes: `.name.tmp-<pid>` beside `path`.
 fn temp_path(path: &Path) -> Result<PathBuf> {
-    let name = path
-        .file_name()
-        .ok_or_else(|| ferr(path, "not a file name"))?
-        .to_string_lossy()
-        .into_owned();
+    let name = path.file_name().ok_or_else(|| ferr(path, "not a file name"))?.to_string_lossy().into_owned();
     let tmp = format!(".{name}.tmp-{}", std::process::id());
     Ok(match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.join(tmp),
@@ -542,11 +479,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         fs::rename(&tmp, path)?;
         // Best effort: make the rename itself durable.
         if let Some(dir) = path.parent() {
-            let dir = if dir.as_os_str().is_empty() {
-                Path::new(".")
-            } else {
-                dir
-            };
+            let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
             if let Ok(d) = fs::File::open(dir) {
                 let _ = d.sync_all();
             }
@@ -555,10 +488,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })();
     if let Err(e) = res {
         let _ = fs::remove_file(&tmp);
-        return Err(ferr(
-            path,
-            format!("cannot write: {}", one_line(&e.to_string())),
-        ));
+        return Err(ferr(path, format!("cannot write: {}", one_line(&e.to_string()))));
     }
     Ok(())
 }
@@ -568,13 +498,7 @@ fn check_writable(path: &Path, points: &[[f32; 3]]) -> Result<()> {
         return Err(ferr(path, "refusing to write a cloud with zero points"));
     }
     if let Some(i) = points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        return Err(ferr(
-            path,
-            format!(
-                "refusing to write point {i}: non-finite coordinate {:?}",
-                points[i]
-            ),
-        ));
+        return Err(ferr(path, format!("refusing to write point {i}: non-finite coordinate {:?}", points[i])));
     }
     Ok(())
 }
@@ -642,10 +566,7 @@ pub fn resample(points: &[[f32; 3]], n: usize, rng: &mut impl rand::Rng) -> Vec<
     }
     match points.len().cmp(&n) {
         Ordering::Equal => points.to_vec(),
-        Ordering::Greater => rand::seq::index::sample(rng, points.len(), n)
-            .into_iter()
-            .map(|i| points[i])
-            .collect(),
+        Ordering::Greater => rand::seq::index::sample(rng, points.len(), n).into_iter().map(|i| points[i]).collect(),
         Ordering::Less => {
             let mut out = Vec::with_capacity(n);
             out.extend_from_slice(points);

@@ -171,7 +171,11 @@ pub struct AeLoss {
 impl Autoencoder {
     pub fn new(cfg: &AeConfig, seed: u64) -> Result<Autoencoder> {
         let mut rng = logan_engine::nn::init_rng(seed);
-        Ok(Autoencoder { cfg: cfg.clone(), encoder: Encoder::new(cfg, &mut rng)?, decoder: Decoder::new(cfg, &mut rng)? })
+        Ok(Autoencoder {
+            cfg: cfg.clone(),
+            encoder: Encoder::new(cfg, &mut rng)?,
+            decoder: Decoder::new(cfg, &mut rng)?,
+        })
     }
 
     /// The five decoder inputs of each shape, interleaved: rows 5b .. 5b+4 are

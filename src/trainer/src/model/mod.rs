@@ -21,7 +21,10 @@ pub struct BnLayer {
 
 impl BnLayer {
     pub fn new(name: &str, fan_in: usize, fan_out: usize, rng: &mut impl rand::Rng) -> Result<BnLayer> {
-        Ok(BnLayer { fc: Linear::new(&format!("{name}.fc"), fan_in, fan_out, rng)?, bn: BatchNorm::new(&format!("{name}.bn"), fan_out)? })
+        Ok(BnLayer {
+            fc: Linear::new(&format!("{name}.fc"), fan_in, fan_out, rng)?,
+            bn: BatchNorm::new(&format!("{name}.bn"), fan_out)?,
+        })
     }
 
     /// `dropout`: (probability, seed) when training with dropout.

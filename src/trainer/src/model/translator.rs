@@ -21,7 +21,14 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(name: &str, input: usize, hidden: &[usize], output: usize, dropout: f32, rng: &mut impl rand::Rng) -> Result<Mlp> {
+    pub fn new(
+        name: &str,
+        input: usize,
+        hidden: &[usize],
+        output: usize,
+        dropout: f32,
+        rng: &mut impl rand::Rng,
+    ) -> Result<Mlp> {
         let mut layers = Vec::new();
         let mut w = input;
         for (i, &h) in hidden.iter().enumerate() {
@@ -123,7 +130,14 @@ pub fn interpolate(real: &Tensor, fake: &Tensor, a: &[f32]) -> Result<Tensor> {
 
 /// Critic loss for one direction: E[F(fake)] - E[F(real)] + lambda_2 GP, and the
 /// Wasserstein estimate E[F(real)] - E[F(fake)].
-pub fn critic_loss(critic: &Critic, real: &Tensor, fake: &Tensor, a: &[f32], lambda2: f32, seed: u32) -> Result<(Tensor, Tensor)> {
+pub fn critic_loss(
+    critic: &Critic,
+    real: &Tensor,
+    fake: &Tensor,
+    a: &[f32],
+    lambda2: f32,
+    seed: u32,
+) -> Result<(Tensor, Tensor)> {
     let f_real = ops::mean_all(&critic.forward(real, true, seed)?)?;
     let f_fake = ops::mean_all(&critic.forward(&fake.detach(), true, seed.wrapping_add(1))?)?;
     let gp = gradient_penalty(critic, &interpolate(real, &fake.detach(), a)?, seed.wrapping_add(2))?;

@@ -92,12 +92,7 @@ impl Default for AuctionParams {
     /// to the exact optimum <= 0.05% at n = 1024..4096 on uniform, clustered and
     /// duplicated clouds of diameter ~1 (the `n * eps_final` bound is 0.1..0.7%).
     fn default() -> Self {
-        AuctionParams {
-            eps_start: 0.1,
-            eps_final: 1e-4,
-            eps_factor: 0.25,
-            max_rounds: 1000,
-        }
+        AuctionParams { eps_start: 0.1, eps_final: 1e-4, eps_factor: 0.25, max_rounds: 1000 }
     }
 }
 
@@ -108,22 +103,14 @@ impl AuctionParams {
     /// gap <= 0.01%; the host repair costs ~5..10 ms per leftover at n = 2048 and
     /// ~30 ms at 4096, so prefer the default at n = 4096.
     pub fn fast() -> Self {
-        AuctionParams {
-            eps_start: 0.1,
-            eps_final: 1e-4,
-            eps_factor: 0.1,
-            max_rounds: 300,
-        }
+        AuctionParams { eps_start: 0.1, eps_final: 1e-4, eps_factor: 0.1, max_rounds: 300 }
     }
 
     /// No practical round limit (100,000 per phase): runs every phase to completion, so
     /// `converged` is true and the `n * eps_final` bound holds; up to ~20k rounds at
     /// n = 4096.
     pub fn exhaustive() -> Self {
-        AuctionParams {
-            max_rounds: 100_000,
-            ..Self::default()
-        }
+        AuctionParams { max_rounds: 100_000, ..Self::default() }
     }
 }
 
@@ -159,10 +146,7 @@ pub struct AuctionStats {
 /// `eps_final`. Computed in f32, as the host side of the GPU does.
 pub fn eps_schedule(p: &AuctionParams) -> Vec<f32> {
     assert!(p.eps_final > 0.0, "eps_final must be > 0");
-    assert!(
-        p.eps_factor > 0.0 && p.eps_factor < 1.0,
-        "eps_factor must be in (0, 1)"
-    );
+    assert!(p.eps_factor > 0.0 && p.eps_factor < 1.0, "eps_factor must be in (0, 1)");
     let mut out = Vec::new();
     let mut eps = p.eps_start;
     while eps > p.eps_final * 1.001 {
@@ -368,22 +352,13 @@ pub fn auction_cpu(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) -> Auc
 }
 
 /// [`auction_cpu`] plus per-phase statistics.
-pub fn auction_cpu_with_stats(
-    a: &[[f32; 3]],
-    b: &[[f32; 3]],
-    params: AuctionParams,
-) -> (AuctionResult, AuctionStats) {
+pub fn auction_cpu_with_stats(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) -> (AuctionResult, AuctionStats) {
     assert_eq!(a.len(), b.len(), "auction_cpu: clouds must have equal size");
     let n = a.len();
     let schedule = eps_schedule(&params);
     let mut stats = AuctionStats::default();
     if n == 0 {
-        let r = AuctionResult {
-            assign: Vec::new(),
-            cost: 0.0,
-            rounds: 0,
-            converged: true,
-        };
+        let r = AuctionResult { assign: Vec::new(), cost: 0.0, rounds: 0, converged: true };
         return (r, stats);
     }
     let mut s = AuctionState::new(n);
@@ -411,12 +386,7 @@ pub fn auction_cpu_with_stats(
         stats.fallback_assigned = repair(a, b, &mut s);
     }
     let cost = auction_cost(a, b, &s.a2b);
-    let r = AuctionResult {
-        assign: s.a2b,
-        cost,
-        rounds,
-        converged,
-    };
+    let r = AuctionResult { assign: s.a2b, cost, rounds, converged };
     (r, stats)
 }
 

@@ -73,25 +73,13 @@ impl CostRows for OnTheFly<'_> {
 /// Handles n = 0 (empty, cost 0), n = 1 and duplicated points. Panics if the lengths
 /// differ.
 pub fn exact_assignment(a: &[[f32; 3]], b: &[[f32; 3]]) -> (Vec<usize>, f64) {
-    assert_eq!(
-        a.len(),
-        b.len(),
-        "exact_assignment: clouds must have equal size"
-    );
+    assert_eq!(a.len(), b.len(), "exact_assignment: clouds must have equal size");
     let n = a.len();
     if n == 0 {
         return (Vec::new(), 0.0);
     }
-    let assign = if n <= DENSE_MAX {
-        solve(n, Dense::new(a, b))
-    } else {
-        solve(n, OnTheFly { a, b })
-    };
-    let cost = assign
-        .iter()
-        .enumerate()
-        .map(|(i, &j)| dist_f64(&a[i], &b[j]))
-        .sum();
+    let assign = if n <= DENSE_MAX { solve(n, Dense::new(a, b)) } else { solve(n, OnTheFly { a, b }) };
+    let cost = assign.iter().enumerate().map(|(i, &j)| dist_f64(&a[i], &b[j])).sum();
     (assign, cost)
 }
 
@@ -219,12 +207,7 @@ fn augment_rows<C: CostRows>(
 /// bound; in every case it is a bijection that keeps the given pairs unless an augmenting
 /// path reroutes them. Rows are computed on the fly (O(n) memory). Returns the number of
 /// points that were free.
-pub fn complete_assignment(
-    a: &[[f32; 3]],
-    b: &[[f32; 3]],
-    a2b: &mut [u32],
-    price: &[f32],
-) -> usize {
+pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     let n = a.len();
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
     let mut col4row = vec![NONE; n];
@@ -232,10 +215,7 @@ pub fn complete_assignment(
     for (i, &j) in a2b.iter().enumerate() {
         if j != u32::MAX {
             let j = j as usize;
-            assert!(
-                j < n && row4col[j] == NONE,
-                "complete_assignment: not injective"
-            );
+            assert!(j < n && row4col[j] == NONE, "complete_assignment: not injective");
             col4row[i] = j;
             row4col[j] = i;
         }
