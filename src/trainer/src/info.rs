@@ -7,27 +7,39 @@ use logan_engine::Tensor;
 use std::path::Path;
 
 pub fn print_info() -> Result<()> {
+    use std::io::Write;
     let g = logan_engine::gpu()?;
+    let mut out = String::new();
     let i = &g.info;
-    println!("adapter:  {}", i.name);
-    println!("backend:  {:?}", i.backend);
-    println!("type:     {:?}", i.device_type);
-    println!("driver:   {} {}", i.driver, i.driver_info);
+    out.push_str(&format!("adapter:  {}", i.name));
+    out.push('\n');
+    out.push_str(&format!("backend:  {:?}", i.backend));
+    out.push('\n');
+    out.push_str(&format!("type:     {:?}", i.device_type));
+    out.push('\n');
+    out.push_str(&format!("driver:   {} {}", i.driver, i.driver_info));
+    out.push('\n');
     let l = &g.limits;
-    println!(
+    out.push_str(&format!(
         "limits:   max storage binding {} bytes, max buffer {} bytes, {} storage buffers per stage,",
         l.max_storage_buffer_binding_size, l.max_buffer_size, l.max_storage_buffers_per_shader_stage
-    );
-    println!(
+    ));
+    out.push('\n');
+    out.push_str(&format!(
         "          {} invocations per workgroup, {} bytes workgroup memory, {} workgroups per dimension",
         l.max_compute_invocations_per_workgroup,
         l.max_compute_workgroup_storage_size,
         l.max_compute_workgroups_per_dimension
-    );
-    println!("features: {:?}", g.features);
+    ));
+    out.push('\n');
+    out.push_str(&format!("features: {:?}", g.features));
+    out.push('\n');
     let others: Vec<String> =
         logan_engine::device::list_adapters().into_iter().map(|a| format!("{} ({:?})", a.name, a.backend)).collect();
-    println!("all adapters: {}", others.join(", "));
+    out.push_str(&format!("all adapters: {}", others.join(", ")));
+    out.push('\n');
+    // A closed pipe (`| head`) is not an error worth a panic.
+    let _ = std::io::stdout().write_all(out.as_bytes());
     Ok(())
 }
 
