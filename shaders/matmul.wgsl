@@ -190,40 +190,29 @@ fn load_a_scalar(k0: u32, row: u32, tail: bool) -> vec4<f32> {
     return vec4<f32>(a[r * kk + k0], a[r * kk + k1], a[r * kk + k2], a[r * kk + k3]);
 }
 
-// One row of the block: acc0 (columns 0..4) and acc1 (4..8) += x (4 k) * bt (4 k x 8).
-fn fma_row(acc0: ptr<function, vec4<f32>>, acc1: ptr<function, vec4<f32>>, x: vec4<f32>, bt: array<vec4<f32>, 8>) {
-    var s0 = *acc0;
-    s0 = fma(vec4<f32>(x.x), bt[0], s0);
-    s0 = fma(vec4<f32>(x.y), bt[2], s0);
-    s0 = fma(vec4<f32>(x.z), bt[4], s0);
-    s0 = fma(vec4<f32>(x.w), bt[6], s0);
-    *acc0 = s0;
+// Four rows of the block (acc[2 i + q]: row i, column group q) += at (4 rows x 4 k) * bt
+// (4 k x 8 columns).
+fn fma_group(acc: array<vec4<f32>, 8>, at: array<vec4<f32>, 4>, bt: array<vec4<f32>, 8>) -> array<vec4<f32>, 8> {
+    var s = acc;
+    s[0] = fma_row(s[0], at[0], bt[0], bt[2], bt[4], bt[6]);
+    s[2] = fma_row(s[2], at[1], bt[0], bt[2], bt[4], bt[6]);
+    s[4] = fma_row(s[4], at[2], bt[0], bt[2], bt[4], bt[6]);
+    s[6] = fma_row(s[6], at[3], bt[0], bt[2], bt[4], bt[6]);
     if TQ > 1u {
-        var s1 = *acc1;
-        s1 = fma(vec4<f32>(x.x), bt[1], s1);
-        s1 = fma(vec4<f32>(x.y), bt[3], s1);
-        s1 = fma(vec4<f32>(x.z), bt[5], s1);
-        s1 = fma(vec4<f32>(x.w), bt[7], s1);
-        *acc1 = s1;
+        s[1] = fma_row(s[1], at[0], bt[1], bt[3], bt[5], bt[7]);
+        s[3] = fma_row(s[3], at[1], bt[1], bt[3], bt[5], bt[7]);
+        s[5] = fma_row(s[5], at[2], bt[1], bt[3], bt[5], bt[7]);
+        s[7] = fma_row(s[7], at[3], bt[1], bt[3], bt[5], bt[7]);
     }
+    return s;
 }
 
-// Four rows (r0 = row0 + 4 g) of the block for one step of 4 k.
-fn fma_group(acc: ptr<function, array<vec4<f32>, 32>>, g: u32, k0: u32, kq: u32, r0: u32, bt: array<vec4<f32>, 8>, tail: bool) {
-    let at = load_a(k0, kq, r0, tail);
-    fma_row(&(*acc)[8u * g], &(*acc)[8u * g + 1u], at[0], bt);
-    fma_row(&(*acc)[8u * g + 2u], &(*acc)[8u * g + 3u], at[1], bt);
-    fma_row(&(*acc)[8u * g + 4u], &(*acc)[8u * g + 5u], at[2], bt);
-    fma_row(&(*acc)[8u * g + 6u], &(*acc)[8u * g + 7u], at[3], bt);
-}
-
-fn step(acc: ptr<function, array<vec4<f32>, 32>>, kq: u32, row0: u32, col0: u32, tail: bool) {
-    let k0 = kq * 4u;
-    let bt = load_b(k0, kq, col0, tail);
-    fma_group(acc, 0u, k0, kq, row0, bt, tail);
-    if TM > 4u { fma_group(acc, 1u, k0, kq, row0 + 4u, bt, tail); }
-    if TM > 8u { fma_group(acc, 2u, k0, kq, row0 + 8u, bt, tail); }
-    if TM > 12u { fma_group(acc, 3u, k0, kq, row0 + 12u, bt, tail); }
+// acc (4 columns of one row) += x (4 k) * rows b0..b3 of B (4 columns each).
+fn fma_row(acc: vec4<f32>, x: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) -> vec4<f32> {
+    var s = fma(vec4<f32>(x.x), b0, acc);
+    s = fma(vec4<f32>(x.y), b1, s);
+    s = fma(vec4<f32>(x.z), b2, s);
+    return fma(vec4<f32>(x.w), b3, s);
 }
 
 fn store4(row: u32, col: u32, v_: vec4<f32>, bq: vec4<f32>) {
@@ -245,17 +234,16 @@ fn store4(row: u32, col: u32, v_: vec4<f32>, bq: vec4<f32>) {
     }
 }
 
-fn store_group(acc: ptr<function, array<vec4<f32>, 32>>, g: u32, row0: u32, col0: u32, b0: vec4<f32>, b1: vec4<f32>) {
-    let r = row0 + 4u * g;
-    store4(r, col0, (*acc)[8u * g], b0);
-    store4(r + 1u, col0, (*acc)[8u * g + 2u], b0);
-    store4(r + 2u, col0, (*acc)[8u * g + 4u], b0);
-    store4(r + 3u, col0, (*acc)[8u * g + 6u], b0);
+fn store_group(acc: array<vec4<f32>, 8>, r: u32, col0: u32, b0: vec4<f32>, b1: vec4<f32>) {
+    store4(r, col0, acc[0], b0);
+    store4(r + 1u, col0, acc[2], b0);
+    store4(r + 2u, col0, acc[4], b0);
+    store4(r + 3u, col0, acc[6], b0);
     if TQ > 1u {
-        store4(r, col0 + 4u, (*acc)[8u * g + 1u], b1);
-        store4(r + 1u, col0 + 4u, (*acc)[8u * g + 3u], b1);
-        store4(r + 2u, col0 + 4u, (*acc)[8u * g + 5u], b1);
-        store4(r + 3u, col0 + 4u, (*acc)[8u * g + 7u], b1);
+        store4(r, col0 + 4u, acc[1], b1);
+        store4(r + 1u, col0 + 4u, acc[3], b1);
+        store4(r + 2u, col0 + 4u, acc[5], b1);
+        store4(r + 3u, col0 + 4u, acc[7], b1);
     }
 }
 
@@ -278,19 +266,33 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
         row0 = wy * TM;
         col0 = (wid.x * WG + lid.x) * 4u * TQ;
     }
-    // acc[8 g + 2 i + q]: row 4 g + i, column group q.
-    var acc: array<vec4<f32>, 32>;
+    // accg[2 i + q]: row 4 g + i of the block, column group q.
+    var acc0: array<vec4<f32>, 8>;
+    var acc1: array<vec4<f32>, 8>;
+    var acc2: array<vec4<f32>, 8>;
+    var acc3: array<vec4<f32>, 8>;
     let k4 = p.k / 4u;
     for (var kq = 0u; kq < k4; kq++) {
-        step(&acc, kq, row0, col0, false);
+        let k0 = kq * 4u;
+        let bt = load_b(k0, kq, col0, false);
+        acc0 = fma_group(acc0, load_a(k0, kq, row0, false), bt);
+        if TM > 4u { acc1 = fma_group(acc1, load_a(k0, kq, row0 + 4u, false), bt); }
+        if TM > 8u { acc2 = fma_group(acc2, load_a(k0, kq, row0 + 8u, false), bt); }
+        if TM > 12u { acc3 = fma_group(acc3, load_a(k0, kq, row0 + 12u, false), bt); }
     }
     if p.k % 4u != 0u {
-        step(&acc, k4, row0, col0, true);
+        // The k tail: the same step with k clamped and the missing k zeroed.
+        let k0 = k4 * 4u;
+        let bt = load_b(k0, k4, col0, true);
+        acc0 = fma_group(acc0, load_a(k0, k4, row0, true), bt);
+        if TM > 4u { acc1 = fma_group(acc1, load_a(k0, k4, row0 + 4u, true), bt); }
+        if TM > 8u { acc2 = fma_group(acc2, load_a(k0, k4, row0 + 8u, true), bt); }
+        if TM > 12u { acc3 = fma_group(acc3, load_a(k0, k4, row0 + 12u, true), bt); }
     }
     let b0 = bias4(col0);
     let b1 = bias4(col0 + 4u);
-    store_group(&acc, 0u, row0, col0, b0, b1);
-    if TM > 4u { store_group(&acc, 1u, row0, col0, b0, b1); }
-    if TM > 8u { store_group(&acc, 2u, row0, col0, b0, b1); }
-    if TM > 12u { store_group(&acc, 3u, row0, col0, b0, b1); }
+    store_group(acc0, row0, col0, b0, b1);
+    if TM > 4u { store_group(acc1, row0 + 4u, col0, b0, b1); }
+    if TM > 8u { store_group(acc2, row0 + 8u, col0, b0, b1); }
+    if TM > 12u { store_group(acc3, row0 + 12u, col0, b0, b1); }
 }

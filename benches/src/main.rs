@@ -1,1 +1,126 @@
-fn main() {}
+//! `bench`: timings of the engine's kernels on the process's device.
+//!
+//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]
+//!
+//! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]); register it
+//! in [`MODULES`]. `--only` takes one name or a comma-separated list.
+
+mod dense;
+mod row;
+
+use row::{json_str, Row};
+
+type RunFn = fn(bool) -> Vec<Row>;
+
+/// Bench modules in the order they run. Add `mod x;` above and `("x", x::run)` here.
+const MODULES: &[(&str, RunFn)] = &[("dense", dense::run)];
+
+struct Args {
+    json: bool,
+    quick: bool,
+    only: Option<Vec<String>>,
+}
+
+const USAGE: &str = "usage: bench [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]";
+
+fn parse_args() -> Result<Args, String> {
+    let mut args = Args { json: false, quick: false, only: None };
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--json" => args.json = true,
+            "--quick" => args.quick = true,
+            "--only" => {
+                let v = it.next().ok_or_else(|| format!("--only needs a value\n{USAGE}"))?;
+                args.only = Some(v.split(',').map(|s| s.trim().to_string()).collect());
+            }
+            "-h" | "--help" => return Err(USAGE.into()),
+            s if s.starts_with("--only=") => {
+                args.only = Some(s["--only=".len()..].split(',').map(|s| s.trim().to_string()).collect());
+            }
+            s => return Err(format!("unknown argument '{s}'\n{USAGE}")),
+        }
+    }
+    if let Some(only) = &args.only {
+        for o in only {
+            if !MODULES.iter().any(|(n, _)| n == o) {
+                let names: Vec<&str> = MODULES.iter().map(|(n, _)| *n).collect();
+                return Err(format!("no bench module '{o}' (have: {})", names.join(", ")));
+            }
+        }
+    }
+    Ok(args)
+}
+
+fn fmt_opt(v: Option<f64>, prec: usize) -> String {
+    v.filter(|x| x.is_finite()).map_or("-".into(), |x| format!("{x:.prec$}"))
+}
+
+fn main() {
+    let args = match parse_args() {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("{e}");
+            std::process::exit(2);
+        }
+    };
+    let g = match logan_engine::gpu() {
+        Ok(g) => g,
+        Err(e) => {
+            eprintln!("bench: {e}");
+            std::process::exit(1);
+        }
+    };
+    let adapter = format!("{} ({:?}, {:?})", g.info.name, g.info.backend, g.info.device_type);
+    eprintln!("adapter: {adapter}{}", if args.quick { "  [quick]" } else { "" });
+
+    let mut all: Vec<(&str, Row)> = Vec::new();
+    for (name, run) in MODULES {
+        if args.only.as_ref().is_some_and(|o| !o.iter().any(|x| x == name)) {
+            continue;
+        }
+        eprintln!("running {name} ...");
+        for r in run(args.quick) {
+            all.push((name, r));
+        }
+    }
+
+    // The table goes to stdout, or to stderr when stdout carries the JSON.
+    let mut table = String::new();
+    let w = all.iter().map(|(_, r)| r.name.len()).max().unwrap_or(4).max(4);
+    table += &format!("adapter: {adapter}\n");
+    table += &format!("{:<10} {:<w$} {:>10} {:>10} {:>9}  note\n", "module", "case", "gpu ms", "cpu ms", "GFLOP/s");
+    for (m, r) in &all {
+        table += &format!(
+            "{:<10} {:<w$} {:>10} {:>10} {:>9}  {}\n",
+            m,
+            r.name,
+            fmt_opt(Some(r.gpu_ms), 3),
+            fmt_opt(r.cpu_ms, 3),
+            fmt_opt(r.gflops, 2),
+            r.note
+        );
+    }
+    if args.json {
+        eprint!("{table}");
+    } else {
+        print!("{table}");
+    }
+    if args.json {
+        let rows: Vec<String> = all
+            .iter()
+            .map(|(m, r)| {
+                let j = r.to_json();
+                format!("{{\"module\":{},{}", json_str(m), &j[1..])
+            })
+            .collect();
+        println!(
+            "{{\"adapter\":{},\"backend\":{},\"device_type\":{},\"quick\":{},\"rows\":[{}]}}",
+            json_str(&g.info.name),
+            json_str(&format!("{:?}", g.info.backend)),
+            json_str(&format!("{:?}", g.info.device_type)),
+            args.quick,
+            rows.join(",")
+        );
+    }
+}

@@ -550,7 +550,7 @@ fn batch_norm_train_and_running_stats_match_cpu() {
     let _g = shared();
     for (si, &(r, c)) in [(7, 3), (33, 5), (1, 4), (2, 1), (257, 2)].iter().enumerate() {
         let (bn, gamma, beta) = batch_norm(c, 1100 + si as u64);
-        let (eps, m) = (bn.eps as f64, bn.momentum as f64);
+        let (eps, m0) = (bn.eps as f64, bn.momentum as f64);
         assert_eq!(bn.eps, 1e-5);
         let mut rm = vec![0f64; c];
         let mut rv = vec![1f64; c];
@@ -566,7 +566,9 @@ fn batch_norm_train_and_running_stats_match_cpu() {
             // Tolerance: abs 1e-4 + rel 1e-4 (f32 statistics; with r = 1 the variance is 0
             // and 1/sqrt(eps) amplifies rounding of x - mean, which is exactly 0 here).
             assert_close(&format!("batch norm train [{r},{c}] step {step}"), &v(&y), &want, 1e-4, 1e-4);
-            // Running stats: (1 - m) * old + m * batch, the variance unbiased (r / (r - 1)).
+            // Running stats: (1 - m) * old + m * batch, the variance unbiased (r / (r - 1)),
+            // with m = 1 / min(batches seen, 1 / momentum): plain means over the first batches.
+            let m = 1.0 / ((step + 1) as f64).min(1.0 / m0);
             let unbiased = r as f64 / (r.max(2) - 1) as f64;
             for j in 0..c {
                 rm[j] = (1.0 - m) * rm[j] + m * mean[j];

@@ -33,6 +33,35 @@ fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, 
     Ok((m, n, k))
 }
 
+/// How the kernel tiles C: each invocation owns `tm` rows x `4 tq` columns, `wg`
+/// invocations a workgroup, side by side along the columns (or the rows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Tile {
+    tm: u32,
+    tq: u32,
+    wg: u32,
+    lanes_on_rows: bool,
+}
+
+/// The tile for an `m x n` output on this kind of adapter.
+///
+/// CPU adapters (llvmpipe): storage loads are emulated lane by lane, so the block per
+/// invocation is as large as registers allow (16 x 8; measured best among 4..24 x 4..16)
+/// and the workgroup is one 8-wide SIMD group. Narrow outputs put the lanes on the rows
+/// so they are not idle. GPUs: 4 x 4 per invocation, 64 invocations, the classic shape
+/// (not tuned here).
+fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
+    let tq = if n > 4 { 2 } else { 1 };
+    if device_type == wgpu::DeviceType::Cpu {
+        let wg = 8;
+        let lanes_on_rows = n <= 16 && m > n;
+        let tm = if lanes_on_rows { 16 } else { m.div_ceil(4).clamp(1, 4) as u32 * 4 };
+        Tile { tm, tq, wg, lanes_on_rows }
+    } else {
+        Tile { tm: 4, tq: 1, wg: 64, lanes_on_rows: n < 64 && m > n }
+    }
+}
+
 fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
     let (m, n, k) = dims("matmul", a, b, ta, tb)?;
     if let Some(bias) = bias {
@@ -41,18 +70,43 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
         }
     }
     let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
+    if m == 0 || n == 0 {
+        return Ok(out);
+    }
+    let g = gpu()?;
+    let t = tile_for(g.info.device_type, m, n);
+    // vec4 views where the 4 values they read are consecutive and aligned.
+    let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
+    let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
+    let (rows_per_group, cols_per_group) =
+        if t.lanes_on_rows { (t.tm * t.wg, 4 * t.tq) } else { (t.tm, 4 * t.tq * t.wg) };
+    let gx = n.div_ceil(cols_per_group as usize) as u64;
+    let gy = m.div_ceil(rows_per_group as usize) as u64;
+    // Row blocks past 65,535 spill into z (the shader reads wid.y + wid.z * nwg.y).
+    let (gy, gz) = if gy > 65535 {
+        let z = gy.div_ceil(65535);
+        (gy.div_ceil(z), z)
+    } else {
+        (gy, 1)
+    };
     let b_or_dummy = bias.map(|t| t.buffer()).unwrap_or(a.buffer());
-    gpu()?.dispatch(
+    g.dispatch(
         &MATMUL,
         &[
             ("TA", ta as u32 as f64),
             ("TB", tb as u32 as f64),
+            ("VA", va as u32 as f64),
+            ("VB", vb as u32 as f64),
             ("BIAS", bias.is_some() as u32 as f64),
             ("RELU", relu as u32 as f64),
+            ("TM", t.tm as f64),
+            ("TQ", t.tq as f64),
+            ("WG", t.wg as f64),
+            ("LANES_ON_ROWS", t.lanes_on_rows as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
-        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer())],
-        [n.div_ceil(32) as u32, m.div_ceil(32) as u32, 1],
+        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer()), (5, a.buffer()), (6, b.buffer())],
+        [gx as u32, gy as u32, gz as u32],
     )?;
     Ok(out)
 }

@@ -1,0 +1,128 @@
+//! The register-blocked matmul kernel at awkward sizes: every transpose combination, with
+//! and without bias and ReLU, partial tiles on every edge, K = 0, K % 4 != 0 (the k tail),
+//! unaligned rows and columns (scalar loads), narrow outputs (lanes on rows) and more row
+//! blocks than one grid dimension holds.
+
+use kernels_tests::*;
+use logan_engine::ops::matmul::matmul_cpu;
+use logan_engine::ops::{linear, matmul};
+use logan_engine::{no_grad, Tensor};
+
+/// f32 accumulation against the f64 reference: values in [-1, 1], so |C| <~ sqrt(k).
+fn tol(k: usize) -> (f32, f32) {
+    (1e-5 * (k as f32 + 1.0), 1e-4)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check(m: usize, k: usize, n: usize, ta: bool, tb: bool, bias: bool, relu: bool, seed: u64) {
+    let a = randn(m * k, seed);
+    let b = randn(k * n, seed + 1);
+    let bv = randn(n, seed + 2);
+    let ashape = if ta { [k, m] } else { [m, k] };
+    let bshape = if tb { [n, k] } else { [k, n] };
+    let at = Tensor::from_f32(&a, &ashape).unwrap();
+    let bt = Tensor::from_f32(&b, &bshape).unwrap();
+    let got = no_grad(|| {
+        if bias || relu {
+            assert!(!ta && !tb, "linear takes x [m, k] and w [k, n]");
+            let bias_t = if bias { Tensor::from_f32(&bv, &[n]).unwrap() } else { Tensor::zeros(&[n]).unwrap() };
+            linear(&at, &bt, &bias_t, relu).unwrap()
+        } else {
+            matmul(&at, &bt, ta, tb).unwrap()
+        }
+    });
+    assert_eq!(got.shape(), &[m, n]);
+    let got = got.to_vec_f32().unwrap();
+    let want = matmul_cpu(&a, &b, if bias { Some(&bv) } else { None }, m, n, k, ta, tb, relu);
+    let (abs, rel) = tol(k);
+    assert_close(&format!("m={m} k={k} n={n} ta={ta} tb={tb} bias={bias} relu={relu}"), &got, &want, abs, rel);
+}
+
+const SIZES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 7, 1),
+    (1, 8, 33),
+    (2, 3, 1),
+    (3, 5, 7),
+    (4, 4, 4),
+    (5, 257, 129),
+    (8, 12, 40),
+    (13, 0, 6),
+    (16, 16, 17),
+    (17, 33, 9),
+    (31, 6, 65),
+    (33, 131, 70),
+    (37, 64, 4),
+    (64, 64, 64),
+    (100, 4, 3),
+    (129, 3, 2),
+    (200, 9, 16),
+    (260, 10, 5),
+];
+
+#[test]
+fn all_transposes_at_awkward_sizes() {
+    device();
+    for (i, &(m, k, n)) in SIZES.iter().enumerate() {
+        for ta in [false, true] {
+            for tb in [false, true] {
+                check(m, k, n, ta, tb, false, false, 10 * i as u64);
+            }
+        }
+    }
+}
+
+#[test]
+fn linear_bias_and_relu_at_awkward_sizes() {
+    device();
+    for (i, &(m, k, n)) in SIZES.iter().enumerate() {
+        check(m, k, n, false, false, true, false, 1000 + 10 * i as u64);
+        check(m, k, n, false, false, true, true, 2000 + 10 * i as u64);
+        check(m, k, n, false, false, false, true, 3000 + 10 * i as u64);
+    }
+}
+
+#[test]
+fn k_zero_gives_bias_or_zero() {
+    device();
+    for &(m, n) in &[(1, 1), (5, 9), (40, 3)] {
+        let x = Tensor::from_f32(&[], &[m, 0]).unwrap();
+        let w = Tensor::from_f32(&[], &[0, n]).unwrap();
+        let bv = randn(n, 7);
+        let b = Tensor::from_f32(&bv, &[n]).unwrap();
+        let y = no_grad(|| linear(&x, &w, &b, false).unwrap()).to_vec_f32().unwrap();
+        let want: Vec<f32> = (0..m * n).map(|i| bv[i % n]).collect();
+        assert_eq!(y, want, "k = 0 with bias, {m}x{n}");
+        let z = no_grad(|| matmul(&x, &w, false, false).unwrap()).to_vec_f32().unwrap();
+        assert!(z.iter().all(|&v| v == 0.0), "k = 0 without bias, {m}x{n}");
+    }
+}
+
+#[test]
+fn empty_outputs_are_fine() {
+    device();
+    let a = Tensor::from_f32(&[], &[0, 3]).unwrap();
+    let b = Tensor::from_f32(&randn(6, 1), &[3, 2]).unwrap();
+    let c = matmul(&a, &b, false, false).unwrap();
+    assert_eq!(c.shape(), &[0, 2]);
+    assert!(c.to_vec_f32().unwrap().is_empty());
+}
+
+#[test]
+fn model_shapes_forward_and_backward() {
+    device();
+    // The grouped point MLP's layer (fewer rows than the bench) and the decoder's last.
+    for &(m, k, n) in &[(4096, 128, 128), (32, 1024, 384)] {
+        check(m, k, n, false, false, true, true, 5);
+        check(m, n, k, false, true, false, false, 6); // dx = g W^T
+        check(k, m, n, true, false, false, false, 7); // dW = x^T g
+    }
+}
+
+#[test]
+fn more_row_blocks_than_one_grid_dimension() {
+    device();
+    // 16 rows a workgroup: 1,048,577 rows need 65,537 row blocks, so the grid spills into z.
+    let (m, k, n) = (1_048_577, 2, 20);
+    check(m, k, n, false, false, true, false, 9);
+}
