@@ -148,7 +148,8 @@ struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     out: PathBuf,
-    /// `paper` (2,048 points, the paper's widths) or `small` (512 points, narrower: for CPU drivers).
+    /// `paper` (2,048 points, the paper's widths) or `small` (256 points, narrower, 64 shapes per
+    /// domain, 10 + 100 epochs: a run of about ten minutes on a CPU driver).
     #[arg(long, default_value = "paper")]
     preset: String,
     #[arg(long)]
@@ -209,7 +210,7 @@ struct GanArgs {
 fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     let mut model = match a.preset.as_str() {
         "paper" => AeConfig::default(),
-        "small" => AeConfig::small(a.points.unwrap_or(512), 4),
+        "small" => AeConfig::small(a.points.unwrap_or(256), 4),
         p => return Err(Error::new(format!("--preset {p}: expected paper or small"))),
     };
     if let Some(p) = a.points {
@@ -219,7 +220,7 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     }
     let mut train = AeTrainConfig::default();
     if a.preset == "small" {
-        train.epochs = 12;
+        train.epochs = 10;
         train.checkpoint_every = 2;
     }
     train.epochs = a.epochs.unwrap_or(train.epochs);
@@ -299,7 +300,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume: a.resume,
                 force: a.force,
                 skip_bad: a.skip_bad,
-                limit: a.limit,
+                limit: a.limit.or((a.preset == "small").then_some(64)),
             };
             stage_ae::train_ae(&opts).map(|_| ())
         }
@@ -314,7 +315,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume: a.resume,
                 force: a.force,
                 skip_bad: a.skip_bad,
-                limit: a.limit,
+                limit: a.limit.or((a.preset == "small").then_some(64)),
             };
             if ae_done {
                 eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
@@ -327,8 +328,8 @@ fn run(cli: Cli) -> Result<()> {
             eprintln!("stage 3/3: latent translators");
             let mut cfg = gan_config(a.gan_epochs, None, None, a.seed, a.no_feature_loss, a.no_cycle_loss);
             if a.preset == "small" && a.gan_epochs.is_none() {
-                cfg.epochs = 300;
-                cfg.lr_halve_every = 100;
+                cfg.epochs = 100;
+                cfg.lr_halve_every = 50;
             }
             stage_gan::train_translator(
                 &a.out,
