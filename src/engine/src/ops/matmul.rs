@@ -64,6 +64,8 @@ fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
 
 fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
     let (m, n, k) = dims("matmul", a, b, ta, tb)?;
+    // Each invocation loops over K; llvmpipe would silently cut a loop this long short.
+    crate::ops::fps::check_loop_trips("matmul", k as u64)?;
     if let Some(bias) = bias {
         if bias.numel() != n {
             return shape_err("linear", format!("bias of {} values for {n} outputs", bias.numel()));
@@ -78,6 +80,7 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
+    let vc = n % 4 == 0;
     let (rows_per_group, cols_per_group) =
         if t.lanes_on_rows { (t.tm * t.wg, 4 * t.tq) } else { (t.tm, 4 * t.tq * t.wg) };
     let gx = n.div_ceil(cols_per_group as usize) as u64;
@@ -97,6 +100,7 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
             ("TB", tb as u32 as f64),
             ("VA", va as u32 as f64),
             ("VB", vb as u32 as f64),
+            ("VC", vc as u32 as f64),
             ("BIAS", bias.is_some() as u32 as f64),
             ("RELU", relu as u32 as f64),
             ("TM", t.tm as f64),
@@ -105,7 +109,7 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
             ("LANES_ON_ROWS", t.lanes_on_rows as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
-        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer()), (5, a.buffer()), (6, b.buffer())],
+        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer()), (5, a.buffer()), (6, b.buffer()), (7, out.buffer())],
         [gx as u32, gy as u32, gz as u32],
     )?;
     Ok(out)
