@@ -1,5 +1,6 @@
 // FMA-bound kernel: the device's practical f32 peak. Each invocation keeps 8 independent
-// vec4 accumulators and runs p.iters trips of 4 x 8 vec4 FMAs (256 flops a trip).
+// vec4 accumulators and runs p.iters trips of ROUNDS x 8 vec4 FMAs (64 ROUNDS flops a
+// trip; 1 to 4 rounds: llvmpipe spends a good part of a 1-round trip on the loop itself).
 // Multiplier and addend come from the uniform buffer and the starting values from the
 // invocation id, so nothing folds; the sum is written out so nothing is dead.
 
@@ -13,6 +14,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read_write> out: array<f32>;
 
 override WG: u32 = 64u;
+override ROUNDS: u32 = 4u;
 
 @compute @workgroup_size(WG)
 fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -29,15 +31,21 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     var a6 = a0 + 24.0;
     var a7 = a0 + 28.0;
     for (var it = 0u; it < p.iters; it++) {
-        // Unrolled 4 times: 32 vec4 FMAs (256 flops) per trip.
+        // ROUNDS rounds of 8 vec4 FMAs (64 flops each) a trip.
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
         a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
-        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
-        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
-        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
-        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
-        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
-        a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        if ROUNDS > 1u {
+            a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+            a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        }
+        if ROUNDS > 2u {
+            a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+            a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        }
+        if ROUNDS > 3u {
+            a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
+            a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
+        }
     }
     let s = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
     out[i] = s.x + s.y + s.z + s.w;

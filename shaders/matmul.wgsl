@@ -13,12 +13,13 @@
 //
 // The hot loop has no branches: row and column indices are clamped into the matrices
 // (rows or columns past the edge compute garbage that is never stored), and the k tail
-// (K % 4 != 0) runs the same step once more with clamped k and zeroed A values.
+// (K % 4 != 0) runs the same step once more with clamped k and the missing k zeroed.
 //
-// A and B are bound twice, as f32 and as vec4<f32> (a4, b4); the vec4 view is used where
-// the 4 consecutive values it reads are aligned: VA (A along k for !TA, K % 4 == 0; A
-// along rows for TA, M % 4 == 0) and VB (B along columns for !TB, N % 4 == 0; along k for
-// TB, K % 4 == 0).
+// A, B and C are bound twice, as f32 and as vec4<f32> (a4, b4, c4); the vec4 view is
+// used where the 4 consecutive values it reads are aligned: VA (A along k for !TA,
+// K % 4 == 0; A along rows for TA, M % 4 == 0), VB (B along columns for !TB, N % 4 == 0;
+// along k for TB, K % 4 == 0) and VC (C rows, N % 4 == 0). A vec4 load or store costs
+// about as much as a scalar one on llvmpipe.
 
 struct Params {
     m: u32,
@@ -33,6 +34,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> c4: array<vec4<f32>>;
 
 override TA: bool = false;
 override TB: bool = false;
@@ -40,6 +42,8 @@ override VA: bool = false;
 override VB: bool = false;
 override BIAS: bool = false;
 override RELU: bool = false;
+// C is also bound as vec4 (c4) and N % 4 == 0: whole vec4 stores.
+override VC: bool = false;
 // Rows per invocation: 4, 8, 12 or 16.
 override TM: u32 = 16u;
 // vec4 column groups per invocation: 1 or 2.
@@ -222,7 +226,9 @@ fn store4(row: u32, col: u32, v_: vec4<f32>, bq: vec4<f32>) {
     var v = v_ + bq;
     if RELU { v = max(v, vec4<f32>(0.0)); }
     let o = row * n + col;
-    if col + 3u < n {
+    if VC && col + 3u < n {
+        c4[o / 4u] = v;
+    } else if col + 3u < n {
         c[o] = v.x;
         c[o + 1u] = v.y;
         c[o + 2u] = v.z;

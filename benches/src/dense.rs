@@ -13,14 +13,44 @@ use std::time::Instant;
 const FMA_PEAK: Kernel =
     Kernel { name: "fma_peak.wgsl::fma_peak", source: include_str!("../../shaders/fma_peak.wgsl"), entry: "fma_peak" };
 const PEAK_WG: u32 = 64;
-/// Flops one invocation does per loop trip (4 x 8 vec4 FMAs).
-const PEAK_FLOPS_PER_TRIP: f64 = 256.0;
+/// Flops of one round of 8 vec4 FMAs; the peak kernel does `ROUNDS` a loop trip.
+const PEAK_FLOPS_PER_ROUND: f64 = 64.0;
 
-/// Wall time of one call of `f` in ms, the best of `reps` timed batches (each of enough
-/// calls to last ~20 ms, synced at the end) after one warm-up call (pipeline creation).
-/// The best rather than the median: on a shared CPU host other load only ever adds time.
-pub fn time_ms<T>(reps: usize, mut f: impl FnMut() -> T) -> f64 {
+/// Time per call in ms: `wall` (what a caller waits), and on a CPU adapter `device`, the
+/// process's CPU time spread over the device's threads: llvmpipe runs the kernels on this
+/// process's threads, so this is what the call would take with the machine to itself.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    pub wall: f64,
+    pub device: Option<f64>,
+}
+
+/// Whole-process CPU time in ns (all threads), from /proc; None where unavailable.
+fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for e in std::fs::read_dir("/proc/self/task").ok()? {
+        let s = std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok()?;
+        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
+/// Threads llvmpipe runs kernels on (its default: one per CPU).
+fn device_threads() -> f64 {
+    std::env::var("LP_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .filter(|&t| t >= 1.0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()) as f64)
+}
+
+/// Times `f` (synced): one warm-up call (pipeline creation), then `reps` batches of enough
+/// calls to last ~20 ms each; the best batch of each measure. The best rather than the
+/// median: on a shared host other load only ever adds time.
+pub fn time_ms<T>(reps: usize, mut f: impl FnMut() -> T) -> Timing {
     let g = gpu().expect("device");
+    // (wgpu is not a direct dependency of this crate, hence the Debug name.)
+    let cpu_adapter = format!("{:?}", g.info.device_type) == "Cpu";
     drop(f());
     g.sync().expect("sync");
     let t = Instant::now();
@@ -28,17 +58,23 @@ pub fn time_ms<T>(reps: usize, mut f: impl FnMut() -> T) -> f64 {
     g.sync().expect("sync");
     let one = t.elapsed().as_secs_f64();
     let calls = ((0.02 / one.max(1e-6)).ceil() as usize).clamp(1, 64);
-    let times: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            for _ in 0..calls {
-                drop(f());
-            }
-            g.sync().expect("sync");
-            t.elapsed().as_secs_f64() * 1e3 / calls as f64
-        })
-        .collect();
-    times.iter().cloned().fold(f64::INFINITY, f64::min)
+    let threads = device_threads();
+    let mut best = Timing { wall: f64::INFINITY, device: None };
+    for _ in 0..reps.max(1) {
+        let c0 = if cpu_adapter { process_cpu_ns() } else { None };
+        let t = Instant::now();
+        for _ in 0..calls {
+            drop(f());
+        }
+        g.sync().expect("sync");
+        let wall = t.elapsed().as_secs_f64() * 1e3 / calls as f64;
+        best.wall = best.wall.min(wall);
+        if let (Some(c0), Some(c1)) = (c0, process_cpu_ns()) {
+            let dev = (c1 - c0) as f64 / 1e6 / calls as f64 / threads;
+            best.device = Some(best.device.map_or(dev, |d: f64| d.min(dev)));
+        }
+    }
+    best
 }
 
 fn randn(n: usize, seed: u64) -> Vec<f32> {
@@ -46,25 +82,36 @@ fn randn(n: usize, seed: u64) -> Vec<f32> {
     (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect()
 }
 
-/// Device's practical FMA throughput in GFLOP/s, and the row reporting it.
-pub fn fma_peak(quick: bool) -> (f64, Row) {
+/// The device's practical FMA throughput in GFLOP/s, on wall and on device time.
+#[derive(Debug, Clone, Copy)]
+pub struct Peak {
+    pub wall: f64,
+    pub device: Option<f64>,
+}
+
+/// Measures the FMA throughput with `rounds` (1..=4) rounds of 8 vec4 FMAs a loop trip,
+/// and the row reporting it. 4 rounds is the peak the matmul rows are compared with.
+pub fn fma_peak(quick: bool, rounds: u32) -> (Peak, Row) {
     let g = gpu().expect("device");
     let groups: u32 = 512;
-    let iters: u32 = if quick { 64 } else { 256 };
+    // ~20 ms a dispatch even with --quick: shorter ones understate the peak on wall time.
+    let iters: u32 = 256 * 4 / rounds;
     let n = (groups * PEAK_WG) as usize;
     let out = Tensor::empty(&[n], DType::F32, "fma_peak").expect("alloc");
     let params = [iters, 0.9999f32.to_bits(), 1e-4f32.to_bits()];
-    let ms = time_ms(if quick { 3 } else { 5 }, || {
-        g.dispatch(&FMA_PEAK, &[("WG", PEAK_WG as f64)], &params, &[(1, out.buffer())], [groups, 1, 1])
-            .expect("dispatch")
+    let t = time_ms(if quick { 3 } else { 5 }, || {
+        let constants = [("WG", PEAK_WG as f64), ("ROUNDS", rounds as f64)];
+        g.dispatch(&FMA_PEAK, &constants, &params, &[(1, out.buffer())], [groups, 1, 1]).expect("dispatch")
     });
     let sum: f32 = out.to_vec_f32().expect("read").iter().sum();
-    let flops = n as f64 * iters as f64 * PEAK_FLOPS_PER_TRIP;
-    let gf = flops / (ms * 1e6);
-    let row = Row::new("fma_peak (8 vec4 acc/inv)", ms, None)
-        .gflops(gf)
-        .note(format!("{n} inv x {iters} trips; checksum {sum:.3e}"));
-    (gf, row)
+    let flops = n as f64 * iters as f64 * rounds as f64 * PEAK_FLOPS_PER_ROUND;
+    let peak = Peak { wall: flops / (t.wall * 1e6), device: t.device.map(|d| flops / (d * 1e6)) };
+    let mut note = format!("{n} inv x {iters} trips, checksum {sum:.3e}");
+    if let Some(d) = peak.device {
+        note += &format!("; {d:.1} GFLOP/s on device time");
+    }
+    let name = format!("fma_peak (8 vec4 acc/inv, {rounds} round{}/trip)", if rounds > 1 { "s" } else { "" });
+    (peak, Row::new(name, t.wall, None).gflops(peak.wall).note(note))
 }
 
 /// The transposition variants of one `linear` layer with x [m, k], w [k, n].
@@ -78,12 +125,12 @@ enum Prod {
     GradW,
 }
 
-fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: f64, reps: usize) -> Row {
+fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: Peak, reps: usize) -> Row {
     let x = Tensor::from_f32(&randn(m * k, 1), &[m, k]).unwrap();
     let w = Tensor::from_f32(&randn(k * n, 2), &[k, n]).unwrap();
     let b = Tensor::from_f32(&randn(n, 3), &[n]).unwrap();
     let gy = Tensor::from_f32(&randn(m * n, 4), &[m, n]).unwrap();
-    let (label, ms) = no_grad(|| match prod {
+    let (label, t) = no_grad(|| match prod {
         Prod::Forward => {
             (format!("{m}x{k} @ {k}x{n} fwd (linear+relu)"), time_ms(reps, || linear(&x, &w, &b, true).unwrap()))
         }
@@ -94,13 +141,20 @@ fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: f64, reps: usize)
             (format!("({m}x{k})^T @ {m}x{n} dW=x^T g"), time_ms(reps, || matmul(&x, &gy, true, false).unwrap()))
         }
     });
-    let gf = 2.0 * (m * n * k) as f64 / (ms * 1e6);
-    Row::new(label, ms, None).gflops(gf).note(format!("{:.1}% of peak", 100.0 * gf / peak))
+    let flops = 2.0 * (m * n * k) as f64;
+    let gf = flops / (t.wall * 1e6);
+    let mut note = format!("{:.1}% of peak", 100.0 * gf / peak.wall);
+    if let (Some(d), Some(pd)) = (t.device, peak.device) {
+        let gd = flops / (d * 1e6);
+        note += &format!("; device time {d:.3} ms, {gd:.2} GFLOP/s, {:.1}% of peak", 100.0 * gd / pd);
+    }
+    Row::new(label, t.wall, None).gflops(gf).note(note)
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
-    let (peak, peak_row) = fma_peak(quick);
-    let mut rows = vec![peak_row];
+    let (peak, peak_row) = fma_peak(quick, 4);
+    let (_, one_round) = fma_peak(quick, 1);
+    let mut rows = vec![peak_row, one_round.note_prefix("for scale, not the peak; ")];
     let reps = if quick { 3 } else { 5 };
     // (m, k, n) of x [m, k] @ w [k, n]: a 256-wide layer at batch 32, the grouped point
     // MLP (65,536 points, 128 -> 128) and the decoder's last layer (1024 -> 2048 x 3).

@@ -6,6 +6,8 @@
 //! in [`MODULES`]. `--only` takes one name or a comma-separated list.
 
 mod dense;
+mod emd;
+mod pointcloud;
 mod row;
 
 use row::{json_str, Row};
@@ -13,7 +15,7 @@ use row::{json_str, Row};
 type RunFn = fn(bool) -> Vec<Row>;
 
 /// Bench modules in the order they run. Add `mod x;` above and `("x", x::run)` here.
-const MODULES: &[(&str, RunFn)] = &[("dense", dense::run)];
+const MODULES: &[(&str, RunFn)] = &[("dense", dense::run), ("pointcloud", pointcloud::run), ("emd", emd::run)];
 
 struct Args {
     json: bool,

@@ -27,6 +27,11 @@ impl Row {
         self
     }
 
+    pub fn note_prefix(mut self, prefix: &str) -> Row {
+        self.note.insert_str(0, prefix);
+        self
+    }
+
     /// The row as one JSON object (no serde in this crate).
     pub fn to_json(&self) -> String {
         format!(

@@ -126,3 +126,48 @@ fn more_row_blocks_than_one_grid_dimension() {
     let (m, k, n) = (1_048_577, 2, 20);
     check(m, k, n, false, false, true, false, 9);
 }
+
+#[test]
+fn long_k_up_to_the_llvmpipe_loop_limit() {
+    device();
+    // 4 k a loop trip: K = 262,136 is 65,534 trips, just under llvmpipe's 65,535 (where
+    // the driver would silently end the loop); K = 65,539 also runs the k tail.
+    for &(m, k, n, ta) in &[(8, 65_539, 8, true), (4, 262_136, 4, false)] {
+        check(m, k, n, ta, false, false, false, 11);
+    }
+    if logan_engine::ops::fps::loop_trip_limit().unwrap().is_some() {
+        let a = Tensor::zeros(&[1, 262_140]).unwrap();
+        let b = Tensor::zeros(&[262_140, 1]).unwrap();
+        assert!(matmul(&a, &b, false, false).is_err(), "past the loop limit must be an error");
+    }
+}
+
+#[test]
+fn every_tiling_matches_cpu() {
+    use logan_engine::ops::matmul::{matmul_tiled, Tile};
+    device();
+    // The GPU tiling (4 x 4, 64 invocations) and the other CPU ones, whatever adapter runs.
+    let tiles = [
+        Tile { tm: 4, tq: 1, wg: 64, lanes_on_rows: false },
+        Tile { tm: 4, tq: 1, wg: 64, lanes_on_rows: true },
+        Tile { tm: 8, tq: 2, wg: 8, lanes_on_rows: false },
+        Tile { tm: 12, tq: 1, wg: 16, lanes_on_rows: true },
+        Tile { tm: 16, tq: 2, wg: 8, lanes_on_rows: true },
+    ];
+    for (ti, &tile) in tiles.iter().enumerate() {
+        for (i, &(m, k, n)) in [(1, 3, 1), (7, 9, 33), (33, 16, 12), (70, 5, 3), (24, 128, 64)].iter().enumerate() {
+            for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
+                let seed = 100 * ti as u64 + 10 * i as u64;
+                let (a, b, bv) = (randn(m * k, seed), randn(k * n, seed + 1), randn(n, seed + 2));
+                let at = Tensor::from_f32(&a, &if ta { [k, m] } else { [m, k] }).unwrap();
+                let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
+                let bias = Tensor::from_f32(&bv, &[n]).unwrap();
+                let relu = ta == tb;
+                let got = matmul_tiled(&at, &bt, Some(&bias), ta, tb, relu, Some(tile)).unwrap().to_vec_f32().unwrap();
+                let want = matmul_cpu(&a, &b, Some(&bv), m, n, k, ta, tb, relu);
+                let (abs, rel) = tol(k);
+                assert_close(&format!("{tile:?} m={m} k={k} n={n} ta={ta} tb={tb}"), &got, &want, abs, rel);
+            }
+        }
+    }
+}

@@ -34,13 +34,18 @@ fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, 
 }
 
 /// How the kernel tiles C: each invocation owns `tm` rows x `4 tq` columns, `wg`
-/// invocations a workgroup, side by side along the columns (or the rows).
+/// invocations a workgroup, side by side along the columns (or the rows). The ops pick it
+/// themselves ([`tile_for`]); public for tests and benchmarks ([`matmul_tiled`]).
+#[doc(hidden)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Tile {
-    tm: u32,
-    tq: u32,
-    wg: u32,
-    lanes_on_rows: bool,
+pub struct Tile {
+    /// Rows per invocation: 4, 8, 12 or 16.
+    pub tm: u32,
+    /// vec4 column groups per invocation: 1 or 2.
+    pub tq: u32,
+    /// Invocations per workgroup.
+    pub wg: u32,
+    pub lanes_on_rows: bool,
 }
 
 /// The tile for an `m x n` output on this kind of adapter.
@@ -50,7 +55,8 @@ struct Tile {
 /// and the workgroup is one 8-wide SIMD group. Narrow outputs put the lanes on the rows
 /// so they are not idle. GPUs: 4 x 4 per invocation, 64 invocations, the classic shape
 /// (not tuned here).
-fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
+#[doc(hidden)]
+pub fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
     let tq = if n > 4 { 2 } else { 1 };
     if device_type == wgpu::DeviceType::Cpu {
         let wg = 8;
@@ -63,9 +69,30 @@ fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
 }
 
 fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
+    matmul_tiled(a, b, bias, ta, tb, relu, None)
+}
+
+/// relu?(op(a) op(b) + bias) with a given tile (`None`: the one [`tile_for`] picks), not
+/// recorded on the tape. For tests and benchmarks of the kernel's tilings.
+#[doc(hidden)]
+pub fn matmul_tiled(
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    ta: bool,
+    tb: bool,
+    relu: bool,
+    tile: Option<Tile>,
+) -> Result<Tensor> {
     let (m, n, k) = dims("matmul", a, b, ta, tb)?;
-    // Each invocation loops over K; llvmpipe would silently cut a loop this long short.
-    crate::ops::fps::check_loop_trips("matmul", k as u64)?;
+    if let Some(t) = tile {
+        if ![4, 8, 12, 16].contains(&t.tm) || ![1, 2].contains(&t.tq) || t.wg == 0 {
+            return shape_err("matmul", format!("unsupported tile {t:?}"));
+        }
+    }
+    // Each invocation loops over K in steps of 4 (the k tail is straight code); llvmpipe
+    // would silently cut a loop this long short.
+    crate::ops::fps::check_loop_trips("matmul", (k / 4) as u64)?;
     if let Some(bias) = bias {
         if bias.numel() != n {
             return shape_err("linear", format!("bias of {} values for {n} outputs", bias.numel()));
@@ -76,7 +103,7 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
         return Ok(out);
     }
     let g = gpu()?;
-    let t = tile_for(g.info.device_type, m, n);
+    let t = tile.unwrap_or_else(|| tile_for(g.info.device_type, m, n));
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
@@ -109,7 +136,15 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
             ("LANES_ON_ROWS", t.lanes_on_rows as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
-        &[(1, a.buffer()), (2, b.buffer()), (3, b_or_dummy), (4, out.buffer()), (5, a.buffer()), (6, b.buffer()), (7, out.buffer())],
+        &[
+            (1, a.buffer()),
+            (2, b.buffer()),
+            (3, b_or_dummy),
+            (4, out.buffer()),
+            (5, a.buffer()),
+            (6, b.buffer()),
+            (7, out.buffer()),
+        ],
         [gx as u32, gy as u32, gz as u32],
     )?;
     Ok(out)
