@@ -198,7 +198,7 @@ impl Gpu {
 
     /// Largest buffer a kernel may bind.
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 
     /// Turns captured wgpu errors into one engine error naming the op that ran last.
@@ -428,11 +428,9 @@ impl Gpu {
         });
         self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| EngineError::DeviceLost(e.to_string()))?;
         self.check()?;
-        let mapped = rx
-            .recv()
+        rx.recv()
             .map_err(|e| EngineError::DeviceLost(e.to_string()))?
             .map_err(|e| EngineError::Device { op: format!("reading '{name}'"), msg: e.to_string() })?;
-        let _ = mapped;
         let out = {
             let view = staging
                 .get_mapped_range(0..bytes.div_ceil(4) * 4)

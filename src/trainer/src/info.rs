@@ -43,7 +43,9 @@ pub fn print_info() -> Result<()> {
     Ok(())
 }
 
-fn pair(a: &Path, b: &Path) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+type Cloud = Vec<[f32; 3]>;
+
+fn pair(a: &Path, b: &Path) -> Result<(Cloud, Cloud)> {
     let (pa, pb) = (read_ply(a)?, read_ply(b)?);
     Ok((pa, pb))
 }

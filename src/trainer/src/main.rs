@@ -78,6 +78,18 @@ enum Cmd {
     },
     /// Chamfer distance between two clouds.
     Chamfer { a: PathBuf, b: PathBuf },
+    /// Translate the test set and compare with the ground truth (gt_<B>_test, gt_<A>_test):
+    /// Chamfer, EMD/n and, for 2D clouds, the paper's image MSE / IOU; writes eval.json, eval.md.
+    Eval {
+        #[arg(long)]
+        run: PathBuf,
+        /// Where eval.json and eval.md go (default: the run directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Hull radius in pixels for the image metrics (default: 10 * sqrt(2048 / points)).
+        #[arg(long)]
+        radius: Option<f32>,
+    },
     /// Build data sets from Debian packages (fonts, furniture).
     #[command(subcommand)]
     Data(DataCmd),
@@ -220,7 +232,8 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     }
     let mut train = AeTrainConfig::default();
     if a.preset == "small" {
-        train.epochs = 10;
+        train.epochs = 8;
+        train.lr = 1e-3;
         train.checkpoint_every = 2;
     }
     train.epochs = a.epochs.unwrap_or(train.epochs);
@@ -300,7 +313,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume: a.resume,
                 force: a.force,
                 skip_bad: a.skip_bad,
-                limit: a.limit.or((a.preset == "small").then_some(64)),
+                limit: a.limit,
             };
             stage_ae::train_ae(&opts).map(|_| ())
         }
@@ -315,7 +328,7 @@ fn run(cli: Cli) -> Result<()> {
                 resume: a.resume,
                 force: a.force,
                 skip_bad: a.skip_bad,
-                limit: a.limit.or((a.preset == "small").then_some(64)),
+                limit: a.limit,
             };
             if ae_done {
                 eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
@@ -400,6 +413,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::info::emd_command(&a, &b, exact, eps, max_rounds),
         Cmd::Chamfer { a, b } => logan_gpu::info::chamfer_command(&a, &b),
+        Cmd::Eval { run, out, radius } => logan_gpu::stage_eval::evaluate(
+            &run,
+            &logan_gpu::stage_eval::EvalOptions { out, radius, ..Default::default() },
+        )
+        .map(|_| ()),
     }
 }
 

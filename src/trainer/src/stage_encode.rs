@@ -108,6 +108,15 @@ pub fn encode(run_dir: &Path, data: &Path, skip_bad: bool, emd: &AuctionParams) 
     Ok(m)
 }
 
+/// Keeps a 2D input 2D on output: a decoded cloud gets the input's flat axis value back
+/// (the decoder only approximates the zero third coordinate).
+pub fn keep_flat(input: &[[f32; 3]], output: &mut [[f32; 3]]) {
+    if crate::io::ply::is_flat_2d(input) {
+        let z = input.iter().map(|p| p[2]).sum::<f32>() / input.len().max(1) as f32;
+        output.iter_mut().for_each(|p| p[2] = z);
+    }
+}
+
 pub fn file_stem(p: &Path) -> String {
     p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
 }
@@ -151,7 +160,8 @@ pub fn reconstruct(run_dir: &Path, inputs: &[PathBuf], out: &Path) -> Result<()>
         let names = ["z", "z1", "z2", "z3", "z4"];
         let mut decoded = Vec::new();
         for (k, c) in y.chunks(ae.cfg.points * 3).enumerate() {
-            let pts: Vec<[f32; 3]> = c.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+            let mut pts: Vec<[f32; 3]> = c.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+            keep_flat(cloud, &mut pts);
             crate::io::ply::write_ply(&out.join(format!("{stem}_{}.ply", names[k])), &pts)?;
             decoded.push(crate::render::render_cloud(&pts, 160));
         }

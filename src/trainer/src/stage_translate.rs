@@ -7,7 +7,7 @@ use crate::io::ply::write_ply;
 use crate::render::{contact_sheet, render_cloud, side_by_side};
 use crate::run;
 use crate::stage_ae::load_ae;
-use crate::stage_encode::{decode_codes, encode_clouds, file_stem};
+use crate::stage_encode::{decode_codes, encode_clouds, file_stem, keep_flat};
 use crate::stage_gan::{load_gan, translate_codes};
 use logan_engine::ops::emd::AuctionParams;
 use logan_engine::Tensor;
@@ -60,7 +60,10 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path) -> 
     std::fs::create_dir_all(out).map_err(|e| Error::new(format!("{}: {e}", out.display())))?;
     let codes = encode_clouds(&ae, &clouds, 32)?;
     let moved = translate_codes(&gan, &codes, ae.cfg.code_dim(), to_b)?;
-    let outputs = decode_codes(&ae, &moved, 32)?;
+    let mut outputs = decode_codes(&ae, &moved, 32)?;
+    for (c, y) in clouds.iter().zip(outputs.iter_mut()) {
+        keep_flat(c, y);
+    }
     for ((cloud, file), y) in clouds.iter().zip(&used).zip(&outputs) {
         let stem = file_stem(file);
         write_ply(&out.join(format!("{stem}.ply")), y)?;
@@ -112,7 +115,10 @@ pub fn translate_test_set(
         let (clouds, used, _) = load_clouds(&layout.files(from, Split::Test)?, ae.cfg.points, false, &mut rng)?;
         let codes = encode_clouds(&ae, &clouds, 32)?;
         let moved = translate_codes(&gan, &codes, dim, to_b)?;
-        let outputs = decode_codes(&ae, &moved, 32)?;
+        let mut outputs = decode_codes(&ae, &moved, 32)?;
+        for (c, y) in clouds.iter().zip(outputs.iter_mut()) {
+            keep_flat(c, y);
+        }
         let dir = out.join(format!("{src}-to-{dst}"));
         std::fs::create_dir_all(&dir).map_err(|e| Error::new(format!("{}: {e}", dir.display())))?;
         let targets = if retrieval {
