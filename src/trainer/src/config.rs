@@ -205,3 +205,41 @@ pub fn diff_configs<T: Serialize>(a: &T, b: &T) -> Vec<String> {
     }
     out
 }
+
+/// The upsampling layer (one FC layer from the decoder's last hidden layer to
+/// `points * m * 3`, sigmoid, scaled to `[-bound, bound]`) and its training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UpsamplerConfig {
+    /// Displacement vectors per decoded point: n points become `n * m` (8: 2,048 -> 16,384).
+    pub m: usize,
+    /// Largest displacement per coordinate (0.05).
+    pub bound: f32,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f32,
+    /// Points drawn at random from each cloud (prediction and ground truth) for the EMD
+    /// loss; all of them when a cloud has fewer.
+    pub sample_points: usize,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+    /// Auction EMD: final epsilon and round cap during training.
+    pub emd_eps: f32,
+    pub emd_rounds: u32,
+}
+
+impl Default for UpsamplerConfig {
+    fn default() -> Self {
+        UpsamplerConfig {
+            m: 8,
+            bound: 0.05,
+            epochs: 80,
+            batch: 32,
+            lr: 5e-4,
+            sample_points: 4096,
+            seed: 1,
+            checkpoint_every: 10,
+            emd_eps: 0.005,
+            emd_rounds: 2000,
+        }
+    }
+}

@@ -17,7 +17,9 @@ pub mod render;
 pub mod run;
 pub mod stage_ae;
 pub mod stage_encode;
+pub mod stage_eval;
 pub mod stage_gan;
 pub mod stage_translate;
+pub mod stage_upsample;
 
 pub use error::{Error, Result};

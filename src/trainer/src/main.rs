@@ -63,6 +63,41 @@ enum Cmd {
         /// Skip the nearest-training-shape check (it runs one EMD per training shape).
         #[arg(long)]
         no_retrieval: bool,
+        /// Also write the dense clouds of the run's upsampler (`<name>_dense.ply` and `.png`).
+        #[arg(long)]
+        upsample: bool,
+    },
+    /// Train the upsampling layer (after translation; the autoencoder stays frozen).
+    TrainUpsampler {
+        #[arg(long)]
+        run: PathBuf,
+        /// Dense ground truth: a pair folder with the run's training file names (e.g. the
+        /// furniture builder's `<pair>-dense`). Default: the run's own training data
+        /// resampled to n * m points, which helps much less.
+        #[arg(long)]
+        dense_data: Option<PathBuf>,
+        /// Train on domain A, B (or its name), or both.
+        #[arg(long, default_value = "both")]
+        domain: String,
+        /// Displacements per point (8: 2,048 -> 16,384 points).
+        #[arg(long)]
+        m: Option<usize>,
+        #[arg(long)]
+        epochs: Option<usize>,
+        #[arg(long)]
+        batch: Option<usize>,
+        #[arg(long)]
+        lr: Option<f32>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Points per cloud in the EMD loss (4,096).
+        #[arg(long)]
+        sample_points: Option<usize>,
+        /// Train on at most this many shapes per domain.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long)]
+        force: bool,
     },
     /// Earth Mover's Distance between two clouds of the same size.
     Emd {
@@ -393,7 +428,19 @@ fn run(cli: Cli) -> Result<()> {
             }
             stage_gan::train_translator(&g.run, &stage_gan::GanOptions { cfg, resume: g.resume, force: g.force })
         }
-        Cmd::Translate { run, to, input, out, test_set, no_retrieval } => {
+        Cmd::TrainUpsampler { run, dense_data, domain, m, epochs, batch, lr, seed, sample_points, limit, force } => {
+            let mut cfg = logan_gpu::config::UpsamplerConfig::default();
+            cfg.m = m.unwrap_or(cfg.m);
+            cfg.epochs = epochs.unwrap_or(cfg.epochs);
+            cfg.batch = batch.unwrap_or(cfg.batch);
+            cfg.lr = lr.unwrap_or(cfg.lr);
+            cfg.seed = seed.unwrap_or(cfg.seed);
+            cfg.sample_points = sample_points.unwrap_or(cfg.sample_points);
+            let domains = logan_gpu::stage_upsample::parse_domains(&run, &domain)?;
+            let opts = logan_gpu::stage_upsample::UpsampleOptions { cfg, dense_data, domains, limit, force };
+            logan_gpu::stage_upsample::train_upsampler(&run, &opts).map(|_| ())
+        }
+        Cmd::Translate { run, to, input, out, test_set, no_retrieval, upsample } => {
             if test_set {
                 let out = out.unwrap_or_else(|| run.join("translations"));
                 stage_translate::translate_test_set(
@@ -401,6 +448,7 @@ fn run(cli: Cli) -> Result<()> {
                     &out,
                     !no_retrieval,
                     &logan_engine::ops::emd::AuctionParams::default(),
+                    upsample,
                 )
                 .map(|_| ())
             } else {
@@ -408,7 +456,7 @@ fn run(cli: Cli) -> Result<()> {
                     return Err(Error::new("translate: give --to DOMAIN INPUT --out DIR, or --test-set"));
                 };
                 let to_b = stage_translate::direction(&run, &to)?;
-                stage_translate::translate_files(&run, to_b, &input, &out).map(|_| ())
+                stage_translate::translate_files(&run, to_b, &input, &out, upsample).map(|_| ())
             }
         }
         Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::info::emd_command(&a, &b, exact, eps, max_rounds),

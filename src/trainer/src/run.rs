@@ -5,6 +5,8 @@
 //! <run>/ae.safetensors      autoencoder checkpoint        ae_log.jsonl, ae_loss.png
 //! <run>/codes.safetensors   latent codes of every shape   recon_metrics.json
 //! <run>/gan.safetensors     translator checkpoint         gan_log.jsonl, gan_loss.png
+//! <run>/upsampler.safetensors  upsampling layer           upsampler_log.jsonl, upsampler_loss.png
+//! <run>/eval.json, eval.md  metrics against ground truth  translations/ (translate --test-set)
 //! ```
 
 use crate::error::{Context, Error, Result};

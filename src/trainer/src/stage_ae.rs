@@ -112,9 +112,10 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
     if opts.train.batch == 0 || opts.train.epochs == 0 {
         return Err(Error::new("batch and epochs must be positive"));
     }
-    run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
+    // The data is read and checked before the run directory is made: a bad input leaves nothing.
     let set = load_train_set(&opts.data, opts.model.points, opts.skip_bad, opts.train.seed, opts.limit)?;
     let hash = data_hash(&set.files)?;
+    run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
     let ae = Autoencoder::new(&opts.model, opts.train.seed)?;
     let mut adam = Adam::new(ae.params(), AdamConfig { lr: opts.train.lr, ..AdamConfig::default() })?;
     let mut start = 0;
@@ -123,7 +124,11 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         let (loaded, ck) = load_ae(&opts.out, Some(&opts.model))?;
         let train: AeTrainConfig =
             serde_json::from_str(ck.get("train", &ck_path)?).map_err(|e| Error::new(e.to_string()))?;
-        let d = diff_configs(&opts.train, &train);
+        // A resumed run may be extended (more epochs) or checkpoint at another rate; every
+        // setting that changes the result of an epoch must match.
+        let comparable =
+            AeTrainConfig { epochs: opts.train.epochs, checkpoint_every: opts.train.checkpoint_every, ..train };
+        let d = diff_configs(&opts.train, &comparable);
         if !d.is_empty() {
             return Err(Error::new(format!(
                 "{}: checkpoint was trained with other settings ({})",

@@ -64,7 +64,9 @@ pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(La
     let cfg: TranslatorConfig = serde_json::from_str(ck.get("config", &path)?)
         .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
     if let Some(want) = expect {
-        let d = diff_configs(want, &cfg);
+        // Extending a run (more epochs, another checkpoint rate) is allowed.
+        let want = TranslatorConfig { epochs: cfg.epochs, checkpoint_every: cfg.checkpoint_every, ..want.clone() };
+        let d = diff_configs(&want, &cfg);
         if !d.is_empty() {
             return Err(Error::new(format!(
                 "{}: checkpoint was made with other settings ({})",

@@ -50,9 +50,12 @@ fn ply_files(input: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// Translates one file or a folder of PLYs into `out`.
-pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path) -> Result<usize> {
+/// With `upsample`, also the dense clouds `<stem>_dense.ply` / `.png` (the run's upsampler).
+pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path, upsample: bool) -> Result<usize> {
     let (ae, _) = load_ae(run_dir, None)?;
     let (gan, _) = load_gan(run_dir, None)?;
+    let target = if to_b { Domain::B } else { Domain::A };
+    let up = if upsample { Some(crate::stage_upsample::load_for_translate(run_dir, &ae, target)?) } else { None };
     let files = ply_files(input)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
     // Every input is read (and checked) before anything is written.
@@ -69,6 +72,10 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path) -> 
         write_ply(&out.join(format!("{stem}.ply")), y)?;
         side_by_side(&[render_cloud(cloud, 256), render_cloud(y, 256)], &["input", "output"])
             .save_png(&out.join(format!("{stem}.png")))?;
+    }
+    if let Some(up) = &up {
+        let stems: Vec<String> = used.iter().map(|f| file_stem(f)).collect();
+        crate::stage_upsample::write_dense(&ae, up, &moved, &clouds, &stems, out)?;
     }
     eprintln!("translated {} shapes into {}", used.len(), out.display());
     Ok(used.len())
@@ -95,15 +102,18 @@ fn nearest(query: &[[f32; 3]], pool: &[Vec<[f32; 3]>], emd: &AuctionParams) -> R
 }
 
 /// The whole test split in both directions: outputs, contact sheets, retrieval check and
-/// latent analysis, under `<out>` (default `<run>/translations`).
+/// latent analysis, under `<out>` (default `<run>/translations`); with `upsample`, also the
+/// dense clouds `<stem>_dense.ply` / `.png` of the run's upsampler.
 pub fn translate_test_set(
     run_dir: &Path,
     out: &Path,
     retrieval: bool,
     emd: &AuctionParams,
+    upsample: bool,
 ) -> Result<serde_json::Value> {
     let (ae, _) = load_ae(run_dir, None)?;
     let (gan, _) = load_gan(run_dir, None)?;
+    let up = if upsample { Some(crate::stage_upsample::load_upsampler(run_dir, &ae)?.0) } else { None };
     let run = run::read_json(&run_dir.join("run.json"))?;
     let data = PathBuf::from(run.get("data").and_then(|d| d.as_str()).unwrap_or_default());
     let layout = PairLayout::open(&data)?;
@@ -121,6 +131,10 @@ pub fn translate_test_set(
         }
         let dir = out.join(format!("{src}-to-{dst}"));
         std::fs::create_dir_all(&dir).map_err(|e| Error::new(format!("{}: {e}", dir.display())))?;
+        if let Some(up) = &up {
+            let stems: Vec<String> = used.iter().map(|f| file_stem(f)).collect();
+            crate::stage_upsample::write_dense(&ae, up, &moved, &clouds, &stems, &dir)?;
+        }
         let targets = if retrieval {
             load_clouds(&layout.files(to, Split::Train)?, ae.cfg.points, false, &mut rng)?.0
         } else {

@@ -8,6 +8,7 @@
 
 pub mod autoencoder;
 pub mod translator;
+pub mod upsampler;
 
 use logan_engine::nn::{BatchNorm, Linear, Param};
 use logan_engine::{ops, Result, Tensor};

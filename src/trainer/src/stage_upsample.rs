@@ -1,0 +1,304 @@
+//! `logan-gpu train-upsampler`: the upsampling layer, trained alone after translation
+//! with the autoencoder frozen (see [`crate::model::upsampler`]).
+//!
+//! Ground truth: with `dense_data`, a pair folder of dense PLYs holding the same file
+//! names as the run's training data (e.g. the furniture builder's `<pair>-dense`);
+//! without it, the run's own training clouds resampled to `n * m` points. That default
+//! only repeats the sparse points, so the layer learns little more than to spread each
+//! decoded point around itself; use real dense clouds for the paper's benefit.
+//!
+//! Loss: per shape, EMD between `sample_points` (4,096) random points of the dense
+//! prediction and as many random points of its ground truth (all points when a cloud has
+//! fewer), divided by that count, averaged over the batch. Writes
+//! `<run>/upsampler.safetensors`, `upsampler_log.jsonl` and `upsampler_loss.png`.
+
+use crate::checkpoint::Checkpoint;
+use crate::config::{diff_configs, UpsamplerConfig};
+use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
+use crate::error::{Error, Result};
+use crate::model::autoencoder::Autoencoder;
+use crate::model::upsampler::Upsampler;
+use crate::run::{self, JsonLog, UPSAMPLER_CKPT};
+use crate::stage_ae::load_ae;
+use crate::stage_encode::encode_clouds;
+use logan_engine::ops::emd::{self, AuctionParams};
+use logan_engine::ops::{self, group};
+use logan_engine::optim::{Adam, AdamConfig};
+use logan_engine::{grad, Tensor};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+pub struct UpsampleOptions {
+    pub cfg: UpsamplerConfig,
+    /// Dense ground truth: a pair folder with the run's training file names. None: the
+    /// run's training data resampled (less benefit).
+    pub dense_data: Option<PathBuf>,
+    /// Domains to train on (one may be left out, e.g. meso-skeletons).
+    pub domains: Vec<Domain>,
+    /// At most this many training shapes per domain (the first, in name order).
+    pub limit: Option<usize>,
+    pub force: bool,
+}
+
+/// `A`, `B`, `both`, or a domain name of the run's pair.
+pub fn parse_domains(run_dir: &Path, s: &str) -> Result<Vec<Domain>> {
+    if s.eq_ignore_ascii_case("both") {
+        return Ok(vec![Domain::A, Domain::B]);
+    }
+    let to_b = crate::stage_translate::direction(run_dir, s)
+        .map_err(|_| Error::new(format!("--domain {s}: expected A, B, both or one of the run's domain names")))?;
+    Ok(vec![if to_b { Domain::B } else { Domain::A }])
+}
+
+fn run_data(run_dir: &Path) -> Result<PathBuf> {
+    let run = run::read_json(&run_dir.join("run.json"))?;
+    Ok(PathBuf::from(run.get("data").and_then(|d| d.as_str()).unwrap_or_default()))
+}
+
+fn emd_params(cfg: &UpsamplerConfig) -> AuctionParams {
+    AuctionParams { eps_final: cfg.emd_eps, max_rounds: cfg.emd_rounds, ..AuctionParams::default() }
+}
+
+fn save(up: &Upsampler, ae: &Autoencoder, opts: &UpsampleOptions, run_dir: &Path, epoch: usize) -> Result<()> {
+    let mut ck = Checkpoint::new();
+    ck.meta.insert("kind".into(), "logan-upsampler".into());
+    ck.meta.insert("config".into(), serde_json::to_string(&up.cfg).unwrap_or_default());
+    ck.meta.insert("ae_config".into(), serde_json::to_string(&ae.cfg).unwrap_or_default());
+    ck.meta.insert("epoch".into(), epoch.to_string());
+    ck.meta.insert("features".into(), up.features.to_string());
+    let names: Vec<String> = opts.domains.iter().map(|d| format!("{d:?}")).collect();
+    ck.meta.insert("domains".into(), names.join(","));
+    ck.meta.insert(
+        "dense_data".into(),
+        opts.dense_data.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "(training data resampled)".into()),
+    );
+    ck.add_params("", &up.params())?;
+    ck.save(&run_dir.join(UPSAMPLER_CKPT))
+}
+
+/// Loads the run's upsampler, refusing one of another kind or made for another autoencoder.
+pub fn load_upsampler(run_dir: &Path, ae: &Autoencoder) -> Result<(Upsampler, Checkpoint)> {
+    let path = run_dir.join(UPSAMPLER_CKPT);
+    if !path.exists() {
+        return Err(Error::new(format!(
+            "{}: no upsampler checkpoint (run `logan-gpu train-upsampler` first)",
+            path.display()
+        )));
+    }
+    let ck = Checkpoint::load(&path)?;
+    if ck.get("kind", &path)? != "logan-upsampler" {
+        return Err(Error::new(format!("{}: not an upsampler checkpoint", path.display())));
+    }
+    let cfg: UpsamplerConfig = serde_json::from_str(ck.get("config", &path)?)
+        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
+    let ae_cfg: crate::config::AeConfig = serde_json::from_str(ck.get("ae_config", &path)?)
+        .map_err(|e| Error::new(format!("{}: bad autoencoder config in checkpoint: {e}", path.display())))?;
+    let d = diff_configs(&ae.cfg, &ae_cfg);
+    if !d.is_empty() {
+        return Err(Error::new(format!(
+            "{}: upsampler was trained for another autoencoder ({})",
+            path.display(),
+            d.join("; ")
+        )));
+    }
+    let up = Upsampler::for_decoder(&cfg, &ae.decoder, 0)?;
+    ck.restore_params("", &up.params(), &path)?;
+    Ok((up, ck))
+}
+
+/// Decodes codes `[k, dim]` to (sparse, dense) clouds.
+#[allow(clippy::type_complexity)]
+pub fn upsample_codes(
+    ae: &Autoencoder,
+    up: &Upsampler,
+    codes: &[f32],
+    batch: usize,
+) -> Result<(Vec<Vec<[f32; 3]>>, Vec<Vec<[f32; 3]>>)> {
+    let dim = ae.cfg.code_dim();
+    let (mut sparse, mut dense) = (Vec::new(), Vec::new());
+    let to_clouds = |v: Vec<f32>, n: usize| -> Vec<Vec<[f32; 3]>> {
+        v.chunks(n * 3).map(|c| c.chunks(3).map(|p| [p[0], p[1], p[2]]).collect()).collect()
+    };
+    for chunk in codes.chunks(batch.max(1) * dim) {
+        let z = Tensor::from_f32(chunk, &[chunk.len() / dim, dim])?;
+        let (d, s) = logan_engine::no_grad(|| up.forward(&ae.decoder, &z))?;
+        sparse.extend(to_clouds(s.to_vec_f32()?, up.points));
+        dense.extend(to_clouds(d.to_vec_f32()?, up.dense_points()));
+    }
+    Ok((sparse, dense))
+}
+
+/// The training shapes of `domains` and their dense ground truth (`n * m` points each).
+#[allow(clippy::type_complexity)]
+fn load_pairs(
+    data: &Path,
+    opts: &UpsampleOptions,
+    points: usize,
+    dense_points: usize,
+) -> Result<(Vec<Vec<[f32; 3]>>, Vec<Vec<[f32; 3]>>)> {
+    let layout = PairLayout::open(data)?;
+    let dense_layout = opts.dense_data.as_ref().map(|d| PairLayout::open(d)).transpose()?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(opts.cfg.seed ^ 0x5eed);
+    let (mut sparse, mut dense) = (Vec::new(), Vec::new());
+    for &d in &opts.domains {
+        let mut files = layout.files(d, Split::Train)?;
+        files.truncate(opts.limit.unwrap_or(usize::MAX));
+        let dense_files: Vec<PathBuf> = match &dense_layout {
+            Some(dl) => {
+                let dir = dl.dir(d, Split::Train);
+                files
+                    .iter()
+                    .map(|f| {
+                        let p = dir.join(f.file_name().unwrap_or_default());
+                        if p.is_file() {
+                            Ok(p)
+                        } else {
+                            Err(Error::new(format!(
+                                "{}: no dense counterpart of {} (--dense-data must hold the training file names)",
+                                p.display(),
+                                f.display()
+                            )))
+                        }
+                    })
+                    .collect::<Result<_>>()?
+            }
+            None => files.clone(),
+        };
+        sparse.extend(load_clouds(&files, points, false, &mut rng)?.0);
+        dense.extend(load_clouds(&dense_files, dense_points, false, &mut rng)?.0);
+    }
+    Ok((sparse, dense))
+}
+
+/// Trains the upsampler of `run_dir`; returns the per-epoch losses (mean EMD per sampled point).
+pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32>> {
+    let cfg = &opts.cfg;
+    if cfg.batch == 0 || cfg.epochs == 0 || cfg.m == 0 || cfg.sample_points == 0 {
+        return Err(Error::new("upsampler: batch, epochs, m and sample points must be positive"));
+    }
+    if cfg.bound.is_nan() || cfg.bound <= 0.0 {
+        return Err(Error::new("upsampler: the displacement bound must be positive"));
+    }
+    if opts.domains.is_empty() {
+        return Err(Error::new("upsampler: no domain to train on"));
+    }
+    let (ae, _) = load_ae(run_dir, None)?;
+    run::prepare_dir(run_dir, UPSAMPLER_CKPT, false, opts.force)?;
+    let data = run_data(run_dir)?;
+    let up = Upsampler::for_decoder(cfg, &ae.decoder, cfg.seed)?;
+    let (n, nd) = (up.points, up.dense_points());
+    let (sparse, dense) = load_pairs(&data, opts, n, nd)?;
+    let codes = encode_clouds(&ae, &sparse, 32)?;
+    let dim = ae.cfg.code_dim();
+    let shapes = sparse.len();
+    let k = cfg.sample_points.min(nd);
+    let batch = cfg.batch.min(shapes);
+    let steps = shapes / batch;
+    let emd = emd_params(cfg);
+    let mut adam = Adam::new(up.params(), AdamConfig { lr: cfg.lr, ..AdamConfig::default() })?;
+    let params: Vec<Tensor> = up.params().into_iter().map(|p| p.tensor).collect();
+    let log = JsonLog::open(run_dir.join("upsampler_log.jsonl"), None)?;
+    eprintln!(
+        "training upsampler on {shapes} shapes ({n} -> {nd} points, m = {}, EMD on {k} points), batch {batch}, {steps} steps/epoch, {} epochs on {}{}",
+        cfg.m,
+        cfg.epochs,
+        logan_engine::gpu()?.info.name,
+        if opts.dense_data.is_none() { " (ground truth: the sparse training data resampled)" } else { "" }
+    );
+    let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_mul(7919));
+    let mut losses = Vec::new();
+    for epoch in 0..cfg.epochs {
+        let t0 = Instant::now();
+        let mut order: Vec<usize> = (0..shapes).collect();
+        order.shuffle(&mut rng);
+        let bar = run::progress(steps as u64, format!("upsampler epoch {}/{}", epoch + 1, cfg.epochs));
+        let mut total: Option<Tensor> = None;
+        for step in 0..steps {
+            let ids = &order[step * batch..(step + 1) * batch];
+            let z: Vec<f32> = ids.iter().flat_map(|&i| codes[i * dim..(i + 1) * dim].iter().copied()).collect();
+            let z = Tensor::from_f32(&z, &[batch, dim])?;
+            let mut pick = Vec::with_capacity(batch * k);
+            let mut gt = Vec::with_capacity(batch * k * 3);
+            for &i in ids {
+                pick.extend(rand::seq::index::sample(&mut rng, nd, k).into_iter().map(|j| j as u32));
+                let g = &dense[i];
+                gt.extend(rand::seq::index::sample(&mut rng, g.len(), k).into_iter().flat_map(|j| g[j]));
+            }
+            let (pred, _) = up.forward(&ae.decoder, &z)?;
+            let pred = group::gather_points(&pred, &Tensor::from_u32(&pick, &[batch, k])?)?;
+            let gt = Tensor::from_f32(&gt, &[batch, k, 3])?;
+            let cost = emd::emd(&pred, &gt, &emd)?.cost;
+            let loss = ops::scale(&ops::sum_all(&cost)?, 1.0 / (batch * k) as f32)?;
+            let refs: Vec<&Tensor> = params.iter().collect();
+            let grads = grad(&loss, &refs, false)?;
+            adam.step(&grads)?;
+            let l = loss.detach();
+            total = Some(match total.take() {
+                Some(t) => ops::add(&t, &l)?,
+                None => l,
+            });
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let loss = match &total {
+            Some(t) => t.item()? / steps as f32,
+            None => f32::NAN,
+        };
+        if !loss.is_finite() {
+            return Err(Error::new(format!("upsampler loss became {loss} at epoch {} (try a lower --lr)", epoch + 1)));
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        eprintln!("upsampler epoch {}/{}: loss (EMD/point) {loss:.5}, {secs:.1} s", epoch + 1, cfg.epochs);
+        log.append(&json!({"epoch": epoch, "loss": loss, "seconds": secs}))?;
+        losses.push(loss);
+        let done = epoch + 1;
+        if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.epochs {
+            save(&up, &ae, opts, run_dir, done)?;
+        }
+    }
+    let curve = log.column("loss");
+    crate::render::plot_curves(
+        &[("upsampler EMD / point", &curve)],
+        "upsampler loss per epoch",
+        &run_dir.join("upsampler_loss.png"),
+    )?;
+    Ok(losses)
+}
+
+/// Loads the run's upsampler for `translate --upsample`, warning when it was not trained
+/// on the target domain.
+pub fn load_for_translate(run_dir: &Path, ae: &Autoencoder, to: Domain) -> Result<Upsampler> {
+    let (up, ck) = load_upsampler(run_dir, ae)?;
+    let domains = ck.meta.get("domains").cloned().unwrap_or_default();
+    if !domains.split(',').any(|d| d == format!("{to:?}")) {
+        eprintln!("warning: the upsampler was trained on domain(s) {domains} only, not on {to:?}");
+    }
+    Ok(up)
+}
+
+/// Writes the dense clouds of translated `codes` as `<stem>_dense.ply` with a picture
+/// `<stem>_dense.png` (input beside the dense output) into `dir`. Flat (2D) inputs keep
+/// their flat axis.
+pub fn write_dense(
+    ae: &Autoencoder,
+    up: &Upsampler,
+    codes: &[f32],
+    inputs: &[Vec<[f32; 3]>],
+    stems: &[String],
+    dir: &Path,
+) -> Result<()> {
+    let (_, mut dense) = upsample_codes(ae, up, codes, 32)?;
+    for ((x, y), stem) in inputs.iter().zip(dense.iter_mut()).zip(stems) {
+        crate::stage_encode::keep_flat(x, y);
+        crate::io::ply::write_ply(&dir.join(format!("{stem}_dense.ply")), y)?;
+        crate::render::side_by_side(
+            &[crate::render::render_cloud(x, 256), crate::render::render_cloud(y, 256)],
+            &["input", "dense output"],
+        )
+        .save_png(&dir.join(format!("{stem}_dense.png")))?;
+    }
+    Ok(())
+}

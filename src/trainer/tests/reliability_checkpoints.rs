@@ -1,0 +1,332 @@
+//! Issue #8, parts 2-5: checkpoints survive SIGKILL mid-write, corrupt or foreign
+//! checkpoints are refused, a killed and resumed run ends bitwise identical to an
+//! uninterrupted one, the same seed gives the same losses, and a run directory is not
+//! overwritten without --force.
+//!
+//! Killed runs are child processes: this test binary started again with
+//! `LOGAN_REL_CHILD=<data>|<out>` set, which runs `child_trains_when_asked` only.
+
+use logan_gpu::checkpoint::Checkpoint;
+use logan_gpu::config::{AeConfig, AeTrainConfig};
+use logan_gpu::data::pairs::{Domain, PairLayout, Split};
+use logan_gpu::io::ply::write_ply;
+use logan_gpu::run::AE_CKPT;
+use logan_gpu::stage_ae;
+use rand::{Rng, SeedableRng};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_logan-gpu");
+const POINTS: usize = 64;
+const EPOCHS: usize = 5;
+const CHILD_ENV: &str = "LOGAN_REL_CHILD";
+
+fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+    let s = rng.random_range(0.25f32..0.45);
+    (0..n)
+        .map(|_| {
+            if kind == 0 {
+                let t = rng.random_range(0.0..std::f32::consts::TAU);
+                [s * t.cos(), s * t.sin(), 0.0]
+            } else {
+                [rng.random_range(-0.03f32..0.03), rng.random_range(-s..s), 0.0]
+            }
+        })
+        .collect()
+}
+
+fn make_pair(parent: &Path, train: usize) -> PathBuf {
+    let layout = PairLayout::create(parent, "ring", "bar").unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for (d, kind) in [(Domain::A, 0), (Domain::B, 1)] {
+        for split in [Split::Train, Split::Test] {
+            let count = if split == Split::Train { train } else { 2 };
+            for i in 0..count {
+                write_ply(&layout.dir(d, split).join(format!("s{i:03}.ply")), &shape(kind, POINTS, &mut rng)).unwrap();
+            }
+        }
+    }
+    layout.root
+}
+
+fn tiny_model() -> AeConfig {
+    let mut c = AeConfig::small(POINTS, 8);
+    for (s, np) in c.sa.iter_mut().zip([32, 16, 8, 4]) {
+        s.npoint = np;
+        s.nsample = 8;
+        s.radius *= 2.0;
+    }
+    c.decoder = vec![32, 32, 64];
+    c
+}
+
+fn opts(data: &Path, out: &Path, epochs: usize, resume: bool) -> stage_ae::AeOptions {
+    stage_ae::AeOptions {
+        data: data.to_path_buf(),
+        out: out.to_path_buf(),
+        model: tiny_model(),
+        train: AeTrainConfig { epochs, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 1, ..AeTrainConfig::default() },
+        resume,
+        force: false,
+        skip_bad: false,
+        limit: None,
+    }
+}
+
+fn tmp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("logan-rel-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn losses(run: &Path) -> Vec<u32> {
+    std::fs::read_to_string(run.join("ae_log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["loss"].as_f64().unwrap() as f32).to_bits()
+        })
+        .collect()
+}
+
+/// Asserts two checkpoints hold the same tensors, bit for bit, and the same epoch.
+fn assert_same_tensors(a: &Path, b: &Path) {
+    let (ca, cb) = (Checkpoint::load(a).unwrap(), Checkpoint::load(b).unwrap());
+    assert_eq!(ca.meta.get("epoch"), cb.meta.get("epoch"));
+    assert_eq!(ca.meta.get("adam_step"), cb.meta.get("adam_step"));
+    let names = |c: &Checkpoint| c.tensors.keys().cloned().collect::<Vec<_>>();
+    assert_eq!(names(&ca), names(&cb), "tensor names differ");
+    for (k, (sa, da)) in &ca.tensors {
+        let (sb, db) = &cb.tensors[k];
+        assert_eq!(sa, sb, "tensor {k}: shapes differ");
+        let diff = da.iter().zip(db).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+        assert_eq!(diff, 0, "tensor {k}: {diff} of {} values differ", da.len());
+    }
+}
+
+/// The child side: trains (resuming when a checkpoint is there) and exits. Does nothing
+/// in a normal test run.
+#[test]
+fn child_trains_when_asked() {
+    let Ok(spec) = std::env::var(CHILD_ENV) else { return };
+    let (data, out) = spec.split_once('|').unwrap();
+    stage_ae::train_ae(&opts(Path::new(data), Path::new(out), EPOCHS, true)).unwrap();
+}
+
+fn spawn_child(data: &Path, out: &Path) -> std::process::Child {
+    Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_trains_when_asked", "--test-threads=1", "--nocapture"])
+        .env(CHILD_ENV, format!("{}|{}", data.display(), out.display()))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
+    let tmp = tmp_dir("kill");
+    let data = make_pair(&tmp, 16);
+
+    // Uninterrupted reference, twice: the same seed gives the same losses (and weights).
+    let t0 = Instant::now();
+    let reference = tmp.join("reference");
+    stage_ae::train_ae(&opts(&data, &reference, EPOCHS, false)).unwrap();
+    let t_ref = t0.elapsed();
+    let again = tmp.join("again");
+    stage_ae::train_ae(&opts(&data, &again, EPOCHS, false)).unwrap();
+    let (l1, l2) = (losses(&reference), losses(&again));
+    assert_eq!(l1.len(), EPOCHS);
+    assert_eq!(l1, l2, "two runs with the same seed logged different losses");
+    assert_same_tensors(&reference.join(AE_CKPT), &again.join(AE_CKPT));
+
+    // The same run in a child killed with SIGKILL at random times (checkpoints every
+    // epoch, so some kills land in or near a write), resumed each time.
+    let killed = tmp.join("killed");
+    let ck = killed.join(AE_CKPT);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(17);
+    // A child also pays for device start-up and shader compilation.
+    let mut span = t_ref.as_secs_f64() + 2.0;
+    let mut kills = Vec::new();
+    let mut finished = false;
+    for attempt in 0..20 {
+        let started = Instant::now();
+        let mut child = spawn_child(&data, &killed);
+        if kills.len() >= 5 {
+            // Enough kills: let it finish.
+            let st = child.wait().unwrap();
+            assert!(st.success(), "resumed child failed: {st}");
+            finished = true;
+            break;
+        }
+        let delay = Duration::from_secs_f64(rng.random_range(0.2..span));
+        let mut exited = None;
+        while started.elapsed() < delay {
+            if let Some(st) = child.try_wait().unwrap() {
+                exited = Some(st);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if let Some(st) = exited {
+            assert!(st.success(), "child {attempt} failed: {st}");
+            if kills.len() >= 3 {
+                finished = true;
+                break;
+            }
+            // It finished before enough kills: start over, killing sooner.
+            span = span.min(started.elapsed().as_secs_f64() * 0.9);
+            println!(
+                "child {attempt} finished in {:?} before enough kills; again with kills within {span:.1} s",
+                started.elapsed()
+            );
+            std::fs::remove_dir_all(&killed).unwrap();
+            kills.clear();
+            continue;
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        // Whatever the moment, the checkpoint on disk is a whole one.
+        let epoch = if ck.exists() {
+            let c = Checkpoint::load(&ck).unwrap_or_else(|e| panic!("checkpoint after kill {attempt}: {e}"));
+            c.meta["epoch"].parse::<usize>().unwrap()
+        } else {
+            0
+        };
+        kills.push((delay.as_millis(), epoch));
+    }
+    assert!(finished);
+    println!("SIGKILLs (after ms, checkpoint epoch then): {kills:?}");
+    assert!(!kills.is_empty(), "no kill landed before the run ended");
+    assert_same_tensors(&reference.join(AE_CKPT), &ck);
+    assert_eq!(losses(&killed), l1, "the resumed run's log differs from the uninterrupted one");
+
+    // Kills at chosen points too: after epoch 1 and after epoch 3 are checkpointed.
+    let staged = tmp.join("staged");
+    let sck = staged.join(AE_CKPT);
+    for stop_at in [1usize, 3] {
+        let mut child = spawn_child(&data, &staged);
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            let ep =
+                Checkpoint::load(&sck).ok().and_then(|c| c.meta.get("epoch").and_then(|e| e.parse::<usize>().ok()));
+            if ep.is_some_and(|e| e >= stop_at) || Instant::now() > deadline {
+                break;
+            }
+            assert!(child.try_wait().unwrap().is_none(), "child ended before epoch {stop_at}");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        Checkpoint::load(&sck).unwrap();
+    }
+    // What a kill in the middle of a write leaves: a partial temp file beside the whole
+    // checkpoint. The checkpoint still loads and the resume ignores the leftover.
+    let whole = std::fs::read(&sck).unwrap();
+    std::fs::write(staged.join(format!(".{AE_CKPT}.tmp-999999")), &whole[..whole.len() / 3]).unwrap();
+    Checkpoint::load(&sck).unwrap();
+    // Resumed in this process to the end.
+    stage_ae::train_ae(&opts(&data, &staged, EPOCHS, true)).unwrap();
+    assert_same_tensors(&reference.join(AE_CKPT), &sck);
+    assert_eq!(losses(&staged), l1);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+fn refused(path: &Path) -> String {
+    match Checkpoint::load(path) {
+        Ok(_) => panic!("{}: a damaged checkpoint was accepted", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn damaged_or_foreign_checkpoints_are_refused_and_runs_not_overwritten() {
+    let tmp = tmp_dir("ckpt");
+    let data = make_pair(&tmp, 8);
+    let run = tmp.join("run");
+    stage_ae::train_ae(&opts(&data, &run, 1, false)).unwrap();
+    let good = std::fs::read(run.join(AE_CKPT)).unwrap();
+
+    // Truncated: every length tried is refused as truncated/corrupt.
+    let bad = tmp.join("bad").join(AE_CKPT);
+    std::fs::create_dir_all(bad.parent().unwrap()).unwrap();
+    for len in [0, 4, 8, 100, good.len() / 2, good.len() - 4, good.len() - 1] {
+        std::fs::write(&bad, &good[..len]).unwrap();
+        let e = refused(&bad);
+        assert!(e.contains("corrupt") || e.contains("truncated"), "truncated to {len}: {e}");
+    }
+    // Bit flips anywhere (size prefix, JSON header, metadata, tensor data).
+    let mut rng = rand::rngs::StdRng::seed_from_u64(23);
+    let header_len = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize + 8;
+    let mut positions: Vec<usize> = vec![0, 3, 8, 9, header_len - 2, header_len, good.len() - 1];
+    positions.extend((0..40).map(|_| rng.random_range(0..header_len)));
+    positions.extend((0..40).map(|_| rng.random_range(header_len..good.len())));
+    for pos in positions {
+        let mut b = good.clone();
+        b[pos] ^= 1 << rng.random_range(0..8);
+        std::fs::write(&bad, &b).unwrap();
+        let e = refused(&bad);
+        assert!(e.contains("corrupt") || e.contains("checksum"), "bit flip at {pos}: {e}");
+    }
+    // Through the binary: one line, no panic, naming the file.
+    let mut b = good.clone();
+    let last = b.len() - 1;
+    b[last] ^= 0x10;
+    std::fs::write(&bad, &b).unwrap();
+    let out = Command::new(BIN)
+        .args(["encode", "--run"])
+        .arg(bad.parent().unwrap())
+        .arg("--data")
+        .arg(&data)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(!err.contains("panicked") && err.contains(AE_CKPT) && err.contains("checksum"), "{err}");
+
+    // Another configuration: refused, naming what differs.
+    let mut o = opts(&data, &run, 1, true);
+    o.model.decoder = vec![32, 32, 32];
+    let e = stage_ae::train_ae(&o).unwrap_err().to_string();
+    assert!(e.contains("another model config") && e.contains("decoder"), "{e}");
+    let mut o = opts(&data, &run, 1, true);
+    o.train.lr = 1e-3;
+    let e = stage_ae::train_ae(&o).unwrap_err().to_string();
+    assert!(e.contains("other settings") && e.contains("lr"), "{e}");
+    let e = stage_ae::load_ae(&run, Some(&AeConfig::small(POINTS, 8))).err().unwrap().to_string();
+    assert!(e.contains("another model config") && e.contains("sa"), "{e}");
+    let other = make_pair(&tmp.join("other"), 9);
+    let e = stage_ae::train_ae(&opts(&other, &run, 1, true)).unwrap_err().to_string();
+    assert!(e.contains("other data"), "{e}");
+    assert_eq!(std::fs::read(run.join(AE_CKPT)).unwrap(), good, "a refused resume changed the checkpoint");
+
+    // An existing run is not overwritten without --force (library and binary).
+    let log = std::fs::read(run.join("ae_log.jsonl")).unwrap();
+    let e = stage_ae::train_ae(&opts(&data, &run, 1, false)).unwrap_err().to_string();
+    assert!(e.contains("--force") && e.contains("already holds a run"), "{e}");
+    let out = Command::new(BIN)
+        .args(["train-ae", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .args(["--preset", "small", "--points", "64", "--epochs", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("--force") && !err.contains("panicked"), "{err}");
+    assert_eq!(std::fs::read(run.join(AE_CKPT)).unwrap(), good, "checkpoint overwritten without --force");
+    assert_eq!(std::fs::read(run.join("ae_log.jsonl")).unwrap(), log, "log overwritten without --force");
+    // With --force it starts over.
+    let mut o = opts(&data, &run, 1, false);
+    o.force = true;
+    o.train.seed = 6;
+    stage_ae::train_ae(&o).unwrap();
+    assert_ne!(std::fs::read(run.join(AE_CKPT)).unwrap(), good);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
