@@ -124,6 +124,10 @@ enum Cmd {
         /// Hull radius in pixels for the image metrics (default: 10 * sqrt(2048 / points)).
         #[arg(long)]
         radius: Option<f32>,
+        /// Instead: evaluate the upsampler on the test split against this dense pair folder
+        /// (EMD/n of 4,096 random points, upsampled vs the sparse output repeated m times).
+        #[arg(long)]
+        dense_data: Option<PathBuf>,
     },
     /// Build data sets from Debian packages (fonts, furniture).
     #[command(subcommand)]
@@ -461,7 +465,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::info::emd_command(&a, &b, exact, eps, max_rounds),
         Cmd::Chamfer { a, b } => logan_gpu::info::chamfer_command(&a, &b),
-        Cmd::Eval { run, out, radius } => logan_gpu::stage_eval::evaluate(
+        Cmd::Eval { run, out, dense_data: Some(dense), .. } => {
+            let out = out.unwrap_or_else(|| run.clone());
+            logan_gpu::stage_upsample::evaluate_dense(&run, &dense, &out).map(|_| ())
+        }
+        Cmd::Eval { run, out, radius, dense_data: None } => logan_gpu::stage_eval::evaluate(
             &run,
             &logan_gpu::stage_eval::EvalOptions { out, radius, ..Default::default() },
         )

@@ -302,3 +302,74 @@ pub fn write_dense(
     }
     Ok(())
 }
+
+/// EMD/n between random `k` points of two clouds (all points when fewer).
+fn emd_sampled(
+    x: &[[f32; 3]],
+    y: &[[f32; 3]],
+    k: usize,
+    rng: &mut impl rand::Rng,
+    params: &AuctionParams,
+) -> Result<f32> {
+    let k = k.min(x.len()).min(y.len());
+    let pick = |c: &[[f32; 3]], rng: &mut dyn rand::RngCore| -> Vec<f32> {
+        rand::seq::index::sample(rng, c.len(), k).into_iter().flat_map(|i| c[i]).collect()
+    };
+    let (a, b) = (pick(x, rng), pick(y, rng));
+    let ta = Tensor::from_f32(&a, &[1, k, 3])?;
+    let tb = Tensor::from_f32(&b, &[1, k, 3])?;
+    Ok(logan_engine::no_grad(|| emd::emd(&ta, &tb, params))?.cost.item()? / k.max(1) as f32)
+}
+
+/// `logan-gpu eval --dense-data`: on the test split, the upsampled reconstruction
+/// D_up(E(x)) against the dense ground truth, beside the sparse D(E(x)) repeated m times,
+/// both by EMD/n between random `sample_points` of each cloud. Writes `eval_dense.json`.
+pub fn evaluate_dense(run_dir: &Path, dense_data: &Path, out: &Path) -> Result<serde_json::Value> {
+    let (ae, _) = load_ae(run_dir, None)?;
+    let (up, _) = load_upsampler(run_dir, &ae)?;
+    let runj = run::read_json(&run_dir.join("run.json"))?;
+    let data = PathBuf::from(runj.get("data").and_then(|d| d.as_str()).unwrap_or_default());
+    let layout = PairLayout::open(&data)?;
+    let dense_layout = PairLayout::open(dense_data)?;
+    let params = AuctionParams::default();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(17);
+    let k = 4096;
+    let mut report = serde_json::Map::new();
+    for d in [Domain::A, Domain::B] {
+        let files = layout.files(d, Split::Test)?;
+        let dense_dir = dense_layout.dir(d, Split::Test);
+        let dense_files: Vec<PathBuf> =
+            files.iter().map(|f| dense_dir.join(f.file_name().unwrap_or_default())).collect();
+        if let Some(missing) = dense_files.iter().find(|p| !p.is_file()) {
+            return Err(Error::new(format!("{}: no dense ground truth for this test shape", missing.display())));
+        }
+        let (clouds, _, _) = load_clouds(&files, ae.cfg.points, false, &mut rng)?;
+        let (gt, _, _) = load_clouds(&dense_files, up.dense_points(), false, &mut rng)?;
+        let codes = encode_clouds(&ae, &clouds, 16)?;
+        let (sparse, dense) = upsample_codes(&ae, &up, &codes, 16)?;
+        let (mut e_dense, mut e_rep) = (Vec::new(), Vec::new());
+        for ((s, dn), g) in sparse.iter().zip(&dense).zip(&gt) {
+            let repeated: Vec<[f32; 3]> = s.iter().flat_map(|p| std::iter::repeat_n(*p, up.cfg.m)).collect();
+            e_dense.push(emd_sampled(dn, g, k, &mut rng, &params)?);
+            e_rep.push(emd_sampled(&repeated, g, k, &mut rng, &params)?);
+        }
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+        eprintln!(
+            "{} test ({} shapes): EMD/n to dense ground truth: upsampled {:.5}, sparse repeated x{} {:.5}",
+            layout.name(d),
+            e_dense.len(),
+            mean(&e_dense),
+            up.cfg.m,
+            mean(&e_rep)
+        );
+        report.insert(
+            layout.name(d).to_string(),
+            json!({"shapes": e_dense.len(), "upsampled_emd_per_point": mean(&e_dense),
+                "sparse_repeated_emd_per_point": mean(&e_rep), "sample_points": k, "m": up.cfg.m}),
+        );
+    }
+    let v = serde_json::Value::Object(report);
+    std::fs::create_dir_all(out).map_err(|e| Error::new(format!("{}: {e}", out.display())))?;
+    run::write_json(&out.join("eval_dense.json"), &v)?;
+    Ok(v)
+}
