@@ -5,17 +5,25 @@
 //! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]); register it
 //! in [`MODULES`]. `--only` takes one name or a comma-separated list.
 
+mod ae;
 mod dense;
 mod emd;
 mod pointcloud;
 mod row;
+mod translator;
 
 use row::{json_str, Row};
 
 type RunFn = fn(bool) -> Vec<Row>;
 
 /// Bench modules in the order they run. Add `mod x;` above and `("x", x::run)` here.
-const MODULES: &[(&str, RunFn)] = &[("dense", dense::run), ("pointcloud", pointcloud::run), ("emd", emd::run)];
+const MODULES: &[(&str, RunFn)] = &[
+    ("dense", dense::run),
+    ("pointcloud", pointcloud::run),
+    ("emd", emd::run),
+    ("ae", ae::run),
+    ("translator", translator::run),
+];
 
 struct Args {
     json: bool,
