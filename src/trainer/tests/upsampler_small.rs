@@ -3,7 +3,9 @@
 //! fall, every displacement must stay within the bound, and the dense output must be
 //! nearer the dense ground truth than the sparse output repeated m times.
 
-use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig, UpsamplerConfig};
+mod common;
+use common::tiny_model;
+use logan_gpu::config::{AeTrainConfig, TranslatorConfig, UpsamplerConfig};
 use logan_gpu::data::pairs::{Domain, PairLayout, Split};
 use logan_gpu::io::ply::write_ply;
 use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate, stage_upsample};
@@ -51,20 +53,6 @@ fn make_pairs(root: &Path, per_split: usize) -> (PathBuf, PathBuf) {
         }
     }
     (sparse.root.clone(), dense.root.clone())
-}
-
-fn tiny_model(points: usize) -> AeConfig {
-    let mut c = AeConfig::small(points, 8);
-    c.sa[0].npoint = 32;
-    c.sa[1].npoint = 16;
-    c.sa[2].npoint = 8;
-    c.sa[3].npoint = 4;
-    for s in &mut c.sa {
-        s.nsample = 8;
-        s.radius *= 2.0;
-    }
-    c.decoder = vec![64, 64, 128];
-    c
 }
 
 fn emd_n(x: &[[f32; 3]], y: &[[f32; 3]]) -> f32 {

@@ -1,0 +1,36 @@
+//! Helpers shared by the trainer's integration tests: tiny synthetic shapes and a tiny model.
+#![allow(dead_code)]
+
+use logan_gpu::config::AeConfig;
+use rand::Rng;
+
+/// A ring (A) or an upright bar (B) in the xy plane, randomly scaled and shifted.
+pub fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+    let s = rng.random_range(0.25f32..0.45);
+    let (cx, cy) = (rng.random_range(-0.05f32..0.05), rng.random_range(-0.05f32..0.05));
+    (0..n)
+        .map(|_| {
+            if kind == 0 {
+                let t = rng.random_range(0.0..std::f32::consts::TAU);
+                let r = s * rng.random_range(0.85f32..1.0);
+                [cx + r * t.cos(), cy + r * t.sin(), 0.0]
+            } else {
+                [cx + rng.random_range(-0.03f32..0.03), cy + rng.random_range(-s..s), 0.0]
+            }
+        })
+        .collect()
+}
+
+pub fn tiny_model(points: usize) -> AeConfig {
+    let mut c = AeConfig::small(points, 8);
+    c.sa[0].npoint = 32;
+    c.sa[1].npoint = 16;
+    c.sa[2].npoint = 8;
+    c.sa[3].npoint = 4;
+    for s in &mut c.sa {
+        s.nsample = 8;
+        s.radius *= 2.0;
+    }
+    c.decoder = vec![64, 64, 128];
+    c
+}
