@@ -6,10 +6,10 @@
 //! Killed runs are child processes: this test binary started again with
 //! `LOGAN_REL_CHILD=<data>|<out>` set, which runs `child_trains_when_asked` only.
 
+mod common;
+use common::make_ring_bar_pair;
 use logan_gpu::checkpoint::Checkpoint;
 use logan_gpu::config::{AeConfig, AeTrainConfig};
-use logan_gpu::data::pairs::{Domain, PairLayout, Split};
-use logan_gpu::io::ply::write_ply;
 use logan_gpu::run::AE_CKPT;
 use logan_gpu::stage_ae;
 use rand::{Rng, SeedableRng};
@@ -21,34 +21,6 @@ const BIN: &str = env!("CARGO_BIN_EXE_logan-gpu");
 const POINTS: usize = 64;
 const EPOCHS: usize = 5;
 const CHILD_ENV: &str = "LOGAN_REL_CHILD";
-
-fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
-    let s = rng.random_range(0.25f32..0.45);
-    (0..n)
-        .map(|_| {
-            if kind == 0 {
-                let t = rng.random_range(0.0..std::f32::consts::TAU);
-                [s * t.cos(), s * t.sin(), 0.0]
-            } else {
-                [rng.random_range(-0.03f32..0.03), rng.random_range(-s..s), 0.0]
-            }
-        })
-        .collect()
-}
-
-fn make_pair(parent: &Path, train: usize) -> PathBuf {
-    let layout = PairLayout::create(parent, "ring", "bar").unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-    for (d, kind) in [(Domain::A, 0), (Domain::B, 1)] {
-        for split in [Split::Train, Split::Test] {
-            let count = if split == Split::Train { train } else { 2 };
-            for i in 0..count {
-                write_ply(&layout.dir(d, split).join(format!("s{i:03}.ply")), &shape(kind, POINTS, &mut rng)).unwrap();
-            }
-        }
-    }
-    layout.root
-}
 
 fn tiny_model() -> AeConfig {
     let mut c = AeConfig::small(POINTS, 8);
@@ -129,7 +101,7 @@ fn spawn_child(data: &Path, out: &Path) -> std::process::Child {
 #[test]
 fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     let tmp = tmp_dir("kill");
-    let data = make_pair(&tmp, 16);
+    let data = make_ring_bar_pair(&tmp, 16, POINTS);
 
     // Uninterrupted reference, twice: the same seed gives the same losses (and weights).
     let t0 = Instant::now();
@@ -245,7 +217,7 @@ fn refused(path: &Path) -> String {
 #[test]
 fn damaged_or_foreign_checkpoints_are_refused_and_runs_not_overwritten() {
     let tmp = tmp_dir("ckpt");
-    let data = make_pair(&tmp, 8);
+    let data = make_ring_bar_pair(&tmp, 8, POINTS);
     let run = tmp.join("run");
     stage_ae::train_ae(&opts(&data, &run, 1, false)).unwrap();
     let good = std::fs::read(run.join(AE_CKPT)).unwrap();
@@ -299,7 +271,7 @@ fn damaged_or_foreign_checkpoints_are_refused_and_runs_not_overwritten() {
     assert!(e.contains("other settings") && e.contains("lr"), "{e}");
     let e = stage_ae::load_ae(&run, Some(&AeConfig::small(POINTS, 8))).err().unwrap().to_string();
     assert!(e.contains("another model config") && e.contains("sa"), "{e}");
-    let other = make_pair(&tmp.join("other"), 9);
+    let other = make_ring_bar_pair(&tmp.join("other"), 9, POINTS);
     let e = stage_ae::train_ae(&opts(&other, &run, 1, true)).unwrap_err().to_string();
     assert!(e.contains("other data"), "{e}");
     assert_eq!(std::fs::read(run.join(AE_CKPT)).unwrap(), good, "a refused resume changed the checkpoint");

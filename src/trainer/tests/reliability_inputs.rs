@@ -2,11 +2,10 @@
 //! (the real binary). Each must exit non-zero with one stderr line that names the file and
 //! the cause, never panic, and write nothing (no output file or folder, run dir unchanged).
 
+mod common;
+use common::make_ring_bar_pair;
 use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig};
-use logan_gpu::data::pairs::{Domain, PairLayout, Split};
-use logan_gpu::io::ply::write_ply;
 use logan_gpu::{stage_ae, stage_encode, stage_gan};
-use rand::{Rng, SeedableRng};
 use std::collections::BTreeMap;
 use std::ffi::OsString;
 use std::os::unix::ffi::OsStringExt;
@@ -15,35 +14,6 @@ use std::process::Command;
 
 const BIN: &str = env!("CARGO_BIN_EXE_logan-gpu");
 const POINTS: usize = 64;
-
-fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
-    let s = rng.random_range(0.25f32..0.45);
-    (0..n)
-        .map(|_| {
-            if kind == 0 {
-                let t = rng.random_range(0.0..std::f32::consts::TAU);
-                [s * t.cos(), s * t.sin(), 0.0]
-            } else {
-                [rng.random_range(-0.03f32..0.03), rng.random_range(-s..s), 0.0]
-            }
-        })
-        .collect()
-}
-
-/// A tiny `ring-bar` pair: `train` shapes per domain in the train splits, 2 in the tests.
-fn make_pair(parent: &Path, train: usize) -> PathBuf {
-    let layout = PairLayout::create(parent, "ring", "bar").unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-    for (d, kind) in [(Domain::A, 0), (Domain::B, 1)] {
-        for split in [Split::Train, Split::Test] {
-            let count = if split == Split::Train { train } else { 2 };
-            for i in 0..count {
-                write_ply(&layout.dir(d, split).join(format!("s{i:03}.ply")), &shape(kind, POINTS, &mut rng)).unwrap();
-            }
-        }
-    }
-    layout.root
-}
 
 fn tiny_model(points: usize) -> AeConfig {
     let mut c = AeConfig::small(points, 8);
@@ -242,7 +212,7 @@ fn every_command_refuses_every_bad_input() {
     let tmp = std::env::temp_dir().join(format!("logan-rel-inputs-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).unwrap();
-    let good_data = make_pair(&tmp.join("good"), 8);
+    let good_data = make_ring_bar_pair(&tmp.join("good"), 8, POINTS);
 
     // A tiny trained run (autoencoder, codes, translator) for encode and translate.
     let run_dir = tmp.join("run");

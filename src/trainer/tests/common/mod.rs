@@ -2,7 +2,10 @@
 #![allow(dead_code)]
 
 use logan_gpu::config::AeConfig;
-use rand::Rng;
+use logan_gpu::data::pairs::{Domain, PairLayout, Split};
+use logan_gpu::io::ply::write_ply;
+use rand::{Rng, SeedableRng};
+use std::path::{Path, PathBuf};
 
 /// A ring (A) or an upright bar (B) in the xy plane, randomly scaled and shifted.
 pub fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
@@ -33,4 +36,34 @@ pub fn tiny_model(points: usize) -> AeConfig {
     }
     c.decoder = vec![64, 64, 128];
     c
+}
+
+pub fn centred_shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+    let s = rng.random_range(0.25f32..0.45);
+    (0..n)
+        .map(|_| {
+            if kind == 0 {
+                let t = rng.random_range(0.0..std::f32::consts::TAU);
+                [s * t.cos(), s * t.sin(), 0.0]
+            } else {
+                [rng.random_range(-0.03f32..0.03), rng.random_range(-s..s), 0.0]
+            }
+        })
+        .collect()
+}
+
+/// A tiny `ring-bar` pair of centred shapes: `train` shapes per domain in the train splits, 2 in the tests.
+pub fn make_ring_bar_pair(parent: &Path, train: usize, points: usize) -> PathBuf {
+    let layout = PairLayout::create(parent, "ring", "bar").unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for (d, kind) in [(Domain::A, 0), (Domain::B, 1)] {
+        for split in [Split::Train, Split::Test] {
+            let count = if split == Split::Train { train } else { 2 };
+            for i in 0..count {
+                write_ply(&layout.dir(d, split).join(format!("s{i:03}.ply")), &centred_shape(kind, points, &mut rng))
+                    .unwrap();
+            }
+        }
+    }
+    layout.root
 }
