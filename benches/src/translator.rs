@@ -7,9 +7,10 @@
 
 use crate::row::Row;
 use logan_engine::optim::{Adam, AdamConfig};
-use logan_engine::{gpu, grad, no_grad, ops, Result, Tensor};
+use logan_engine::{gpu, Result};
 use logan_gpu::config::TranslatorConfig;
-use logan_gpu::model::translator::{critic_loss, cycle, feature_preservation, LatentGan};
+use logan_gpu::model::translator::LatentGan;
+use logan_gpu::stage_gan::{self, GanOptimisers};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
@@ -18,12 +19,7 @@ const PROJ_SHAPES: usize = 5_000;
 struct Bench {
     cfg: TranslatorConfig,
     gan: LatentGan,
-    opt_fa: Adam,
-    opt_fb: Adam,
-    opt_t: Adam,
-    fa: Vec<Tensor>,
-    fb: Vec<Tensor>,
-    tp: Vec<Tensor>,
+    opt: GanOptimisers,
     xa: Vec<f32>,
     xb: Vec<f32>,
     rng: rand::rngs::StdRng,
@@ -33,70 +29,23 @@ impl Bench {
     fn new(cfg: TranslatorConfig, codes: usize) -> Result<Bench> {
         let gan = LatentGan::new(&cfg)?;
         let adam = |p| Adam::new(p, AdamConfig { lr: cfg.lr, beta1: cfg.beta1, ..AdamConfig::default() });
-        let (opt_fa, opt_fb, opt_t) =
-            (adam(gan.f_a.params())?, adam(gan.f_b.params())?, adam(gan.translator_params())?);
-        let fa = gan.f_a.params().into_iter().map(|p| p.tensor).collect();
-        let fb = gan.f_b.params().into_iter().map(|p| p.tensor).collect();
-        let tp = gan.translator_params().into_iter().map(|p| p.tensor).collect();
+        let opt = GanOptimisers {
+            fa: adam(gan.f_a.params())?,
+            fb: adam(gan.f_b.params())?,
+            t: adam(gan.translator_params())?,
+        };
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
         let d = cfg.code_dim;
         let xa = (0..codes * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
         let xb = (0..codes * d).map(|_| rng.random_range(-0.5f32..1.5)).collect();
-        Ok(Bench { cfg, gan, opt_fa, opt_fb, opt_t, fa, fb, tp, xa, xb, rng })
+        Ok(Bench { cfg, gan, opt, xa, xb, rng })
     }
 
-    /// Random rows of a code set (as `stage_gan::sample`).
-    fn sample(codes: &[f32], dim: usize, batch: usize, rng: &mut impl Rng) -> Result<Tensor> {
-        let n = codes.len() / dim;
-        let mut data = Vec::with_capacity(batch * dim);
-        for i in rand::seq::index::sample(rng, n, batch.min(n)) {
-            data.extend_from_slice(&codes[i * dim..(i + 1) * dim]);
-        }
-        Tensor::from_f32(&data, &[batch.min(n), dim])
-    }
-
-    /// One iteration, the body of `stage_gan`'s inner loop (without its loss accumulators).
+    /// One iteration, exactly as `stage_gan::train_translator` runs it.
     fn iteration(&mut self, seed: u32) -> Result<()> {
-        let (cfg, gan, d, batch) = (&self.cfg, &self.gan, self.cfg.code_dim, self.cfg.batch);
-        let fa: Vec<&Tensor> = self.fa.iter().collect();
-        let fb: Vec<&Tensor> = self.fb.iter().collect();
-        let tp: Vec<&Tensor> = self.tp.iter().collect();
-        for c in 0..cfg.critic_steps {
-            let s = seed.wrapping_add(c as u32 * 101);
-            let ra = Self::sample(&self.xa, d, batch, &mut self.rng)?;
-            let rb = Self::sample(&self.xb, d, batch, &mut self.rng)?;
-            let fake_b = no_grad(|| gan.t_ab.forward(&ra, true, s))?;
-            let fake_a = no_grad(|| gan.t_ba.forward(&rb, true, s + 1))?;
-            let alpha_b: Vec<f32> = (0..batch).map(|_| self.rng.random::<f32>()).collect();
-            let alpha_a: Vec<f32> = (0..batch).map(|_| self.rng.random::<f32>()).collect();
-            let (lb, _) = critic_loss(&gan.f_b, &rb, &fake_b, &alpha_b, cfg.lambda2, s + 2)?;
-            let (la, _) = critic_loss(&gan.f_a, &ra, &fake_a, &alpha_a, cfg.lambda2, s + 5)?;
-            self.opt_fb.step(&grad(&lb, &fb, false)?)?;
-            self.opt_fa.step(&grad(&la, &fa, false)?)?;
-        }
-        let ra = Self::sample(&self.xa, d, batch, &mut self.rng)?;
-        let rb = Self::sample(&self.xb, d, batch, &mut self.rng)?;
-        let s = seed.wrapping_add(50_000);
-        let fake_b = gan.t_ab.forward(&ra, true, s)?;
-        let fake_a = gan.t_ba.forward(&rb, true, s + 1)?;
-        let adv = ops::scale(
-            &ops::add(
-                &ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?,
-                &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?,
-            )?,
-            -1.0,
-        )?;
-        let mut total = adv;
-        if cfg.feature_loss {
-            let fp =
-                ops::add(&feature_preservation(&gan.t_ab, &rb, s + 4)?, &feature_preservation(&gan.t_ba, &ra, s + 5)?)?;
-            total = ops::add(&total, &ops::scale(&fp, cfg.alpha)?)?;
-        }
-        if cfg.cycle_loss {
-            let cy = ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
-            total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
-        }
-        self.opt_t.step(&grad(&total, &tp, false)?)?;
+        let (d, batch) = (self.cfg.code_dim, self.cfg.batch);
+        stage_gan::iteration(&self.gan, &mut self.opt, &self.xa, &self.xb, d, batch, &mut self.rng, seed)
+            .map_err(|e| logan_engine::EngineError::Device { op: "translator iteration".into(), msg: e.to_string() })?;
         Ok(())
     }
 }

@@ -81,7 +81,7 @@ pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(La
 }
 
 /// Random rows of a code set, as a `[batch, dim]` tensor.
-fn sample(codes: &[f32], dim: usize, batch: usize, rng: &mut impl Rng) -> Result<Tensor> {
+pub fn sample(codes: &[f32], dim: usize, batch: usize, rng: &mut impl Rng) -> Result<Tensor> {
     let n = codes.len() / dim;
     let mut data = Vec::with_capacity(batch * dim);
     for i in rand::seq::index::sample(rng, n, batch.min(n))
@@ -100,6 +100,82 @@ fn accumulate(acc: &mut Option<Tensor>, v: &Tensor) -> Result<()> {
         None => v,
     });
     Ok(())
+}
+
+/// The three optimisers of stage 2: one per critic, one for both translators.
+pub struct GanOptimisers {
+    pub fa: Adam,
+    pub fb: Adam,
+    pub t: Adam,
+}
+
+/// Device-side losses of one iteration: the last critic step's (both critics summed) and
+/// the translator step's.
+pub struct IterationLosses {
+    pub critic: Tensor,
+    pub wasserstein: Tensor,
+    pub translator: Tensor,
+}
+
+fn tensors(adam: &Adam) -> Vec<&Tensor> {
+    adam.params.iter().map(|p| &p.tensor).collect()
+}
+
+/// One training iteration: `critic_steps` updates of both critics on fresh batches, then
+/// one update of both translators (adversarial + feature preservation + cycle).
+#[allow(clippy::too_many_arguments)]
+pub fn iteration(
+    gan: &LatentGan,
+    opt: &mut GanOptimisers,
+    xa: &[f32],
+    xb: &[f32],
+    d: usize,
+    batch: usize,
+    rng: &mut impl Rng,
+    seed: u32,
+) -> Result<IterationLosses> {
+    let cfg = &gan.cfg;
+    let mut last = None;
+    for c in 0..cfg.critic_steps {
+        let s = seed.wrapping_add(c as u32 * 101);
+        let (ra, rb) = (sample(xa, d, batch, rng)?, sample(xb, d, batch, rng)?);
+        let fake_b = logan_engine::no_grad(|| gan.t_ab.forward(&ra, true, s))?;
+        let fake_a = logan_engine::no_grad(|| gan.t_ba.forward(&rb, true, s + 1))?;
+        let alpha_b: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
+        let alpha_a: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
+        let (lb, wb) = critic_loss(&gan.f_b, &rb, &fake_b, &alpha_b, cfg.lambda2, s + 2)?;
+        let (la, wa) = critic_loss(&gan.f_a, &ra, &fake_a, &alpha_a, cfg.lambda2, s + 5)?;
+        opt.fb.step(&grad(&lb, &tensors(&opt.fb), false)?)?;
+        opt.fa.step(&grad(&la, &tensors(&opt.fa), false)?)?;
+        last = Some((la, lb, wa, wb));
+    }
+    let (ra, rb) = (sample(xa, d, batch, rng)?, sample(xb, d, batch, rng)?);
+    let s = seed.wrapping_add(50_000);
+    let fake_b = gan.t_ab.forward(&ra, true, s)?;
+    let fake_a = gan.t_ba.forward(&rb, true, s + 1)?;
+    let adv = ops::scale(
+        &ops::add(
+            &ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?,
+            &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?,
+        )?,
+        -1.0,
+    )?;
+    let mut total = adv;
+    if cfg.feature_loss {
+        let fp =
+            ops::add(&feature_preservation(&gan.t_ab, &rb, s + 4)?, &feature_preservation(&gan.t_ba, &ra, s + 5)?)?;
+        total = ops::add(&total, &ops::scale(&fp, cfg.alpha)?)?;
+    }
+    if cfg.cycle_loss {
+        let cy = ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
+        total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
+    }
+    opt.t.step(&grad(&total, &tensors(&opt.t), false)?)?;
+    let (critic, wasserstein) = match last {
+        Some((la, lb, wa, wb)) => (ops::add(&la, &lb)?, ops::add(&wa, &wb)?),
+        None => (Tensor::zeros(&[1])?, Tensor::zeros(&[1])?),
+    };
+    Ok(IterationLosses { critic, wasserstein, translator: total })
 }
 
 /// Trains both translators and critics on `<run>/codes.safetensors`.
@@ -123,25 +199,21 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
     let iters = cfg.iterations_per_epoch(na, nb).max(1);
     let gan = LatentGan::new(&cfg)?;
     let adam = |p: Vec<Param>| Adam::new(p, AdamConfig { lr: cfg.lr, beta1: cfg.beta1, ..AdamConfig::default() });
-    let mut opt_fa = adam(gan.f_a.params())?;
-    let mut opt_fb = adam(gan.f_b.params())?;
-    let mut opt_t = adam(gan.translator_params())?;
+    let mut opt =
+        GanOptimisers { fa: adam(gan.f_a.params())?, fb: adam(gan.f_b.params())?, t: adam(gan.translator_params())? };
     let mut start = 0;
     if opts.resume && ckpt.exists() {
         let (loaded, ck) = load_gan(run_dir, Some(&cfg))?;
         for (dst, src) in net_state(&gan).iter().zip(net_state(&loaded).iter()) {
             logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
         }
-        restore_adam("adam_fa", &mut opt_fa, &ck, &ckpt)?;
-        restore_adam("adam_fb", &mut opt_fb, &ck, &ckpt)?;
-        restore_adam("adam_t", &mut opt_t, &ck, &ckpt)?;
+        restore_adam("adam_fa", &mut opt.fa, &ck, &ckpt)?;
+        restore_adam("adam_fb", &mut opt.fb, &ck, &ckpt)?;
+        restore_adam("adam_t", &mut opt.t, &ck, &ckpt)?;
         start = ck.get("epoch", &ckpt)?.parse().unwrap_or(0);
         eprintln!("resuming translator training at epoch {start}");
     }
     let log = JsonLog::open(run_dir.join("gan_log.jsonl"), Some(start))?;
-    let fa_params: Vec<Tensor> = gan.f_a.params().into_iter().map(|p| p.tensor).collect();
-    let fb_params: Vec<Tensor> = gan.f_b.params().into_iter().map(|p| p.tensor).collect();
-    let t_params: Vec<Tensor> = gan.translator_params().into_iter().map(|p| p.tensor).collect();
     eprintln!(
         "training translators {}<->{} on {na} + {nb} codes, batch {batch}, {iters} iterations/epoch, epochs {start}..{}",
         codes.a, codes.b, cfg.epochs
@@ -149,7 +221,7 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
     for epoch in start..cfg.epochs {
         let t0 = Instant::now();
         let lr = cfg.lr_at(epoch);
-        for o in [&mut opt_fa, &mut opt_fb, &mut opt_t] {
+        for o in [&mut opt.fa, &mut opt.fb, &mut opt.t] {
             o.cfg.lr = lr;
         }
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_mul(7_919).wrapping_add(epoch as u64));
@@ -157,48 +229,10 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
         let bar = run::progress(iters as u64, format!("translator epoch {}/{}", epoch + 1, cfg.epochs));
         for it in 0..iters {
             let seed = ((epoch * iters + it) as u32).wrapping_mul(977);
-            for c in 0..cfg.critic_steps {
-                let s = seed.wrapping_add(c as u32 * 101);
-                let (ra, rb) = (sample(xa, d, batch, &mut rng)?, sample(xb, d, batch, &mut rng)?);
-                let fake_b = logan_engine::no_grad(|| gan.t_ab.forward(&ra, true, s))?;
-                let fake_a = logan_engine::no_grad(|| gan.t_ba.forward(&rb, true, s + 1))?;
-                let alpha_b: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
-                let alpha_a: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
-                let (lb, wb) = critic_loss(&gan.f_b, &rb, &fake_b, &alpha_b, cfg.lambda2, s + 2)?;
-                let (la, wa) = critic_loss(&gan.f_a, &ra, &fake_a, &alpha_a, cfg.lambda2, s + 5)?;
-                opt_fb.step(&grad(&lb, &fb_params.iter().collect::<Vec<_>>(), false)?)?;
-                opt_fa.step(&grad(&la, &fa_params.iter().collect::<Vec<_>>(), false)?)?;
-                if c == cfg.critic_steps - 1 {
-                    accumulate(&mut c_sum, &ops::add(&la, &lb)?)?;
-                    accumulate(&mut w_sum, &ops::add(&wa, &wb)?)?;
-                }
-            }
-            let (ra, rb) = (sample(xa, d, batch, &mut rng)?, sample(xb, d, batch, &mut rng)?);
-            let s = seed.wrapping_add(50_000);
-            let fake_b = gan.t_ab.forward(&ra, true, s)?;
-            let fake_a = gan.t_ba.forward(&rb, true, s + 1)?;
-            let adv = ops::scale(
-                &ops::add(
-                    &ops::mean_all(&gan.f_b.forward(&fake_b, true, s + 2)?)?,
-                    &ops::mean_all(&gan.f_a.forward(&fake_a, true, s + 3)?)?,
-                )?,
-                -1.0,
-            )?;
-            let mut total = adv;
-            if cfg.feature_loss {
-                let fp = ops::add(
-                    &feature_preservation(&gan.t_ab, &rb, s + 4)?,
-                    &feature_preservation(&gan.t_ba, &ra, s + 5)?,
-                )?;
-                total = ops::add(&total, &ops::scale(&fp, cfg.alpha)?)?;
-            }
-            if cfg.cycle_loss {
-                let cy =
-                    ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
-                total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
-            }
-            opt_t.step(&grad(&total, &t_params.iter().collect::<Vec<_>>(), false)?)?;
-            accumulate(&mut t_sum, &total)?;
+            let l = iteration(&gan, &mut opt, xa, xb, d, batch, &mut rng, seed)?;
+            accumulate(&mut c_sum, &l.critic)?;
+            accumulate(&mut w_sum, &l.wasserstein)?;
+            accumulate(&mut t_sum, &l.translator)?;
             bar.inc(1);
         }
         bar.finish_and_clear();
@@ -228,9 +262,9 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
             ck.meta.insert("config".into(), serde_json::to_string(&cfg).unwrap_or_default());
             ck.meta.insert("epoch".into(), done.to_string());
             ck.add_params("", &net_state(&gan))?;
-            adam_state("adam_fa", &opt_fa, &mut ck)?;
-            adam_state("adam_fb", &opt_fb, &mut ck)?;
-            adam_state("adam_t", &opt_t, &mut ck)?;
+            adam_state("adam_fa", &opt.fa, &mut ck)?;
+            adam_state("adam_fb", &opt.fb, &mut ck)?;
+            adam_state("adam_t", &opt.t, &mut ck)?;
             ck.save(&ckpt)?;
         }
     }
