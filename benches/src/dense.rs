@@ -4,8 +4,8 @@
 
 use crate::row::Row;
 use logan_engine::device::Kernel;
-use logan_engine::ops::matmul::matmul_cpu;
-use logan_engine::ops::{linear, matmul};
+use logan_engine::ops::linear;
+use logan_engine::ops::matmul::{matmul_cpu, matmul_planned, plan_for, tile_for, Plan};
 use logan_engine::{gpu, no_grad, DType, Tensor};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
@@ -125,21 +125,35 @@ enum Prod {
     GradW,
 }
 
-fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: Peak, reps: usize) -> Row {
+/// One product timed through the ops (`plan: None`, the kernel `plan_for` picks) or with
+/// a forced plan (to compare kernels in the same run).
+fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: Peak, reps: usize, plan: Option<Plan>) -> Row {
     let x = Tensor::from_f32(&randn(m * k, 1), &[m, k]).unwrap();
     let w = Tensor::from_f32(&randn(k * n, 2), &[k, n]).unwrap();
     let b = Tensor::from_f32(&randn(n, 3), &[n]).unwrap();
     let gy = Tensor::from_f32(&randn(m * n, 4), &[m, n]).unwrap();
-    let (label, t) = no_grad(|| match prod {
-        Prod::Forward => {
+    let g = gpu().expect("device");
+    let used = plan.unwrap_or(match prod {
+        Prod::Forward => plan_for(g, m, n, k, false),
+        Prod::GradX => plan_for(g, m, k, n, false),
+        Prod::GradW => plan_for(g, k, n, m, true),
+    });
+    let (label, t) = no_grad(|| match (prod, plan) {
+        (Prod::Forward, None) => {
             (format!("{m}x{k} @ {k}x{n} fwd (linear+relu)"), time_ms(reps, || linear(&x, &w, &b, true).unwrap()))
         }
-        Prod::GradX => {
-            (format!("{m}x{n} @ ({k}x{n})^T dx=g W^T"), time_ms(reps, || matmul(&gy, &w, false, true).unwrap()))
-        }
-        Prod::GradW => {
-            (format!("({m}x{k})^T @ {m}x{n} dW=x^T g"), time_ms(reps, || matmul(&x, &gy, true, false).unwrap()))
-        }
+        (Prod::Forward, Some(p)) => (
+            format!("{m}x{k} @ {k}x{n} fwd (linear+relu)"),
+            time_ms(reps, || matmul_planned(&x, &w, Some(&b), false, false, true, Some(p)).unwrap()),
+        ),
+        (Prod::GradX, _) => (
+            format!("{m}x{n} @ ({k}x{n})^T dx=g W^T"),
+            time_ms(reps, || matmul_planned(&gy, &w, None, false, true, false, plan).unwrap()),
+        ),
+        (Prod::GradW, _) => (
+            format!("({m}x{k})^T @ {m}x{n} dW=x^T g"),
+            time_ms(reps, || matmul_planned(&x, &gy, None, true, false, false, plan).unwrap()),
+        ),
     });
     let flops = 2.0 * (m * n * k) as f64;
     let gf = flops / (t.wall * 1e6);
@@ -148,7 +162,23 @@ fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: Peak, reps: usize
         let gd = flops / (d * 1e6);
         note += &format!("; device time {d:.3} ms, {gd:.2} GFLOP/s, {:.1}% of peak", 100.0 * gd / pd);
     }
+    note += &format!("; kernel {}", describe(used));
     Row::new(label, t.wall, None).gflops(gf).note(note)
+}
+
+fn describe(p: Plan) -> String {
+    match p {
+        Plan::Tiled(t) => format!(
+            "matmul.wgsl {}x{} a lane, {} lanes{}",
+            t.tm,
+            4 * t.tq,
+            t.wg,
+            if t.lanes_on_rows { " on rows" } else { "" }
+        ),
+        Plan::Subgroup { tq, uniform_b } => {
+            format!("matmul_sg.wgsl 16x{} a lane, B from {}", 4 * tq, if uniform_b { "uniform" } else { "storage" })
+        }
+    }
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
@@ -161,13 +191,21 @@ pub fn run(quick: bool) -> Vec<Row> {
     let shapes: &[(usize, usize, usize)] = &[(32, 256, 256), (65536, 128, 128), (32, 1024, 6144)];
     for &(m, k, n) in shapes {
         for prod in [Prod::Forward, Prod::GradX, Prod::GradW] {
-            let mut r = bench_shape(m, k, n, prod, peak, reps);
+            let mut r = bench_shape(m, k, n, prod, peak, reps, None);
             if m == 32 && k == 256 && n == 256 && matches!(prod, Prod::Forward) {
                 r.cpu_ms = Some(cpu_ref_ms(m, k, n));
                 r.note += "; cpu: naive 1 thread (matmul_cpu)";
             }
             rows.push(r);
         }
+    }
+    // The grouped-MLP layer on the general tiled kernel too, when the default is another
+    // one: the speed-up measured in the same run.
+    let (m, k, n) = (65536, 128, 128);
+    let g = gpu().expect("device");
+    if let Plan::Subgroup { .. } = plan_for(g, m, n, k, false) {
+        let tiled = Plan::Tiled(tile_for(g.info.device_type, m, n));
+        rows.push(bench_shape(m, k, n, Prod::Forward, peak, reps, Some(tiled)).note_prefix("for comparison; "));
     }
     rows
 }

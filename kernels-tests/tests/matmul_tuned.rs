@@ -171,3 +171,102 @@ fn every_tiling_matches_cpu() {
         }
     }
 }
+
+#[test]
+fn subgroup_kernel_matches_cpu() {
+    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, Plan};
+    device();
+    let g = logan_engine::gpu().unwrap();
+    if !subgroup_kernel_fits(g, 16, 32, 4, false) {
+        eprintln!("skipped: matmul_sg.wgsl needs 8-wide subgroups ({})", g.info.name);
+        return;
+    }
+    // Partial row blocks (M % 16), partial column blocks (N % 64, N % 32), one k step,
+    // B larger than the uniform buffer (256 x 256), every transpose, bias and ReLU.
+    let sizes = [(1, 4, 32), (15, 8, 36), (16, 4, 64), (17, 12, 100), (36, 64, 128), (40, 132, 68), (20, 256, 256)];
+    for (i, &(m, k, n)) in sizes.iter().enumerate() {
+        for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
+            if ta && m % 4 != 0 {
+                continue;
+            }
+            for tq in [1, 2] {
+                for uniform_b in [false, true] {
+                    if uniform_b && k * n * 4 > 65536 {
+                        continue;
+                    }
+                    let seed = 1000 * i as u64 + 10 * tq as u64 + uniform_b as u64;
+                    let (a, b, bv) = (randn(m * k, seed), randn(k * n, seed + 1), randn(n, seed + 2));
+                    let at = Tensor::from_f32(&a, &if ta { [k, m] } else { [m, k] }).unwrap();
+                    let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
+                    let bias = Tensor::from_f32(&bv, &[n]).unwrap();
+                    let (use_bias, relu) = (!seed.is_multiple_of(3), ta == tb);
+                    let plan = Plan::Subgroup { tq, uniform_b };
+                    let got = matmul_planned(&at, &bt, use_bias.then_some(&bias), ta, tb, relu, Some(plan))
+                        .unwrap()
+                        .to_vec_f32()
+                        .unwrap();
+                    let want = matmul_cpu(&a, &b, use_bias.then_some(&bv[..]), m, n, k, ta, tb, relu);
+                    let (abs, rel) = tol(k);
+                    assert_close(&format!("{plan:?} m={m} k={k} n={n} ta={ta} tb={tb}"), &got, &want, abs, rel);
+                }
+            }
+        }
+    }
+    // Shapes it cannot run are refused, not computed wrongly.
+    let a = Tensor::from_f32(&randn(6 * 5, 1), &[6, 5]).unwrap();
+    let b = Tensor::from_f32(&randn(5 * 32, 2), &[5, 32]).unwrap();
+    let plan = Plan::Subgroup { tq: 2, uniform_b: false };
+    assert!(matmul_planned(&a, &b, None, false, false, false, Some(plan)).is_err(), "K % 4 != 0 must be refused");
+}
+
+#[test]
+fn consecutive_products_each_see_their_own_uniform_copy() {
+    device();
+    // The uniform buffer is shared: products recorded back to back, each copying its own
+    // B there, must not see each other's (commands run in recorded order).
+    let (m, k, n) = (48, 16, 64);
+    let a = randn(m * k, 70);
+    let at = Tensor::from_f32(&a, &[m, k]).unwrap();
+    let bs: Vec<Vec<f32>> = (0..4).map(|i| randn(k * n, 71 + i)).collect();
+    let outs: Vec<Tensor> = no_grad(|| {
+        bs.iter().map(|b| matmul(&at, &Tensor::from_f32(b, &[k, n]).unwrap(), false, false).unwrap()).collect()
+    });
+    for (i, (o, b)) in outs.iter().zip(&bs).enumerate() {
+        let want = matmul_cpu(&a, b, None, m, n, k, false, false, false);
+        let (abs, rel) = tol(k);
+        assert_close(&format!("product {i}"), &o.to_vec_f32().unwrap(), &want, abs, rel);
+    }
+}
+
+#[test]
+fn products_from_several_threads_do_not_mix() {
+    device();
+    // Threads share the device and its one uniform buffer; each product's copy there and
+    // its dispatch are recorded together, so no other thread's copy lands in between.
+    let handles: Vec<_> = (0..4u64)
+        .map(|t| {
+            std::thread::spawn(move || {
+                let (m, k, n) = (24, 8, 40);
+                for i in 0..12u64 {
+                    let seed = 500 + 100 * t + 2 * i;
+                    let (a, b) = (randn(m * k, seed), randn(k * n, seed + 1));
+                    let c = no_grad(|| {
+                        matmul(
+                            &Tensor::from_f32(&a, &[m, k]).unwrap(),
+                            &Tensor::from_f32(&b, &[k, n]).unwrap(),
+                            false,
+                            false,
+                        )
+                        .unwrap()
+                    });
+                    let want = matmul_cpu(&a, &b, None, m, n, k, false, false, false);
+                    let (abs, rel) = tol(k);
+                    assert_close(&format!("thread {t} product {i}"), &c.to_vec_f32().unwrap(), &want, abs, rel);
+                }
+            })
+        })
+        .collect();
+    for h in handles {
+        h.join().expect("a thread's products were wrong");
+    }
+}

@@ -9,17 +9,26 @@
 //! `validate_resolved_overrides`, so a `switch` on an override or a dead branch cannot
 //! hide an error that only shows for one pipeline.
 
-use naga::valid::{Capabilities, ValidationFlags, Validator};
+use naga::valid::{Capabilities, ShaderStages, SubgroupOperationSet, ValidationFlags, Validator};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-/// The engine requests no device feature that adds a shader capability (only
-/// TIMESTAMP_QUERY, which WGSL compute code does not use), so shaders must validate
-/// with none.
-const CAPS: Capabilities = Capabilities::empty();
+/// Shaders must validate with no capability, except those the engine only builds on
+/// devices with the feature behind it: the subgroup matmul (Features::SUBGROUP, which
+/// lets compute shaders use every subgroup operation).
+fn validator(file: &str) -> Validator {
+    if file == "matmul_sg.wgsl" {
+        let mut v = Validator::new(ValidationFlags::all(), Capabilities::SUBGROUP);
+        v.subgroup_stages(ShaderStages::COMPUTE).subgroup_operations(SubgroupOperationSet::all());
+        v
+    } else {
+        Validator::new(ValidationFlags::all(), Capabilities::empty())
+    }
+}
 
 /// Files the engine's kernels are built from; the directory must hold at least these.
-const KNOWN: &[&str] = &["adam.wgsl", "columns.wgsl", "elementwise.wgsl", "matmul.wgsl", "reduce.wgsl"];
+const KNOWN: &[&str] =
+    &["adam.wgsl", "columns.wgsl", "elementwise.wgsl", "matmul.wgsl", "matmul_sg.wgsl", "reduce.wgsl"];
 
 fn shader_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shaders")
@@ -42,7 +51,7 @@ fn wgsl_files() -> BTreeMap<String, String> {
 fn parse_and_validate(name: &str, src: &str) -> Result<(naga::Module, naga::valid::ModuleInfo), String> {
     let module = naga::front::wgsl::parse_str(src)
         .map_err(|e| format!("{name}: parse error:\n{}", e.emit_to_string_with_path(src, name)))?;
-    let info = Validator::new(ValidationFlags::all(), CAPS)
+    let info = validator(name)
         .validate(&module)
         .map_err(|e| format!("{name}: validation error:\n{}", e.emit_to_string_with_path(src, name)))?;
     Ok((module, info))
@@ -100,6 +109,18 @@ fn override_sets(file: &str) -> Vec<Vec<(&'static str, f64)>> {
                 ]);
             }
         }
+        "matmul_sg.wgsl" => {
+            for bits in 0..64u32 {
+                sets.push(vec![
+                    ("TA", (bits & 1) as f64),
+                    ("TB", ((bits >> 1) & 1) as f64),
+                    ("BIAS", ((bits >> 2) & 1) as f64),
+                    ("RELU", ((bits >> 3) & 1) as f64),
+                    ("UBO", ((bits >> 4) & 1) as f64),
+                    ("TQ", (1 + ((bits >> 5) & 1)) as f64),
+                ]);
+            }
+        }
         _ => sets.push(Vec::new()),
     }
     sets
@@ -130,9 +151,7 @@ fn every_entry_point_validates_with_overrides_resolved() {
                     &constants,
                 ) {
                     Ok((resolved, _)) => {
-                        if let Err(e) =
-                            Validator::new(ValidationFlags::all(), CAPS).validate_resolved_overrides(&resolved)
-                        {
+                        if let Err(e) = validator(name).validate_resolved_overrides(&resolved) {
                             failures
                                 .push(format!("{what}: validation error:\n{}", e.emit_to_string_with_path(src, name)));
                         }

@@ -39,6 +39,8 @@ const PARAM_SLOT: u64 = 256;
 const PARAM_RING_SLOTS: u64 = 4096;
 /// Pending passes before we submit anyway, so huge graphs do not grow one encoder forever.
 const MAX_PENDING_PASSES: usize = 2048;
+/// Size of the uniform staging buffer: the largest uniform binding WebGPU guarantees.
+pub const UNIFORM_STAGING_BYTES: u64 = 65536;
 
 struct Pending {
     encoder: Option<wgpu::CommandEncoder>,
@@ -68,6 +70,7 @@ pub struct Gpu {
     pool: Mutex<HashMap<(u64, bool), Vec<wgpu::Buffer>>>,
     pending: Mutex<Pending>,
     params: wgpu::Buffer,
+    uniform_staging: Option<wgpu::Buffer>,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     stats: Mutex<Stats>,
@@ -143,7 +146,8 @@ impl Gpu {
         let adapter = adapters.remove(0);
         let info = adapter.get_info();
         let limits = adapter.limits();
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        // SUBGROUP: the CPU matmul kernel shares loads across lanes (ops/matmul.rs).
+        let features = adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("logan"),
             required_features: features,
@@ -170,6 +174,16 @@ impl Gpu {
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        // A fixed 64 KiB uniform buffer that small operands are copied into, for kernels
+        // that read them faster as uniforms (matmul_sg.wgsl on llvmpipe).
+        let uniform_staging = (limits.max_uniform_buffer_binding_size >= UNIFORM_STAGING_BYTES).then(|| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("uniform-staging"),
+                size: UNIFORM_STAGING_BYTES,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        });
         Ok(Gpu {
             device,
             queue,
@@ -181,6 +195,7 @@ impl Gpu {
             pool: Mutex::new(HashMap::new()),
             pending: Mutex::new(Pending { encoder: None, passes: 0, param_slot: 0, last_op: "" }),
             params,
+            uniform_staging,
             errors,
             lost,
             stats: Mutex::new(Stats::default()),
@@ -194,6 +209,13 @@ impl Gpu {
     pub fn reset_peak(&self) {
         let mut s = self.stats.lock().unwrap();
         s.bytes_peak = s.bytes_live;
+    }
+
+    /// The 64 KiB uniform buffer ([`UNIFORM_STAGING_BYTES`]), where the device allows
+    /// uniform bindings that large. Fill it with [`Gpu::dispatch_after_copy`]: recorded
+    /// commands run in order, so each dispatch sees the copy recorded just before it.
+    pub(crate) fn uniform_staging(&self) -> Option<&wgpu::Buffer> {
+        self.uniform_staging.as_ref()
     }
 
     /// Largest buffer a kernel may bind.
@@ -311,6 +333,21 @@ impl Gpu {
         buffers: &[(u32, &wgpu::Buffer)],
         groups: [u32; 3],
     ) -> Result<()> {
+        self.dispatch_after_copy(k, constants, params, buffers, groups, None)
+    }
+
+    /// [`Gpu::dispatch`], first copying `(src, dst, bytes)`, recorded together so that no
+    /// other thread's commands land between the two (`dst` may be a shared buffer such as
+    /// the uniform staging one).
+    pub(crate) fn dispatch_after_copy(
+        &self,
+        k: &Kernel,
+        constants: &[(&str, f64)],
+        params: &[u32],
+        buffers: &[(u32, &wgpu::Buffer)],
+        groups: [u32; 3],
+        copy: Option<(&wgpu::Buffer, &wgpu::Buffer, u64)>,
+    ) -> Result<()> {
         if groups.contains(&0) {
             return Ok(());
         }
@@ -351,6 +388,9 @@ impl Gpu {
         let enc = pending.encoder.get_or_insert_with(|| {
             self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
         });
+        if let Some((src, dst, bytes)) = copy {
+            enc.copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+        }
         {
             let mut pass =
                 enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(k.name), timestamp_writes: None });

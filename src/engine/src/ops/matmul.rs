@@ -1,9 +1,11 @@
-//! Matrix products and the fully connected layer. Shader: `shaders/matmul.wgsl`.
+//! Matrix products and the fully connected layer. Shaders: `shaders/matmul.wgsl` (any
+//! shape, any adapter) and `shaders/matmul_sg.wgsl` (aligned shapes on CPU adapters with
+//! 8-wide subgroups, i.e. llvmpipe: about 3x faster there, see [`Plan`]).
 //!
 //! `matmul(a, b, ta, tb)` = op(a) op(b) with op = transpose where asked;
 //! `linear(x, w, b, relu)` = relu?(x w + b) for x `[rows, in]`, w `[in, out]`, b `[out]`.
 
-use crate::device::{gpu, Kernel};
+use crate::device::{gpu, Gpu, Kernel, UNIFORM_STAGING_BYTES};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::{mul, unary_raw, Unary};
@@ -11,6 +13,7 @@ use crate::ops::reduce::sum_rows;
 use crate::tensor::{DType, Tensor};
 
 const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
+const MATMUL_SG: Kernel = kernel!("matmul_sg.wgsl", "matmul_sg");
 
 fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, usize, usize)> {
     if a.dims() != 2 || b.dims() != 2 || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
@@ -68,12 +71,55 @@ pub fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
     }
 }
 
-fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
-    matmul_tiled(a, b, bias, ta, tb, relu, None)
+/// Which kernel computes a product, and how.
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Plan {
+    /// `matmul.wgsl` with this tile.
+    Tiled(Tile),
+    /// `matmul_sg.wgsl`: 16 rows x `4 tq` columns a lane, A shared through subgroup
+    /// broadcasts; with `uniform_b`, op(B) is first copied to the 64 KiB uniform buffer.
+    Subgroup { tq: u32, uniform_b: bool },
 }
 
-/// relu?(op(a) op(b) + bias) with a given tile (`None`: the one [`tile_for`] picks), not
-/// recorded on the tape. For tests and benchmarks of the kernel's tilings.
+/// Whether `matmul_sg.wgsl` can run this product on this device: it needs 8-wide
+/// subgroups (one workgroup is one subgroup), the 64 KiB uniform buffer, and aligned
+/// vec4 loads and stores (K % 4, N % 4 and, with A transposed, M % 4 all zero).
+#[doc(hidden)]
+pub fn subgroup_kernel_fits(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> bool {
+    g.features.contains(wgpu::Features::SUBGROUP)
+        && g.info.subgroup_min_size == 8
+        && g.info.subgroup_max_size == 8
+        && g.uniform_staging().is_some()
+        && k > 0
+        && k.is_multiple_of(4)
+        && n.is_multiple_of(4)
+        && (!ta || m.is_multiple_of(4))
+}
+
+/// The plan for an `m x n x k` product on this device.
+///
+/// On llvmpipe a storage load is a loop over the 8 lanes, and loads, not FMAs, bound the
+/// tiled kernel (about 15% of the FMA peak). `matmul_sg.wgsl` loads each value of A once
+/// per subgroup and broadcasts it, and reads B from a uniform buffer where it fits:
+/// about 35-38% of the peak at 65536x128x128 (benches/, `--only dense`). It is used for
+/// outputs at least 32 wide; narrower ones keep the tiled kernel with lanes on rows.
+#[doc(hidden)]
+pub fn plan_for(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> Plan {
+    let cpu = g.info.device_type == wgpu::DeviceType::Cpu;
+    if cpu && n >= 32 && subgroup_kernel_fits(g, m, n, k, ta) {
+        let uniform_b = (k * n * 4) as u64 <= UNIFORM_STAGING_BYTES;
+        return Plan::Subgroup { tq: if n >= 64 { 2 } else { 1 }, uniform_b };
+    }
+    Plan::Tiled(tile_for(g.info.device_type, m, n))
+}
+
+fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
+    matmul_planned(a, b, bias, ta, tb, relu, None)
+}
+
+/// relu?(op(a) op(b) + bias) with a given tile of `matmul.wgsl`, not recorded on the
+/// tape. For tests and benchmarks of the kernel's tilings.
 #[doc(hidden)]
 pub fn matmul_tiled(
     a: &Tensor,
@@ -84,11 +130,38 @@ pub fn matmul_tiled(
     relu: bool,
     tile: Option<Tile>,
 ) -> Result<Tensor> {
+    let (m, n, _) = dims("matmul", a, b, ta, tb)?;
+    let tile = match tile {
+        Some(t) => t,
+        None => tile_for(gpu()?.info.device_type, m, n),
+    };
+    matmul_planned(a, b, bias, ta, tb, relu, Some(Plan::Tiled(tile)))
+}
+
+/// relu?(op(a) op(b) + bias) with a given plan (`None`: the one [`plan_for`] picks), not
+/// recorded on the tape. For tests and benchmarks.
+#[doc(hidden)]
+pub fn matmul_planned(
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    ta: bool,
+    tb: bool,
+    relu: bool,
+    plan: Option<Plan>,
+) -> Result<Tensor> {
     let (m, n, k) = dims("matmul", a, b, ta, tb)?;
-    if let Some(t) = tile {
-        if ![4, 8, 12, 16].contains(&t.tm) || ![1, 2].contains(&t.tq) || t.wg == 0 {
-            return shape_err("matmul", format!("unsupported tile {t:?}"));
+    let refused = match plan {
+        Some(Plan::Tiled(t)) => ![4, 8, 12, 16].contains(&t.tm) || ![1, 2].contains(&t.tq) || t.wg == 0,
+        Some(Plan::Subgroup { tq, uniform_b }) => {
+            !subgroup_kernel_fits(gpu()?, m, n, k, ta)
+                || ![1, 2].contains(&tq)
+                || (uniform_b && (k * n * 4) as u64 > UNIFORM_STAGING_BYTES)
         }
+        None => false,
+    };
+    if refused {
+        return shape_err("matmul", format!("{plan:?} does not fit {m}x{n}x{k} (ta={ta}) on this device"));
     }
     // Each invocation loops over K in steps of 4 (the k tail is straight code); llvmpipe
     // would silently cut a loop this long short.
@@ -103,22 +176,81 @@ pub fn matmul_tiled(
         return Ok(out);
     }
     let g = gpu()?;
-    let t = tile.unwrap_or_else(|| tile_for(g.info.device_type, m, n));
+    match plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)) {
+        Plan::Tiled(t) => dispatch_tiled(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), t)?,
+        Plan::Subgroup { tq, uniform_b } => dispatch_sg(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), tq, uniform_b)?,
+    }
+    Ok(out)
+}
+
+/// Row blocks past 65,535 spill into z (the shaders read wid.y + wid.z * nwg.y).
+fn row_grid(blocks: u64) -> (u32, u32) {
+    if blocks > 65535 {
+        let z = blocks.div_ceil(65535);
+        (blocks.div_ceil(z) as u32, z as u32)
+    } else {
+        (blocks as u32, 1)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dispatch_sg(
+    g: &Gpu,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    out: &Tensor,
+    (m, n, k): (usize, usize, usize),
+    (ta, tb, relu): (bool, bool, bool),
+    tq: u32,
+    uniform_b: bool,
+) -> Result<()> {
+    let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
+    let copy = uniform_b.then(|| (b.buffer(), staging, (k * n * 4) as u64));
+    let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
+    let (gy, gz) = row_grid(m.div_ceil(16) as u64);
+    g.dispatch_after_copy(
+        &MATMUL_SG,
+        &[
+            ("TA", ta as u32 as f64),
+            ("TB", tb as u32 as f64),
+            ("BIAS", bias.is_some() as u32 as f64),
+            ("RELU", relu as u32 as f64),
+            ("TQ", tq as f64),
+            ("UBO", uniform_b as u32 as f64),
+        ],
+        &[m as u32, n as u32, k as u32],
+        &[
+            (3, bias.map(|t| t.buffer()).unwrap_or(a.buffer())),
+            (5, a.buffer()),
+            (6, b.buffer()),
+            (7, out.buffer()),
+            (8, staging),
+        ],
+        [gx, gy, gz],
+        copy,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dispatch_tiled(
+    g: &Gpu,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    out: &Tensor,
+    (m, n, k): (usize, usize, usize),
+    (ta, tb, relu): (bool, bool, bool),
+    t: Tile,
+) -> Result<()> {
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
     let vc = n % 4 == 0;
     let (rows_per_group, cols_per_group) =
         if t.lanes_on_rows { (t.tm * t.wg, 4 * t.tq) } else { (t.tm, 4 * t.tq * t.wg) };
-    let gx = n.div_ceil(cols_per_group as usize) as u64;
-    let gy = m.div_ceil(rows_per_group as usize) as u64;
-    // Row blocks past 65,535 spill into z (the shader reads wid.y + wid.z * nwg.y).
-    let (gy, gz) = if gy > 65535 {
-        let z = gy.div_ceil(65535);
-        (gy.div_ceil(z), z)
-    } else {
-        (gy, 1)
-    };
+    let gx = n.div_ceil(cols_per_group as usize) as u32;
+    let (gy, gz) = row_grid(m.div_ceil(rows_per_group as usize) as u64);
     let b_or_dummy = bias.map(|t| t.buffer()).unwrap_or(a.buffer());
     g.dispatch(
         &MATMUL,
@@ -145,9 +277,8 @@ pub fn matmul_tiled(
             (6, b.buffer()),
             (7, out.buffer()),
         ],
-        [gx as u32, gy as u32, gz as u32],
-    )?;
-    Ok(out)
+        [gx, gy, gz],
+    )
 }
 
 /// op(a) op(b), differentiable in both.

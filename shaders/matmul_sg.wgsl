@@ -1,0 +1,227 @@
+// C[M, N] = op(A) op(B) (+ bias[N]) (then ReLU), row-major f32, for CPU adapters with
+// 8-wide subgroups (llvmpipe). The general kernel is matmul.wgsl; this one needs
+// K % 4 == 0, N % 4 == 0 and, with TA, M % 4 == 0 (ops/matmul.rs checks).
+//
+// A workgroup is one subgroup of 8 invocations and owns a 16 x (32 TQ) block of C: every
+// invocation holds all 16 rows of its own 4 TQ columns. Why this shape: on llvmpipe every
+// storage-buffer load is a loop over the 8 lanes, so a value all lanes need costs as
+// much as 8 different ones. Here each lane loads a different eighth of the block's A
+// (2 vec4 per 4 k) and subgroupBroadcast hands every row to all lanes from registers,
+// which costs one vector shuffle. B, which differs per lane, comes from the storage
+// buffer or, with UBO, from a uniform copy (bu): uniform loads are plain gathers,
+// without the per-lane loop. ops/matmul.rs copies op(B) there when it fits in 64 KiB.
+//
+// Rows and columns past the edge are clamped on load and skipped on store.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> c4: array<vec4<f32>>;
+@group(0) @binding(8) var<uniform> bu: array<vec4<f32>, 4096>;
+
+override TA: bool = false;
+override TB: bool = false;
+override BIAS: bool = false;
+override RELU: bool = false;
+// vec4 column groups per invocation: 1 or 2.
+override TQ: u32 = 2u;
+// Read B from the uniform copy `bu` instead of `b4`.
+override UBO: bool = false;
+
+fn load_b4(i: u32) -> vec4<f32> {
+    if UBO {
+        return bu[i];
+    }
+    return b4[i];
+}
+
+// B at 4 consecutive k from 4 kq for one vec4 column group, whose offset at kq = 0 is
+// `base` ([K, N]: the group's index; TB, [N, K]: its first column's row index).
+// [j] = row 4 kq + j. (Bases are computed once, before the loop.)
+fn load_b(kq: u32, base: u32) -> array<vec4<f32>, 4> {
+    var bt: array<vec4<f32>, 4>;
+    if TB {
+        // One vec4 holds 4 k of one column; transpose 4 columns.
+        let kq4 = p.k / 4u;
+        let u0 = load_b4(base + kq);
+        let u1 = load_b4(base + kq4 + kq);
+        let u2 = load_b4(base + 2u * kq4 + kq);
+        let u3 = load_b4(base + 3u * kq4 + kq);
+        bt[0] = vec4<f32>(u0.x, u1.x, u2.x, u3.x);
+        bt[1] = vec4<f32>(u0.y, u1.y, u2.y, u3.y);
+        bt[2] = vec4<f32>(u0.z, u1.z, u2.z, u3.z);
+        bt[3] = vec4<f32>(u0.w, u1.w, u2.w, u3.w);
+    } else {
+        let n4 = p.n / 4u;
+        let o = base + kq * 4u * n4;
+        bt[0] = load_b4(o);
+        bt[1] = load_b4(o + n4);
+        bt[2] = load_b4(o + 2u * n4);
+        bt[3] = load_b4(o + 3u * n4);
+    }
+    return bt;
+}
+
+fn b_base(cq: u32) -> u32 {
+    if TB {
+        return cq * 4u * (p.k / 4u);
+    }
+    return cq;
+}
+
+// Every lane's value of v, from registers.
+fn bcast8(v: vec4<f32>) -> array<vec4<f32>, 8> {
+    var w: array<vec4<f32>, 8>;
+    w[0] = subgroupBroadcast(v, 0u);
+    w[1] = subgroupBroadcast(v, 1u);
+    w[2] = subgroupBroadcast(v, 2u);
+    w[3] = subgroupBroadcast(v, 3u);
+    w[4] = subgroupBroadcast(v, 4u);
+    w[5] = subgroupBroadcast(v, 5u);
+    w[6] = subgroupBroadcast(v, 6u);
+    w[7] = subgroupBroadcast(v, 7u);
+    return w;
+}
+
+// The vec4 of A this lane loads for rows 8 h .. 8 h + 8 of the block, at kq = 0.
+fn a_base(h: u32, row0: u32, lane: u32) -> u32 {
+    if TA {
+        // Stored [K, M]: lane 4 j + i loads rows 8 h + 4 j .. + 4 at k = 4 kq + i.
+        let m4 = p.m / 4u;
+        return (lane % 4u) * m4 + min(row0 / 4u + 2u * h + lane / 4u, m4 - 1u);
+    }
+    // Stored [M, K]: lane l loads 4 k of row 8 h + l.
+    return min(row0 + 8u * h + lane, p.m - 1u) * (p.k / 4u);
+}
+
+// Rows 8 h .. 8 h + 8 of the block at 4 k from 4 kq: [r] = vec4 over k.
+fn load_rows(kq: u32, base: u32) -> array<vec4<f32>, 8> {
+    if TA {
+        // Row 4 j + c gathers component c from lanes 4 j .. 4 j + 4.
+        let w = bcast8(a4[base + kq * p.m]);
+        var x: array<vec4<f32>, 8>;
+        x[0] = vec4<f32>(w[0].x, w[1].x, w[2].x, w[3].x);
+        x[1] = vec4<f32>(w[0].y, w[1].y, w[2].y, w[3].y);
+        x[2] = vec4<f32>(w[0].z, w[1].z, w[2].z, w[3].z);
+        x[3] = vec4<f32>(w[0].w, w[1].w, w[2].w, w[3].w);
+        x[4] = vec4<f32>(w[4].x, w[5].x, w[6].x, w[7].x);
+        x[5] = vec4<f32>(w[4].y, w[5].y, w[6].y, w[7].y);
+        x[6] = vec4<f32>(w[4].z, w[5].z, w[6].z, w[7].z);
+        x[7] = vec4<f32>(w[4].w, w[5].w, w[6].w, w[7].w);
+        return x;
+    }
+    return bcast8(a4[base + kq]);
+}
+
+// acc (4 columns of one row) += x (4 k) * b (4 k x 4 columns).
+fn fma_row(acc: vec4<f32>, x: vec4<f32>, b: array<vec4<f32>, 4>) -> vec4<f32> {
+    var s = fma(vec4<f32>(x.x), b[0], acc);
+    s = fma(vec4<f32>(x.y), b[1], s);
+    s = fma(vec4<f32>(x.z), b[2], s);
+    return fma(vec4<f32>(x.w), b[3], s);
+}
+
+// 8 rows x (4 TQ) columns: acc[2 r + q] += x[r] * (column group q of B).
+fn fma8(acc: array<vec4<f32>, 16>, x: array<vec4<f32>, 8>, b0: array<vec4<f32>, 4>, b1: array<vec4<f32>, 4>) -> array<vec4<f32>, 16> {
+    var s = acc;
+    s[0] = fma_row(s[0], x[0], b0);
+    s[2] = fma_row(s[2], x[1], b0);
+    s[4] = fma_row(s[4], x[2], b0);
+    s[6] = fma_row(s[6], x[3], b0);
+    s[8] = fma_row(s[8], x[4], b0);
+    s[10] = fma_row(s[10], x[5], b0);
+    s[12] = fma_row(s[12], x[6], b0);
+    s[14] = fma_row(s[14], x[7], b0);
+    if TQ > 1u {
+        s[1] = fma_row(s[1], x[0], b1);
+        s[3] = fma_row(s[3], x[1], b1);
+        s[5] = fma_row(s[5], x[2], b1);
+        s[7] = fma_row(s[7], x[3], b1);
+        s[9] = fma_row(s[9], x[4], b1);
+        s[11] = fma_row(s[11], x[5], b1);
+        s[13] = fma_row(s[13], x[6], b1);
+        s[15] = fma_row(s[15], x[7], b1);
+    }
+    return s;
+}
+
+fn bias4(cq: u32) -> vec4<f32> {
+    if !BIAS {
+        return vec4<f32>(0.0);
+    }
+    let c = cq * 4u;
+    return vec4<f32>(bias[c], bias[c + 1u], bias[c + 2u], bias[c + 3u]);
+}
+
+fn store_row(row: u32, cq: u32, v0_: vec4<f32>, v1_: vec4<f32>, live0: bool, live1: bool) {
+    if row >= p.m {
+        return;
+    }
+    var v0 = v0_;
+    var v1 = v1_;
+    if RELU {
+        v0 = max(v0, vec4<f32>(0.0));
+        v1 = max(v1, vec4<f32>(0.0));
+    }
+    let o = row * (p.n / 4u) + cq;
+    if live0 {
+        c4[o] = v0;
+    }
+    if TQ > 1u && live1 {
+        c4[o + 1u] = v1;
+    }
+}
+
+// Written out rather than looped so that acc is only ever indexed by constants.
+fn store8(acc: array<vec4<f32>, 16>, row: u32, cq: u32, live0: bool, live1: bool, b0: vec4<f32>, b1: vec4<f32>) {
+    store_row(row, cq, acc[0] + b0, acc[1] + b1, live0, live1);
+    store_row(row + 1u, cq, acc[2] + b0, acc[3] + b1, live0, live1);
+    store_row(row + 2u, cq, acc[4] + b0, acc[5] + b1, live0, live1);
+    store_row(row + 3u, cq, acc[6] + b0, acc[7] + b1, live0, live1);
+    store_row(row + 4u, cq, acc[8] + b0, acc[9] + b1, live0, live1);
+    store_row(row + 5u, cq, acc[10] + b0, acc[11] + b1, live0, live1);
+    store_row(row + 6u, cq, acc[12] + b0, acc[13] + b1, live0, live1);
+    store_row(row + 7u, cq, acc[14] + b0, acc[15] + b1, live0, live1);
+}
+
+@compute @workgroup_size(8)
+fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    // Workgroups: x over column blocks, y (and z past 65,535) over 16-row blocks.
+    let lane = lid.x;
+    let row0 = (wid.y + wid.z * nwg.y) * 16u;
+    let n4 = p.n / 4u;
+    let cq = (wid.x * 8u + lane) * TQ;
+    // Columns past the edge load the last column group (and are not stored).
+    let cq0 = min(cq, n4 - 1u);
+    let cq1 = min(cq + 1u, n4 - 1u);
+    let ab0 = a_base(0u, row0, lane);
+    let ab1 = a_base(1u, row0, lane);
+    let bb0 = b_base(cq0);
+    let bb1 = b_base(cq1);
+    var acc0: array<vec4<f32>, 16>;
+    var acc1: array<vec4<f32>, 16>;
+    // Uniform trip count: subgroupBroadcast needs all 8 lanes.
+    let k4 = p.k / 4u;
+    for (var kq = 0u; kq < k4; kq++) {
+        let b0 = load_b(kq, bb0);
+        var b1 = b0;
+        if TQ > 1u {
+            b1 = load_b(kq, bb1);
+        }
+        acc0 = fma8(acc0, load_rows(kq, ab0), b0, b1);
+        acc1 = fma8(acc1, load_rows(kq, ab1), b0, b1);
+    }
+    let live0 = cq < n4;
+    let live1 = cq + 1u < n4;
+    let bias0 = bias4(cq0);
+    let bias1 = bias4(cq1);
+    store8(acc0, row0, cq, live0, live1, bias0, bias1);
+    store8(acc1, row0 + 8u, cq, live0, live1, bias0, bias1);
+}
