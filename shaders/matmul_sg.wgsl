@@ -2,8 +2,8 @@
 // 8-wide subgroups (llvmpipe). The general kernel is matmul.wgsl; this one needs
 // K % 4 == 0, N % 4 == 0 and, with TA, M % 4 == 0 (ops/matmul.rs checks).
 //
-// A workgroup is one subgroup of 8 invocations and owns a 16 x (32 TQ) block of C: every
-// invocation holds all 16 rows of its own 4 TQ columns. Why this shape: on llvmpipe every
+// A workgroup is one subgroup of 8 invocations and owns an (8 RB) x (32 TQ) block of C:
+// every invocation holds all 8 RB rows of its own 4 TQ columns. Why this shape: on llvmpipe every
 // storage-buffer load is a loop over the 8 lanes, so a value all lanes need costs as
 // much as 8 different ones. Here each lane loads a different eighth of the block's A
 // (2 vec4 per 4 k) and subgroupBroadcast hands every row to all lanes from registers,
@@ -32,6 +32,8 @@ override BIAS: bool = false;
 override RELU: bool = false;
 // vec4 column groups per invocation: 1 or 2.
 override TQ: u32 = 2u;
+// Blocks of 8 rows per workgroup: 2 or 4.
+override RB: u32 = 2u;
 // Read B from the uniform copy `bu` instead of `b4`.
 override UBO: bool = false;
 
@@ -193,9 +195,9 @@ fn store8(acc: array<vec4<f32>, 16>, row: u32, cq: u32, live0: bool, live1: bool
 
 @compute @workgroup_size(8)
 fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    // Workgroups: x over column blocks, y (and z past 65,535) over 16-row blocks.
+    // Workgroups: x over column blocks, y (and z past 65,535) over row blocks.
     let lane = lid.x;
-    let row0 = (wid.y + wid.z * nwg.y) * 16u;
+    let row0 = (wid.y + wid.z * nwg.y) * 8u * RB;
     let n4 = p.n / 4u;
     let cq = (wid.x * 8u + lane) * TQ;
     // Columns past the edge load the last column group (and are not stored).
@@ -203,10 +205,14 @@ fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id
     let cq1 = min(cq + 1u, n4 - 1u);
     let ab0 = a_base(0u, row0, lane);
     let ab1 = a_base(1u, row0, lane);
+    let ab2 = a_base(2u, row0, lane);
+    let ab3 = a_base(3u, row0, lane);
     let bb0 = b_base(cq0);
     let bb1 = b_base(cq1);
     var acc0: array<vec4<f32>, 16>;
     var acc1: array<vec4<f32>, 16>;
+    var acc2: array<vec4<f32>, 16>;
+    var acc3: array<vec4<f32>, 16>;
     // Uniform trip count: subgroupBroadcast needs all 8 lanes.
     let k4 = p.k / 4u;
     for (var kq = 0u; kq < k4; kq++) {
@@ -217,6 +223,10 @@ fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id
         }
         acc0 = fma8(acc0, load_rows(kq, ab0), b0, b1);
         acc1 = fma8(acc1, load_rows(kq, ab1), b0, b1);
+        if RB > 2u {
+            acc2 = fma8(acc2, load_rows(kq, ab2), b0, b1);
+            acc3 = fma8(acc3, load_rows(kq, ab3), b0, b1);
+        }
     }
     let live0 = cq < n4;
     let live1 = cq + 1u < n4;
@@ -224,4 +234,8 @@ fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id
     let bias1 = bias4(cq1);
     store8(acc0, row0, cq, live0, live1, bias0, bias1);
     store8(acc1, row0 + 8u, cq, live0, live1, bias0, bias1);
+    if RB > 2u {
+        store8(acc2, row0 + 16u, cq, live0, live1, bias0, bias1);
+        store8(acc3, row0 + 24u, cq, live0, live1, bias0, bias1);
+    }
 }

@@ -175,8 +175,8 @@ fn describe(p: Plan) -> String {
             t.wg,
             if t.lanes_on_rows { " on rows" } else { "" }
         ),
-        Plan::Subgroup { tq, uniform_b } => {
-            format!("matmul_sg.wgsl 16x{} a lane, B from {}", 4 * tq, if uniform_b { "uniform" } else { "storage" })
+        Plan::Subgroup { rows, tq, uniform_b } => {
+            format!("matmul_sg.wgsl {rows}x{} a lane, B from {}", 4 * tq, if uniform_b { "uniform" } else { "storage" })
         }
     }
 }

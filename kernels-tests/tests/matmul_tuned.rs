@@ -181,41 +181,50 @@ fn subgroup_kernel_matches_cpu() {
         eprintln!("skipped: matmul_sg.wgsl needs 8-wide subgroups ({})", g.info.name);
         return;
     }
-    // Partial row blocks (M % 16), partial column blocks (N % 64, N % 32), one k step,
-    // B larger than the uniform buffer (256 x 256), every transpose, bias and ReLU.
-    let sizes = [(1, 4, 32), (15, 8, 36), (16, 4, 64), (17, 12, 100), (36, 64, 128), (40, 132, 68), (20, 256, 256)];
+    // Partial row blocks (M % 16, M % 32), partial column blocks (N % 64, N % 32), one k
+    // step, B larger than the uniform buffer (256 x 256), every transpose, bias and ReLU.
+    let sizes = [
+        (1, 4, 32),
+        (15, 8, 36),
+        (16, 4, 64),
+        (17, 12, 100),
+        (36, 64, 128),
+        (40, 132, 68),
+        (70, 16, 64),
+        (20, 256, 256),
+    ];
     for (i, &(m, k, n)) in sizes.iter().enumerate() {
         for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
             if ta && m % 4 != 0 {
                 continue;
             }
-            for tq in [1, 2] {
-                for uniform_b in [false, true] {
-                    if uniform_b && k * n * 4 > 65536 {
-                        continue;
-                    }
-                    let seed = 1000 * i as u64 + 10 * tq as u64 + uniform_b as u64;
-                    let (a, b, bv) = (randn(m * k, seed), randn(k * n, seed + 1), randn(n, seed + 2));
-                    let at = Tensor::from_f32(&a, &if ta { [k, m] } else { [m, k] }).unwrap();
-                    let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
-                    let bias = Tensor::from_f32(&bv, &[n]).unwrap();
-                    let (use_bias, relu) = (!seed.is_multiple_of(3), ta == tb);
-                    let plan = Plan::Subgroup { tq, uniform_b };
-                    let got = matmul_planned(&at, &bt, use_bias.then_some(&bias), ta, tb, relu, Some(plan))
-                        .unwrap()
-                        .to_vec_f32()
-                        .unwrap();
-                    let want = matmul_cpu(&a, &b, use_bias.then_some(&bv[..]), m, n, k, ta, tb, relu);
-                    let (abs, rel) = tol(k);
-                    assert_close(&format!("{plan:?} m={m} k={k} n={n} ta={ta} tb={tb}"), &got, &want, abs, rel);
+            for (rows, tq, uniform_b) in
+                [(16, 1, false), (16, 2, false), (16, 1, true), (16, 2, true), (32, 2, false), (32, 1, true)]
+            {
+                if uniform_b && k * n * 4 > 65536 {
+                    continue;
                 }
+                let seed = 1000 * i as u64 + 100 * rows as u64 + 10 * tq as u64 + uniform_b as u64;
+                let (a, b, bv) = (randn(m * k, seed), randn(k * n, seed + 1), randn(n, seed + 2));
+                let at = Tensor::from_f32(&a, &if ta { [k, m] } else { [m, k] }).unwrap();
+                let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
+                let bias = Tensor::from_f32(&bv, &[n]).unwrap();
+                let (use_bias, relu) = (!seed.is_multiple_of(3), ta == tb);
+                let plan = Plan::Subgroup { rows, tq, uniform_b };
+                let got = matmul_planned(&at, &bt, use_bias.then_some(&bias), ta, tb, relu, Some(plan))
+                    .unwrap()
+                    .to_vec_f32()
+                    .unwrap();
+                let want = matmul_cpu(&a, &b, use_bias.then_some(&bv[..]), m, n, k, ta, tb, relu);
+                let (abs, rel) = tol(k);
+                assert_close(&format!("{plan:?} m={m} k={k} n={n} ta={ta} tb={tb}"), &got, &want, abs, rel);
             }
         }
     }
     // Shapes it cannot run are refused, not computed wrongly.
     let a = Tensor::from_f32(&randn(6 * 5, 1), &[6, 5]).unwrap();
     let b = Tensor::from_f32(&randn(5 * 32, 2), &[5, 32]).unwrap();
-    let plan = Plan::Subgroup { tq: 2, uniform_b: false };
+    let plan = Plan::Subgroup { rows: 16, tq: 2, uniform_b: false };
     assert!(matmul_planned(&a, &b, None, false, false, false, Some(plan)).is_err(), "K % 4 != 0 must be refused");
 }
 

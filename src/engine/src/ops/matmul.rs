@@ -77,9 +77,10 @@ pub fn tile_for(device_type: wgpu::DeviceType, m: usize, n: usize) -> Tile {
 pub enum Plan {
     /// `matmul.wgsl` with this tile.
     Tiled(Tile),
-    /// `matmul_sg.wgsl`: 16 rows x `4 tq` columns a lane, A shared through subgroup
-    /// broadcasts; with `uniform_b`, op(B) is first copied to the 64 KiB uniform buffer.
-    Subgroup { tq: u32, uniform_b: bool },
+    /// `matmul_sg.wgsl`: `rows` (16 or 32) x `4 tq` columns a lane, A shared through
+    /// subgroup broadcasts; with `uniform_b`, op(B) is first copied to the 64 KiB uniform
+    /// buffer.
+    Subgroup { rows: u32, tq: u32, uniform_b: bool },
 }
 
 /// Whether `matmul_sg.wgsl` can run this product on this device: it needs 8-wide
@@ -102,14 +103,18 @@ pub fn subgroup_kernel_fits(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> 
 /// On llvmpipe a storage load is a loop over the 8 lanes, and loads, not FMAs, bound the
 /// tiled kernel (about 15% of the FMA peak). `matmul_sg.wgsl` loads each value of A once
 /// per subgroup and broadcasts it, and reads B from a uniform buffer where it fits:
-/// about 35-38% of the peak at 65536x128x128 (benches/, `--only dense`). It is used for
-/// outputs at least 32 wide; narrower ones keep the tiled kernel with lanes on rows.
+/// about 38% of the peak at 65536x128x128 against 15% (benches/, `--only dense`). It is
+/// used for outputs at least 32 wide; narrower ones keep the tiled kernel with lanes on
+/// rows.
 #[doc(hidden)]
 pub fn plan_for(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> Plan {
     let cpu = g.info.device_type == wgpu::DeviceType::Cpu;
     if cpu && n >= 32 && subgroup_kernel_fits(g, m, n, k, ta) {
         let uniform_b = (k * n * 4) as u64 <= UNIFORM_STAGING_BYTES;
-        return Plan::Subgroup { tq: if n >= 64 { 2 } else { 1 }, uniform_b };
+        // 32-row blocks halve the storage loads of B per FMA, which pays for long K
+        // (dW = x^T g: +20%) but not where B is a cheap uniform (-5%).
+        let rows = if !uniform_b && k >= 512 && m > 16 { 32 } else { 16 };
+        return Plan::Subgroup { rows, tq: if n >= 64 { 2 } else { 1 }, uniform_b };
     }
     Plan::Tiled(tile_for(g.info.device_type, m, n))
 }
@@ -153,8 +158,9 @@ pub fn matmul_planned(
     let (m, n, k) = dims("matmul", a, b, ta, tb)?;
     let refused = match plan {
         Some(Plan::Tiled(t)) => ![4, 8, 12, 16].contains(&t.tm) || ![1, 2].contains(&t.tq) || t.wg == 0,
-        Some(Plan::Subgroup { tq, uniform_b }) => {
+        Some(Plan::Subgroup { rows, tq, uniform_b }) => {
             !subgroup_kernel_fits(gpu()?, m, n, k, ta)
+                || ![16, 32].contains(&rows)
                 || ![1, 2].contains(&tq)
                 || (uniform_b && (k * n * 4) as u64 > UNIFORM_STAGING_BYTES)
         }
@@ -178,7 +184,9 @@ pub fn matmul_planned(
     let g = gpu()?;
     match plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)) {
         Plan::Tiled(t) => dispatch_tiled(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), t)?,
-        Plan::Subgroup { tq, uniform_b } => dispatch_sg(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), tq, uniform_b)?,
+        Plan::Subgroup { rows, tq, uniform_b } => {
+            dispatch_sg(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), rows, tq, uniform_b)?
+        }
     }
     Ok(out)
 }
@@ -202,13 +210,14 @@ fn dispatch_sg(
     out: &Tensor,
     (m, n, k): (usize, usize, usize),
     (ta, tb, relu): (bool, bool, bool),
+    rows: u32,
     tq: u32,
     uniform_b: bool,
 ) -> Result<()> {
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
     let copy = uniform_b.then(|| (b.buffer(), staging, (k * n * 4) as u64));
     let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
-    let (gy, gz) = row_grid(m.div_ceil(16) as u64);
+    let (gy, gz) = row_grid(m.div_ceil(rows as usize) as u64);
     g.dispatch_after_copy(
         &MATMUL_SG,
         &[
@@ -217,6 +226,7 @@ fn dispatch_sg(
             ("BIAS", bias.is_some() as u32 as f64),
             ("RELU", relu as u32 as f64),
             ("TQ", tq as f64),
+            ("RB", (rows / 8) as f64),
             ("UBO", uniform_b as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
