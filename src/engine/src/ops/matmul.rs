@@ -182,11 +182,10 @@ pub fn matmul_planned(
         return Ok(out);
     }
     let g = gpu()?;
+    let p = Product { a, b, bias, out: &out, m, n, k, ta, tb, relu };
     match plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)) {
-        Plan::Tiled(t) => dispatch_tiled(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), t)?,
-        Plan::Subgroup { rows, tq, uniform_b } => {
-            dispatch_sg(g, a, b, bias, &out, (m, n, k), (ta, tb, relu), rows, tq, uniform_b)?
-        }
+        Plan::Tiled(t) => dispatch_tiled(g, &p, t)?,
+        Plan::Subgroup { rows, tq, uniform_b } => dispatch_sg(g, &p, rows, tq, uniform_b)?,
     }
     Ok(out)
 }
@@ -201,19 +200,23 @@ fn row_grid(blocks: u64) -> (u32, u32) {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn dispatch_sg(
-    g: &Gpu,
-    a: &Tensor,
-    b: &Tensor,
-    bias: Option<&Tensor>,
-    out: &Tensor,
-    (m, n, k): (usize, usize, usize),
-    (ta, tb, relu): (bool, bool, bool),
-    rows: u32,
-    tq: u32,
-    uniform_b: bool,
-) -> Result<()> {
+/// One product to record: out [m, n] = relu?(op(a) op(b) + bias), inner size k.
+#[derive(Clone, Copy)]
+struct Product<'t> {
+    a: &'t Tensor,
+    b: &'t Tensor,
+    bias: Option<&'t Tensor>,
+    out: &'t Tensor,
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    relu: bool,
+}
+
+fn dispatch_sg(g: &Gpu, p: &Product, rows: u32, tq: u32, uniform_b: bool) -> Result<()> {
+    let Product { a, b, bias, out, m, n, k, ta, tb, relu } = *p;
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
     let copy = uniform_b.then(|| (b.buffer(), staging, (k * n * 4) as u64));
     let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
@@ -242,17 +245,8 @@ fn dispatch_sg(
     )
 }
 
-#[allow(clippy::too_many_arguments)]
-fn dispatch_tiled(
-    g: &Gpu,
-    a: &Tensor,
-    b: &Tensor,
-    bias: Option<&Tensor>,
-    out: &Tensor,
-    (m, n, k): (usize, usize, usize),
-    (ta, tb, relu): (bool, bool, bool),
-    t: Tile,
-) -> Result<()> {
+fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
+    let Product { a, b, bias, out, m, n, k, ta, tb, relu } = *p;
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
