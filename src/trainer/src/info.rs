@@ -32,7 +32,18 @@ pub fn print_info() -> Result<()> {
         l.max_compute_workgroups_per_dimension
     ));
     out.push('\n');
+    out.push_str(&format!(
+        "          {} bytes per uniform binding, subgroups of {} to {} invocations",
+        l.max_uniform_buffer_binding_size, i.subgroup_min_size, i.subgroup_max_size
+    ));
+    out.push('\n');
     out.push_str(&format!("features: {:?}", g.features));
+    out.push('\n');
+    // Which matmul kernel the grouped-MLP layer (65536x128 @ 128x128) gets here.
+    out.push_str(&format!(
+        "matmul:   {:?} for 65536x128 @ 128x128",
+        logan_engine::ops::matmul::plan_for(g, 65536, 128, 128, false)
+    ));
     out.push('\n');
     let others: Vec<String> =
         logan_engine::device::list_adapters().into_iter().map(|a| format!("{} ({:?})", a.name, a.backend)).collect();
