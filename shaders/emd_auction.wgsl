@@ -47,6 +47,13 @@
 
 // Invocations per workgroup (one workgroup per cloud): 8 on lavapipe, 256 on GPUs.
 override WG: u32 = 8;
+// Full scans share their loads of b_j through subgroup broadcasts (WG = subgroup size =
+// 8, llvmpipe, where a storage load all lanes make costs as much as 8 different ones):
+// lane l loads b_{j + l} and share8 gives every lane all 8. share8 and SHARE_AVAILABLE
+// come from the file the host appends: emd_share_subgroup.wgsl on devices with
+// subgroups, emd_share_none.wgsl (SHARE_AVAILABLE = false, so never shared) elsewhere.
+// Sharing changes which lane loads what, not the order of the scan: same results.
+override SHARE: bool = false;
 
 const NONE: u32 = 0xffffffffu;
 const NEG_BIG: f32 = -3.40282347e+38;
@@ -182,6 +189,29 @@ fn scan_strided(pa: vec3<f32>, i: u32, base: u32, j0: u32, g: u32) -> Scan {
     return sc;
 }
 
+// Scan of all targets for bidder i, every lane its own bidder: lane l loads b_{j + l}
+// and the broadcasts give every lane all 8 (same order, same result as scan_strided).
+fn scan_shared(pa: vec3<f32>, i: u32, base: u32, lane: u32) -> Scan {
+    let n = p.n;
+    var sc = Scan(NEG_BIG, NEG_BIG, 0u);
+    var j = 0u;
+    for (; j + 8u <= n; j += 8u) {
+        let w = share8(bp[base + j + lane]);
+        sc = consider(sc, i, j, -dist(pa, w[0].xyz) - w[0].w);
+        sc = consider(sc, i, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
+        sc = consider(sc, i, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
+        sc = consider(sc, i, j + 3u, -dist(pa, w[3].xyz) - w[3].w);
+        sc = consider(sc, i, j + 4u, -dist(pa, w[4].xyz) - w[4].w);
+        sc = consider(sc, i, j + 5u, -dist(pa, w[5].xyz) - w[5].w);
+        sc = consider(sc, i, j + 6u, -dist(pa, w[6].xyz) - w[6].w);
+        sc = consider(sc, i, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
+    }
+    for (; j < n; j++) {
+        sc = consider(sc, i, j, value(pa, base, j));
+    }
+    return sc;
+}
+
 struct Scan4 {
     s0: Scan,
     s1: Scan,
@@ -191,7 +221,11 @@ struct Scan4 {
 
 // Target j for four bidders: one load of b_j for four distances.
 fn scan4(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, i0: u32, i1: u32, i2: u32, i3: u32, base: u32, j: u32) -> Scan4 {
-    let q = bp[base + j];
+    return scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j, bp[base + j]);
+}
+
+// Target j (q = bp[j]) for four bidders.
+fn scan4q(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, i0: u32, i1: u32, i2: u32, i3: u32, j: u32, q: vec4<f32>) -> Scan4 {
     return Scan4(
         consider(r.s0, i0, j, -dist(p0, q.xyz) - q.w),
         consider(r.s1, i1, j, -dist(p1, q.xyz) - q.w),
@@ -220,6 +254,9 @@ fn place_bid(base: u32, i: u32, sc: Scan, eps: f32) {
 // Worst-case loop iterations (per 8-lane chunk) of one batch of the bid pass: 4 bidders
 // per lane, 1 per lane, or g lanes per bidder; and of the resolve and assign passes.
 fn batch4_cost() -> u32 {
+    if SHARE && SHARE_AVAILABLE {
+        return p.n / 8u + 12u;
+    }
     return p.n / 4u + 12u;
 }
 
@@ -355,6 +392,24 @@ fn auction(
                 var s2 = s0;
                 var s3 = s0;
                 var j = 0u;
+                if SHARE && SHARE_AVAILABLE {
+                    // Lane l loads b_{j + l}; the broadcasts give every lane all 8.
+                    for (; j + 8u <= n; j += 8u) {
+                        let w = share8(bp[base + j + lid]);
+                        var r = scan4q(Scan4(s0, s1, s2, s3), p0, p1, p2, p3, i0, i1, i2, i3, j, w[0]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 1u, w[1]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 2u, w[2]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 3u, w[3]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 4u, w[4]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 5u, w[5]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 6u, w[6]);
+                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 7u, w[7]);
+                        s0 = r.s0;
+                        s1 = r.s1;
+                        s2 = r.s2;
+                        s3 = r.s3;
+                    }
+                }
                 // Manually unrolled (a loop would count against llvmpipe's limit).
                 for (; j + 4u <= n; j += 4u) {
                     var r = scan4(Scan4(s0, s1, s2, s3), p0, p1, p2, p3, i0, i1, i2, i3, base, j);
@@ -392,7 +447,12 @@ fn auction(
                 used += batch1_cost();
                 let k = s.bidpos + lid;
                 let i = lists[cur + min(k, m - 1u)];
-                let sc = scan_strided(point_a(base, i), i, base, 0u, 1u);
+                var sc: Scan;
+                if SHARE && SHARE_AVAILABLE {
+                    sc = scan_shared(point_a(base, i), i, base, lid);
+                } else {
+                    sc = scan_strided(point_a(base, i), i, base, 0u, 1u);
+                }
                 if k < m {
                     place_bid(base, i, sc, eps);
                 }

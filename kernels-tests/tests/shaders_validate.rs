@@ -1,5 +1,7 @@
 //! Every WGSL file in `shaders/` parses with naga's WGSL front end and validates with
-//! `ValidationFlags::all()`. Needs no device.
+//! `ValidationFlags::all()` (a file the engine only builds with a part appended, as in
+//! `kernel!(a + b, ..)`, is validated with each of its parts: see `COMPOSED`). Needs no
+//! device.
 //!
 //! naga 30 validates modules that still contain `override` declarations
 //! (`Validator::validate` treats them as unresolved), so each file is validated as
@@ -14,16 +16,45 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 /// Shaders must validate with no capability, except those the engine only builds on
-/// devices with the feature behind it: the subgroup matmul (Features::SUBGROUP, which
-/// lets compute shaders use every subgroup operation).
-fn validator(file: &str) -> Validator {
-    if file == "matmul_sg.wgsl" {
+/// devices with the feature behind it: the subgroup matmul and the EMD auction with its
+/// subgroup part (Features::SUBGROUP, which lets compute shaders use every subgroup
+/// operation).
+fn validator(module: &str) -> Validator {
+    if module.contains("matmul_sg.wgsl") || module.contains("emd_share_subgroup.wgsl") {
         let mut v = Validator::new(ValidationFlags::all(), Capabilities::SUBGROUP);
         v.subgroup_stages(ShaderStages::COMPUTE).subgroup_operations(SubgroupOperationSet::all());
         v
     } else {
         Validator::new(ValidationFlags::all(), Capabilities::empty())
     }
+}
+
+/// Shaders the engine builds with a second file appended (`kernel!(a + b, ..)`), and the
+/// parts it appends: each base is validated once per part, parts only appended.
+const COMPOSED: &[(&str, &[&str])] = &[("emd_auction.wgsl", &["emd_share_none.wgsl", "emd_share_subgroup.wgsl"])];
+
+/// The modules the engine builds: (name, source), with composed ones named `a+b`.
+fn modules() -> BTreeMap<String, String> {
+    let files = wgsl_files();
+    let parts: Vec<&str> = COMPOSED.iter().flat_map(|(_, p)| p.iter().copied()).collect();
+    let mut out = BTreeMap::new();
+    for (name, src) in &files {
+        if parts.contains(&name.as_str()) {
+            continue;
+        }
+        match COMPOSED.iter().find(|(base, _)| base == name) {
+            Some((_, with)) => {
+                for part in *with {
+                    let extra = files.get(*part).unwrap_or_else(|| panic!("{name} is composed with {part}, not found"));
+                    out.insert(format!("{name}+{part}"), format!("{src}{extra}"));
+                }
+            }
+            None => {
+                out.insert(name.clone(), src.clone());
+            }
+        }
+    }
+    out
 }
 
 /// Files the engine's kernels are built from; the directory must hold at least these.
@@ -72,7 +103,7 @@ fn shader_directory_holds_the_known_files() {
 
 #[test]
 fn every_shader_parses_and_validates() {
-    let files = wgsl_files();
+    let files = modules();
     assert!(!files.is_empty(), "no .wgsl files in {}", shader_dir().display());
     let mut failures = Vec::new();
     for (name, src) in &files {
@@ -87,9 +118,16 @@ fn every_shader_parses_and_validates() {
 /// The override values the engine uses per file (see src/engine/src/ops/*.rs); every
 /// combination is specialised for every entry point. Files not listed here (or
 /// overrides not named) are specialised with their defaults.
-fn override_sets(file: &str) -> Vec<Vec<(&'static str, f64)>> {
+fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
     let mut sets = Vec::new();
-    match file {
+    match module.split('+').next().unwrap_or(module) {
+        "emd_auction.wgsl" => {
+            for wg in [8.0, 256.0] {
+                for share in [0.0, 1.0] {
+                    sets.push(vec![("WG", wg), ("SHARE", share)]);
+                }
+            }
+        }
         "elementwise.wgsl" => {
             for u in 0..=11 {
                 for b in 0..=3 {
@@ -129,7 +167,7 @@ fn override_sets(file: &str) -> Vec<Vec<(&'static str, f64)>> {
 
 #[test]
 fn every_entry_point_validates_with_overrides_resolved() {
-    let files = wgsl_files();
+    let files = modules();
     let mut failures = Vec::new();
     let mut checked = 0;
     for (name, src) in &files {

@@ -33,6 +33,17 @@ macro_rules! kernel {
             entry: $entry,
         }
     };
+    // A shader with a second file appended (device-specific helpers).
+    ($file:literal + $part:literal, $entry:literal) => {
+        $crate::device::Kernel {
+            name: concat!($file, "+", $part, "::", $entry),
+            source: concat!(
+                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $file)),
+                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $part))
+            ),
+            entry: $entry,
+        }
+    };
 }
 
 const PARAM_SLOT: u64 = 256;

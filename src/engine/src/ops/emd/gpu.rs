@@ -28,7 +28,9 @@ use crate::error::{shape_err, EngineError, Result};
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
 
-const AUCTION: Kernel = kernel!("emd_auction.wgsl", "auction");
+const AUCTION: Kernel = kernel!("emd_auction.wgsl" + "emd_share_none.wgsl", "auction");
+/// The auction with its bid scans sharing loads through subgroups (`SHARE`).
+const AUCTION_SUBGROUP: Kernel = kernel!("emd_auction.wgsl" + "emd_share_subgroup.wgsl", "auction");
 
 /// Loop iterations per dispatch on CPU adapters: below lavapipe's 65,535 limit.
 pub const CPU_BUDGET: u32 = 60_000;
@@ -190,6 +192,11 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
         (10, status.buffer()),
         (11, eps.buffer()),
     ];
+    // Subgroups where the device has them (the module needs the feature); the scans share
+    // loads where a workgroup is one 8-wide subgroup (llvmpipe: about 1.7x faster).
+    let subgroups = g.features.contains(wgpu::Features::SUBGROUP);
+    let kernel = if subgroups { &AUCTION_SUBGROUP } else { &AUCTION };
+    let share = subgroups && wg == 8 && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
     let p = [n as u32, batch as u32, params.max_rounds, schedule.len() as u32, budget, 0];
     let phases = schedule.len() as u32;
     // First batch: one dispatch per phase (enough on GPUs, and for small clouds on CPUs),
@@ -200,7 +207,7 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
     let st = loop {
         dispatches += count as u32;
         for _ in 0..count {
-            g.dispatch(&AUCTION, &[("WG", wg as f64)], &p, &buffers, groups)?;
+            g.dispatch(kernel, &[("WG", wg as f64), ("SHARE", share as u32 as f64)], &p, &buffers, groups)?;
         }
         let st = status.to_vec_u32()?;
         if st.chunks_exact(ST_WORDS).all(|s| s[ST_PHASE] >= phases) {

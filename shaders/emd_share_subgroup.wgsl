@@ -1,0 +1,17 @@
+
+// Appended to emd_auction.wgsl on devices with subgroups (see SHARE there).
+const SHARE_AVAILABLE: bool = true;
+
+// Every lane's v, from registers (the workgroup is one subgroup of 8).
+fn share8(v: vec4<f32>) -> array<vec4<f32>, 8> {
+    var w: array<vec4<f32>, 8>;
+    w[0] = subgroupBroadcast(v, 0u);
+    w[1] = subgroupBroadcast(v, 1u);
+    w[2] = subgroupBroadcast(v, 2u);
+    w[3] = subgroupBroadcast(v, 3u);
+    w[4] = subgroupBroadcast(v, 4u);
+    w[5] = subgroupBroadcast(v, 5u);
+    w[6] = subgroupBroadcast(v, 6u);
+    w[7] = subgroupBroadcast(v, 7u);
+    return w;
+}
