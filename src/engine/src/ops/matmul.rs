@@ -1,6 +1,6 @@
 //! Matrix products and the fully connected layer. Shaders: `shaders/matmul.wgsl` (any
 //! shape, any adapter) and `shaders/matmul_sg.wgsl` (aligned shapes on CPU adapters with
-//! 8-wide subgroups, i.e. llvmpipe: about 3x faster there, see [`Plan`]).
+//! 8-wide subgroups, i.e. llvmpipe: about 2.5x faster there, see [`Plan`]).
 //!
 //! `matmul(a, b, ta, tb)` = op(a) op(b) with op = transpose where asked;
 //! `linear(x, w, b, relu)` = relu?(x w + b) for x `[rows, in]`, w `[in, out]`, b `[out]`.
