@@ -1,5 +1,5 @@
-// Elementwise ops over flat f32 arrays. One invocation per element; the grid may be
-// two-dimensional for large arrays: i = gid.x + gid.y * nwg.x * 256.
+// Elementwise ops over flat f32 arrays. One invocation per element (per vec4 with V4);
+// the grid may be two-dimensional for large arrays: i = gid.x + gid.y * nwg.x * 256.
 
 struct Params {
     n: u32,      // elements of the output
@@ -14,6 +14,10 @@ struct Params {
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> y: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
+// The same buffers as vec4 (V4).
+@group(0) @binding(4) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> y4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> out4: array<vec4<f32>>;
 
 // Unary op code (see ops/elementwise.rs `Unary`).
 override UNARY: u32 = 0u;
@@ -21,37 +25,70 @@ override UNARY: u32 = 0u;
 override BINARY: u32 = 0u;
 // How y broadcasts over x: 0 same shape, 1 y is one row [cols], 2 y is one column [rows], 3 y is a scalar.
 override BROADCAST: u32 = 0u;
+// Four elements an invocation through the vec4 views (the host sets it where n % 4 == 0
+// and, for row and column broadcasting, cols % 4 == 0): on llvmpipe a vec4 load or store
+// costs about what a scalar one does. The same maps either way, component by component.
+override V4: bool = false;
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 256u;
 }
 
+fn unary_map(v: vec4<f32>) -> vec4<f32> {
+    let z = vec4<f32>(0.0);
+    switch UNARY {
+        case 0u: { return max(v, z); }                           // relu
+        case 1u: { return 1.0 / (1.0 + exp(-v)); }               // sigmoid
+        case 2u: { return abs(v); }                              // abs
+        case 3u: { return sqrt(max(v, z)); }                     // sqrt
+        case 4u: { return v * v; }                               // square
+        case 5u: { return select(z, vec4<f32>(1.0), v > z); }    // step (relu mask)
+        case 6u: { return sign(v); }                             // sign
+        case 7u: { return 1.0 / v; }                             // recip
+        case 8u: { return select(z, 1.0 / v, v != z); }          // recip, 0 at 0
+        case 9u: { return inverseSqrt(v); }                      // rsqrt
+        case 10u: { return p.a * v + p.b; }                      // affine
+        default: { return vec4<f32>(p.a); }                      // fill
+    }
+}
+
+fn binary_map(a: vec4<f32>, b: vec4<f32>) -> vec4<f32> {
+    switch BINARY {
+        case 0u: { return a + b; }
+        case 1u: { return a - b; }
+        case 2u: { return a * b; }
+        default: { return a / b; }
+    }
+}
+
 @compute @workgroup_size(256)
 fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
-    if i >= p.n { return; }
-    let v = x[i];
-    var r: f32;
-    switch UNARY {
-        case 0u: { r = max(v, 0.0); }                          // relu
-        case 1u: { r = 1.0 / (1.0 + exp(-v)); }                // sigmoid
-        case 2u: { r = abs(v); }                               // abs
-        case 3u: { r = sqrt(max(v, 0.0)); }                    // sqrt
-        case 4u: { r = v * v; }                                // square
-        case 5u: { r = select(0.0, 1.0, v > 0.0); }            // step (relu mask)
-        case 6u: { r = sign(v); }                              // sign
-        case 7u: { r = 1.0 / v; }                              // recip
-        case 8u: { r = select(0.0, 1.0 / v, v != 0.0); }       // recip, 0 at 0
-        case 9u: { r = inverseSqrt(v); }                       // rsqrt
-        case 10u: { r = p.a * v + p.b; }                       // affine
-        default: { r = p.a; }                                  // fill
+    if V4 {
+        if i < p.n / 4u {
+            out4[i] = unary_map(x4[i]);
+        }
+        return;
     }
-    out[i] = r;
+    if i >= p.n { return; }
+    out[i] = unary_map(vec4<f32>(x[i])).x;
 }
 
 @compute @workgroup_size(256)
 fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
+    if V4 {
+        if i >= p.n / 4u { return; }
+        var b: vec4<f32>;
+        switch BROADCAST {
+            case 0u: { b = y4[i]; }
+            case 1u: { b = y4[i % (p.cols / 4u)]; }
+            case 2u: { b = vec4<f32>(y[i * 4u / p.cols]); }
+            default: { b = vec4<f32>(y[0]); }
+        }
+        out4[i] = binary_map(x4[i], b);
+        return;
+    }
     if i >= p.n { return; }
     var j: u32;
     switch BROADCAST {
@@ -60,16 +97,7 @@ fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
         case 2u: { j = i / p.cols; }
         default: { j = 0u; }
     }
-    let a = x[i];
-    let b = y[j];
-    var r: f32;
-    switch BINARY {
-        case 0u: { r = a + b; }
-        case 1u: { r = a - b; }
-        case 2u: { r = a * b; }
-        default: { r = a / b; }
-    }
-    out[i] = r;
+    out[i] = binary_map(vec4<f32>(x[i]), vec4<f32>(y[j])).x;
 }
 
 // Stateless hash (PCG-style) so a dropout mask is a pure function of (seed, index).

@@ -35,8 +35,9 @@ fn v(x: &Tensor) -> Vec<f32> {
     x.to_vec_f32().unwrap()
 }
 
-/// Awkward element counts: 0, 1, and sizes that are not multiples of 256.
-const SIZES: &[usize] = &[0, 1, 3, 7, 33, 257, 300];
+/// Awkward element counts: 0, 1, and sizes that are not multiples of 256; those with
+/// n % 4 == 0 (4, 64, 300) take the vec4 path of the elementwise kernels.
+const SIZES: &[usize] = &[0, 1, 3, 4, 7, 33, 64, 257, 300];
 
 // ---------------------------------------------------------------------------------
 // Unary maps
@@ -158,7 +159,8 @@ fn binary_cpu(op: Binary, a: f32, b: f32) -> f32 {
 #[test]
 fn binary_every_op_and_broadcast_matches_cpu() {
     let _g = shared();
-    let shapes = [(1, 1), (1, 7), (3, 1), (3, 7), (33, 3), (257, 2), (2, 300), (0, 5), (4, 0)];
+    // With cols % 4 == 0 (and n % 4 == 0) the kernel takes its vec4 path: (5, 8), (16, 4), (2, 300).
+    let shapes = [(1, 1), (1, 7), (3, 1), (3, 7), (33, 3), (257, 2), (2, 300), (5, 8), (16, 4), (3, 4), (0, 5), (4, 0)];
     for (si, &(r, c)) in shapes.iter().enumerate() {
         let x = randn(r * c, 20 + si as u64);
         for bc in [Bcast::Same, Bcast::Row, Bcast::Col, Bcast::Scalar] {

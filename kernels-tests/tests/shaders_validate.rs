@@ -132,7 +132,14 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
             for u in 0..=11 {
                 for b in 0..=3 {
                     for bc in 0..=3 {
-                        sets.push(vec![("UNARY", u as f64), ("BINARY", b as f64), ("BROADCAST", bc as f64)]);
+                        for v4 in [0.0, 1.0] {
+                            sets.push(vec![
+                                ("UNARY", u as f64),
+                                ("BINARY", b as f64),
+                                ("BROADCAST", bc as f64),
+                                ("V4", v4),
+                            ]);
+                        }
                     }
                 }
             }

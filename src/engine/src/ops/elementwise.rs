@@ -99,12 +99,14 @@ fn check_f32(op: &str, t: &Tensor) -> Result<()> {
 pub fn unary_raw(x: &Tensor, op: Unary, a: f32, b: f32) -> Result<Tensor> {
     check_f32("unary", x)?;
     let out = Tensor::empty(x.shape(), DType::F32, "unary")?;
+    let n = x.numel();
+    let v4 = n.is_multiple_of(4);
     gpu()?.dispatch(
         &UNARY,
-        &[("UNARY", op as u32 as f64)],
-        &params(x.numel(), 1, a, b),
-        &[(1, x.buffer()), (3, out.buffer())],
-        grid(x.numel() as u64, 256),
+        &[("UNARY", op as u32 as f64), ("V4", v4 as u32 as f64)],
+        &params(n, 1, a, b),
+        &[(1, x.buffer()), (3, out.buffer()), (4, x.buffer()), (6, out.buffer())],
+        grid(if v4 { n / 4 } else { n } as u64, 256),
     )?;
     Ok(out)
 }
@@ -208,12 +210,15 @@ fn check_bcast(op: &str, x: &Tensor, y: &Tensor, bc: Bcast) -> Result<usize> {
 
 fn binary_with(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, cols: usize) -> Result<Tensor> {
     let out = Tensor::empty(x.shape(), DType::F32, "binary")?;
+    let n = x.numel();
+    // vec4 views where 4 consecutive outputs read 4 consecutive x (and y, or one y).
+    let v4 = n.is_multiple_of(4) && (matches!(bc, Bcast::Same | Bcast::Scalar) || cols.is_multiple_of(4));
     gpu()?.dispatch(
         &BINARY,
-        &[("BINARY", op as u32 as f64), ("BROADCAST", bc as u32 as f64)],
-        &params(x.numel(), cols, 0.0, 0.0),
-        &[(1, x.buffer()), (2, y.buffer()), (3, out.buffer())],
-        grid(x.numel() as u64, 256),
+        &[("BINARY", op as u32 as f64), ("BROADCAST", bc as u32 as f64), ("V4", v4 as u32 as f64)],
+        &params(n, cols, 0.0, 0.0),
+        &[(1, x.buffer()), (2, y.buffer()), (3, out.buffer()), (4, x.buffer()), (5, y.buffer()), (6, out.buffer())],
+        grid(if v4 { n / 4 } else { n } as u64, 256),
     )?;
     Ok(out)
 }
