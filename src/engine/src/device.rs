@@ -48,16 +48,46 @@ macro_rules! kernel {
 
 const PARAM_SLOT: u64 = 256;
 const PARAM_RING_SLOTS: u64 = 4096;
-/// Pending passes before we submit anyway, so huge graphs do not grow one encoder forever.
+/// Pending dispatches before we submit anyway, so huge graphs do not grow one encoder
+/// forever.
 const MAX_PENDING_PASSES: usize = 2048;
 /// Size of the uniform staging buffer: the largest uniform binding WebGPU guarantees.
 pub const UNIFORM_STAGING_BYTES: u64 = 65536;
 
+/// What is recorded and not yet submitted: consecutive dispatches share one compute pass
+/// (wgpu still orders dependent dispatches inside it); a copy or clear ends the pass.
+/// One pass instead of a pass per dispatch halves lavapipe's fixed cost per dispatch
+/// (measured: about 78 against 38 us for 2,000 small dispatches).
 struct Pending {
+    // Declared before the encoder so that, when both go, the pass ends first.
+    pass: Option<wgpu::ComputePass<'static>>,
     encoder: Option<wgpu::CommandEncoder>,
     passes: usize,
     param_slot: u64,
     last_op: &'static str,
+}
+
+impl Pending {
+    /// The encoder with no pass open, for copies and clears.
+    fn encoder(&mut self, device: &wgpu::Device) -> &mut wgpu::CommandEncoder {
+        self.pass = None;
+        self.encoder.get_or_insert_with(|| {
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+        })
+    }
+
+    /// The open compute pass (begun on the encoder if there is none).
+    fn pass(&mut self, device: &wgpu::Device) -> &mut wgpu::ComputePass<'static> {
+        if self.pass.is_none() {
+            let enc = self.encoder.get_or_insert_with(|| {
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+            });
+            let pass =
+                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("step"), timestamp_writes: None });
+            self.pass = Some(pass.forget_lifetime());
+        }
+        self.pass.as_mut().expect("just set")
+    }
 }
 
 /// Counters for tests and benchmarks.
@@ -204,7 +234,7 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             modules: Mutex::new(HashMap::new()),
             pool: Mutex::new(HashMap::new()),
-            pending: Mutex::new(Pending { encoder: None, passes: 0, param_slot: 0, last_op: "" }),
+            pending: Mutex::new(Pending { pass: None, encoder: None, passes: 0, param_slot: 0, last_op: "" }),
             params,
             uniform_staging,
             errors,
@@ -396,19 +426,13 @@ impl Gpu {
             layout: &layout,
             entries: &entries,
         });
-        let enc = pending.encoder.get_or_insert_with(|| {
-            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
-        });
         if let Some((src, dst, bytes)) = copy {
-            enc.copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+            pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
         }
-        {
-            let mut pass =
-                enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(k.name), timestamp_writes: None });
-            pass.set_pipeline(&pipeline);
-            pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-        }
+        let pass = pending.pass(&self.device);
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &bind, &[]);
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
         pending.passes += 1;
         pending.last_op = k.name;
         self.stats.lock().unwrap().dispatches += 1;
@@ -418,22 +442,17 @@ impl Gpu {
     /// Records a zero fill of a buffer.
     pub(crate) fn clear(&self, buf: &wgpu::Buffer) {
         let mut pending = self.pending.lock().unwrap();
-        let enc = pending.encoder.get_or_insert_with(|| {
-            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
-        });
-        enc.clear_buffer(buf, 0, None);
+        pending.encoder(&self.device).clear_buffer(buf, 0, None);
     }
 
     /// Records a buffer-to-buffer copy.
     pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
         let mut pending = self.pending.lock().unwrap();
-        let enc = pending.encoder.get_or_insert_with(|| {
-            self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
-        });
-        enc.copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+        pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
     }
 
     fn submit_locked(&self, pending: &mut Pending) {
+        pending.pass = None;
         if let Some(enc) = pending.encoder.take() {
             self.queue.submit([enc.finish()]);
             self.stats.lock().unwrap().submits += 1;
