@@ -1,6 +1,6 @@
 // Ball query: one invocation per centroid scans its cloud's points in index order and
 // keeps the first K with squared distance < r2 (strict); a short ball is padded with
-// its first hit, an empty one with 0. Distances as in fps.wgsl (unfused).
+// its first hit, an empty one with 0. Distances: sqdist (part_sqdist.wgsl, unfused).
 
 struct Params {
     b: u32,  // clouds
@@ -16,21 +16,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> centroids: array<f32>; // [B, M, 3]
 @group(0) @binding(3) var<storage, read_write> out_idx: array<u32>; // [B, M, K]
 
-// Squared distance dx*dx + dy*dy + dz*dz with every product rounded on its own: each
-// product passes through an integer OR with a zero only known at run time (p.zero), so
-// no driver can contract it into an fma (Vulkan allows contracting a * b + c, and GPU
-// compilers do; lavapipe was measured to evaluate even WGSL fma() unfused, so an
-// explicit fma is no portable answer). The CPU reference computes the same unfused
-// expression, so both agree bit for bit.
-fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
-    let dx = ax - bx;
-    let dy = ay - by;
-    let dz = az - bz;
-    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
-    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
-    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
-    return xx + yy + zz;
-}
+// sqdist: from part_sqdist.wgsl, which the host appends.
 
 @compute @workgroup_size(64)
 fn ball_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -1,6 +1,6 @@
 // Nearest neighbour for Chamfer distance: one invocation per query point of `a` scans
 // all points of the same cloud of `b` and keeps the lowest index among the nearest
-// (strict <). Distances as in fps.wgsl (unfused).
+// (strict <). Distances: sqdist (part_sqdist.wgsl, unfused).
 
 struct Params {
     b: u32, // clouds
@@ -14,21 +14,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> bs: array<f32>; // [B, M, 3]
 @group(0) @binding(3) var<storage, read_write> out_idx: array<u32>; // [B, N]
 
-// Squared distance dx*dx + dy*dy + dz*dz with every product rounded on its own: each
-// product passes through an integer OR with a zero only known at run time (p.zero), so
-// no driver can contract it into an fma (Vulkan allows contracting a * b + c, and GPU
-// compilers do; lavapipe was measured to evaluate even WGSL fma() unfused, so an
-// explicit fma is no portable answer). The CPU reference computes the same unfused
-// expression, so both agree bit for bit.
-fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
-    let dx = ax - bx;
-    let dy = ay - by;
-    let dz = az - bz;
-    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
-    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
-    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
-    return xx + yy + zz;
-}
+// sqdist: from part_sqdist.wgsl, which the host appends.
 
 @compute @workgroup_size(64)
 fn nn_index(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

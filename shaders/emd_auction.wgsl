@@ -50,8 +50,8 @@ override WG: u32 = 8;
 // Full scans share their loads of b_j through subgroup broadcasts (WG = subgroup size =
 // 8, llvmpipe, where a storage load all lanes make costs as much as 8 different ones):
 // lane l loads b_{j + l} and share8 gives every lane all 8. share8 and SHARE_AVAILABLE
-// come from the file the host appends: emd_share_subgroup.wgsl on devices with
-// subgroups, emd_share_none.wgsl (SHARE_AVAILABLE = false, so never shared) elsewhere.
+// come from a part the host appends: part_share8_subgroup.wgsl on devices with
+// subgroups, part_share8_none.wgsl (SHARE_AVAILABLE = false, so never shared) elsewhere.
 // Sharing changes which lane loads what, not the order of the scan: same results.
 override SHARE: bool = false;
 
@@ -108,19 +108,13 @@ var<workgroup> part_best: array<f32, WG>;
 var<workgroup> part_second: array<f32, WG>;
 var<workgroup> part_bj: array<u32, WG>;
 
-// ||a - b|| as cpu::dist_f32 computes it: each product rounded on its own (OR with a zero
-// known only at run time, as in fps.wgsl, so no driver contracts a * b + c into an fma).
+// ||a - b|| as cpu::dist_f32 computes it: each product rounded on its own (sqdist, from
+// part_sqdist.wgsl, so no driver contracts a * b + c into an fma).
 // With a correctly rounded sqrt (lavapipe) the GPU then reproduces the CPU reference bit
 // for bit; WGSL does not require that of sqrt, so other devices may differ in the last
 // bit and follow a slightly different (equally good) auction path.
 fn dist(pa: vec3<f32>, q: vec3<f32>) -> f32 {
-    let dx = pa.x - q.x;
-    let dy = pa.y - q.y;
-    let dz = pa.z - q.z;
-    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
-    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
-    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
-    return sqrt(xx + yy + zz);
+    return sqrt(sqdist(pa.x, pa.y, pa.z, q.x, q.y, q.z));
 }
 
 // Same as cpu::tie_key (u32 arithmetic wraps in WGSL as in Rust's wrapping_mul).

@@ -39,21 +39,7 @@ const FAR: u32 = 0x7f7fffffu; // f32::MAX, the starting distance
 var<workgroup> red_a: array<vec2<u32>, 256>;
 var<workgroup> red_b: array<vec2<u32>, 16>;
 
-// Squared distance dx*dx + dy*dy + dz*dz with every product rounded on its own: each
-// product passes through an integer OR with a zero only known at run time (p.zero), so
-// no driver can contract it into an fma (Vulkan allows contracting a * b + c, and GPU
-// compilers do; lavapipe was measured to evaluate even WGSL fma() unfused, so an
-// explicit fma is no portable answer). The CPU reference computes the same unfused
-// expression, so both agree bit for bit.
-fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
-    let dx = ax - bx;
-    let dy = ay - by;
-    let dz = az - bz;
-    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
-    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
-    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
-    return xx + yy + zz;
-}
+// sqdist: from part_sqdist.wgsl, which the host appends.
 
 fn better(a: vec2<u32>, b: vec2<u32>) -> bool {
     return a.x > b.x || (a.x == b.x && a.y > b.y);

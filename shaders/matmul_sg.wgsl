@@ -78,19 +78,8 @@ fn b_base(cq: u32) -> u32 {
     return cq;
 }
 
-// Every lane's value of v, from registers.
-fn bcast8(v: vec4<f32>) -> array<vec4<f32>, 8> {
-    var w: array<vec4<f32>, 8>;
-    w[0] = subgroupBroadcast(v, 0u);
-    w[1] = subgroupBroadcast(v, 1u);
-    w[2] = subgroupBroadcast(v, 2u);
-    w[3] = subgroupBroadcast(v, 3u);
-    w[4] = subgroupBroadcast(v, 4u);
-    w[5] = subgroupBroadcast(v, 5u);
-    w[6] = subgroupBroadcast(v, 6u);
-    w[7] = subgroupBroadcast(v, 7u);
-    return w;
-}
+// share8 (every lane's value of v, from registers): from part_share8_subgroup.wgsl,
+// which the host appends.
 
 // The vec4 of A this lane loads for rows 8 h .. 8 h + 8 of the block, at kq = 0.
 fn a_base(h: u32, row0: u32, lane: u32) -> u32 {
@@ -107,7 +96,7 @@ fn a_base(h: u32, row0: u32, lane: u32) -> u32 {
 fn load_rows(kq: u32, base: u32) -> array<vec4<f32>, 8> {
     if TA {
         // Row 4 j + c gathers component c from lanes 4 j .. 4 j + 4.
-        let w = bcast8(a4[base + kq * p.m]);
+        let w = share8(a4[base + kq * p.m]);
         var x: array<vec4<f32>, 8>;
         x[0] = vec4<f32>(w[0].x, w[1].x, w[2].x, w[3].x);
         x[1] = vec4<f32>(w[0].y, w[1].y, w[2].y, w[3].y);
@@ -119,7 +108,7 @@ fn load_rows(kq: u32, base: u32) -> array<vec4<f32>, 8> {
         x[7] = vec4<f32>(w[4].w, w[5].w, w[6].w, w[7].w);
         return x;
     }
-    return bcast8(a4[base + kq]);
+    return share8(a4[base + kq]);
 }
 
 // acc (4 columns of one row) += x (4 k) * b (4 k x 4 columns).

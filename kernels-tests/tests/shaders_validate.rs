@@ -1,7 +1,7 @@
 //! Every WGSL file in `shaders/` parses with naga's WGSL front end and validates with
-//! `ValidationFlags::all()` (a file the engine only builds with a part appended, as in
-//! `kernel!(a + b, ..)`, is validated with each of its parts: see `COMPOSED`). Needs no
-//! device.
+//! `ValidationFlags::all()` (a file the engine only builds with parts appended, as in
+//! `kernel!(a + b + .., ..)`, is validated in each composition the engine builds: see
+//! `COMPOSED`). Needs no device.
 //!
 //! naga 30 validates modules that still contain `override` declarations
 //! (`Validator::validate` treats them as unresolved), so each file is validated as
@@ -16,11 +16,11 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 /// Shaders must validate with no capability, except those the engine only builds on
-/// devices with the feature behind it: the subgroup matmul and the EMD auction with its
-/// subgroup part (Features::SUBGROUP, which lets compute shaders use every subgroup
-/// operation).
+/// devices with the feature behind it: the ones with the subgroup part appended (the
+/// subgroup matmul and the EMD auction there; Features::SUBGROUP, which lets compute
+/// shaders use every subgroup operation).
 fn validator(module: &str) -> Validator {
-    if module.contains("matmul_sg.wgsl") || module.contains("emd_share_subgroup.wgsl") {
+    if module.contains("part_share8_subgroup.wgsl") {
         let mut v = Validator::new(ValidationFlags::all(), Capabilities::SUBGROUP);
         v.subgroup_stages(ShaderStages::COMPUTE).subgroup_operations(SubgroupOperationSet::all());
         v
@@ -29,37 +29,61 @@ fn validator(module: &str) -> Validator {
     }
 }
 
-/// Shaders the engine builds with a second file appended (`kernel!(a + b, ..)`), and the
-/// parts it appends: each base is validated once per part, parts only appended.
-const COMPOSED: &[(&str, &[&str])] = &[("emd_auction.wgsl", &["emd_share_none.wgsl", "emd_share_subgroup.wgsl"])];
+/// The shaders the engine builds with parts appended (`kernel!(a + b + .., ..)`), as
+/// [base, parts..]. A base is validated once per composition; `part_*.wgsl` files only
+/// appended.
+const COMPOSED: &[&[&str]] = &[
+    &["fps.wgsl", "part_sqdist.wgsl"],
+    &["ball_query.wgsl", "part_sqdist.wgsl"],
+    &["chamfer.wgsl", "part_sqdist.wgsl"],
+    &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_none.wgsl"],
+    &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_subgroup.wgsl"],
+    &["matmul_sg.wgsl", "part_share8_subgroup.wgsl"],
+];
 
-/// The modules the engine builds: (name, source), with composed ones named `a+b`.
+fn is_part(file: &str) -> bool {
+    file.starts_with("part_")
+}
+
+/// The modules the engine builds: (name, source), with composed ones named `a+b+..`.
 fn modules() -> BTreeMap<String, String> {
     let files = wgsl_files();
-    let parts: Vec<&str> = COMPOSED.iter().flat_map(|(_, p)| p.iter().copied()).collect();
     let mut out = BTreeMap::new();
-    for (name, src) in &files {
-        if parts.contains(&name.as_str()) {
-            continue;
+    for (name, src) in files.iter().filter(|(n, _)| !is_part(n)) {
+        let with: Vec<&&[&str]> = COMPOSED.iter().filter(|c| c[0] == name).collect();
+        if with.is_empty() {
+            out.insert(name.clone(), src.clone());
         }
-        match COMPOSED.iter().find(|(base, _)| base == name) {
-            Some((_, with)) => {
-                for part in *with {
-                    let extra = files.get(*part).unwrap_or_else(|| panic!("{name} is composed with {part}, not found"));
-                    out.insert(format!("{name}+{part}"), format!("{src}{extra}"));
-                }
+        for c in with {
+            let mut source = src.clone();
+            for part in &c[1..] {
+                source += files.get(*part).unwrap_or_else(|| panic!("{name} is composed with {part}, not found"));
             }
-            None => {
-                out.insert(name.clone(), src.clone());
-            }
+            out.insert(c.join("+"), source);
         }
     }
     out
 }
 
+#[test]
+fn every_part_is_appended_somewhere() {
+    for name in wgsl_files().keys().filter(|n| is_part(n)) {
+        assert!(COMPOSED.iter().any(|c| c[1..].contains(&name.as_str())), "{name} is in no composition");
+    }
+}
+
 /// Files the engine's kernels are built from; the directory must hold at least these.
-const KNOWN: &[&str] =
-    &["adam.wgsl", "columns.wgsl", "elementwise.wgsl", "matmul.wgsl", "matmul_sg.wgsl", "reduce.wgsl"];
+const KNOWN: &[&str] = &[
+    "adam.wgsl",
+    "columns.wgsl",
+    "elementwise.wgsl",
+    "matmul.wgsl",
+    "matmul_sg.wgsl",
+    "part_share8_none.wgsl",
+    "part_share8_subgroup.wgsl",
+    "part_sqdist.wgsl",
+    "reduce.wgsl",
+];
 
 fn shader_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("shaders")

@@ -33,13 +33,14 @@ macro_rules! kernel {
             entry: $entry,
         }
     };
-    // A shader with a second file appended (device-specific helpers).
-    ($file:literal + $part:literal, $entry:literal) => {
+    // A shader with parts appended (`shaders/part_*.wgsl`: helpers several shaders share,
+    // or that differ by device), in this order.
+    ($file:literal $(+ $part:literal)+, $entry:literal) => {
         $crate::device::Kernel {
-            name: concat!($file, "+", $part, "::", $entry),
+            name: concat!($file, $("+", $part,)+ "::", $entry),
             source: concat!(
                 include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $file)),
-                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $part))
+                $(include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shaders/", $part)),)+
             ),
             entry: $entry,
         }

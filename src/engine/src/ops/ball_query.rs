@@ -13,7 +13,7 @@ use crate::kernel;
 use crate::ops::fps::{check_loop_trips, cloud_dims, sq_dist};
 use crate::tensor::{DType, Tensor};
 
-const BALL_QUERY: Kernel = kernel!("ball_query.wgsl", "ball_query");
+const BALL_QUERY: Kernel = kernel!("ball_query.wgsl" + "part_sqdist.wgsl", "ball_query");
 
 /// The first `k` neighbours within `radius` of each centroid: u32 `[B, M, k]`.
 pub fn ball_query(xyz: &Tensor, centroids: &Tensor, radius: f32, k: usize) -> Result<Tensor> {

@@ -18,7 +18,7 @@ use crate::ops::group::gather_points;
 use crate::ops::reduce::sum_mid;
 use crate::tensor::{DType, Tensor};
 
-const NN_INDEX: Kernel = kernel!("chamfer.wgsl", "nn_index");
+const NN_INDEX: Kernel = kernel!("chamfer.wgsl" + "part_sqdist.wgsl", "nn_index");
 
 fn pair_dims(op: &str, a: &Tensor, b: &Tensor) -> Result<(usize, usize, usize)> {
     let (ba, n) = cloud_dims(op, a)?;

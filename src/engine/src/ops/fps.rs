@@ -20,8 +20,8 @@ use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
 
-const FPS: Kernel = kernel!("fps.wgsl", "fps");
-const FPS_GLOBAL: Kernel = kernel!("fps.wgsl", "fps_global");
+const FPS: Kernel = kernel!("fps.wgsl" + "part_sqdist.wgsl", "fps");
+const FPS_GLOBAL: Kernel = kernel!("fps.wgsl" + "part_sqdist.wgsl", "fps_global");
 /// Points per invocation the register kernel holds (`PT` in the shader).
 const REG_PER_INVOCATION: usize = 16;
 /// Workgroup size on GPUs (see [`workgroup_size`] for CPU adapters).

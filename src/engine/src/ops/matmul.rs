@@ -13,7 +13,7 @@ use crate::ops::reduce::sum_rows;
 use crate::tensor::{DType, Tensor};
 
 const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
-const MATMUL_SG: Kernel = kernel!("matmul_sg.wgsl", "matmul_sg");
+const MATMUL_SG: Kernel = kernel!("matmul_sg.wgsl" + "part_share8_subgroup.wgsl", "matmul_sg");
 
 fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, usize, usize)> {
     if a.dims() != 2 || b.dims() != 2 || a.dtype() != DType::F32 || b.dtype() != DType::F32 {

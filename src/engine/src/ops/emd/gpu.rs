@@ -28,9 +28,10 @@ use crate::error::{shape_err, EngineError, Result};
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
 
-const AUCTION: Kernel = kernel!("emd_auction.wgsl" + "emd_share_none.wgsl", "auction");
+const AUCTION: Kernel = kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_none.wgsl", "auction");
 /// The auction with its bid scans sharing loads through subgroups (`SHARE`).
-const AUCTION_SUBGROUP: Kernel = kernel!("emd_auction.wgsl" + "emd_share_subgroup.wgsl", "auction");
+const AUCTION_SUBGROUP: Kernel =
+    kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_subgroup.wgsl", "auction");
 
 /// Loop iterations per dispatch on CPU adapters: below lavapipe's 65,535 limit.
 pub const CPU_BUDGET: u32 = 60_000;

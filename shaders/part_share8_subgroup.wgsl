@@ -1,8 +1,10 @@
 
-// Appended to emd_auction.wgsl on devices with subgroups (see SHARE there).
+// Appended to emd_auction.wgsl on devices with subgroups (see SHARE there) and to
+// matmul_sg.wgsl.
 const SHARE_AVAILABLE: bool = true;
 
-// Every lane's v, from registers (the workgroup is one subgroup of 8).
+// Every lane's v, from registers (the workgroup is one subgroup of 8): one vector
+// shuffle each on llvmpipe.
 fn share8(v: vec4<f32>) -> array<vec4<f32>, 8> {
     var w: array<vec4<f32>, 8>;
     w[0] = subgroupBroadcast(v, 0u);

@@ -1,0 +1,19 @@
+
+// Appended to the point-cloud shaders (fps, ball_query, chamfer, emd_auction), which
+// declare `p` with a u32 field `zero` that the host sets to 0.
+//
+// Squared distance dx*dx + dy*dy + dz*dz with every product rounded on its own: each
+// product passes through an integer OR with a zero only known at run time (p.zero), so
+// no driver can contract it into an fma (Vulkan allows contracting a * b + c, and GPU
+// compilers do; lavapipe was measured to evaluate even WGSL fma() unfused, so an
+// explicit fma is no portable answer). The CPU reference computes the same unfused
+// expression, so both agree bit for bit.
+fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
+    let dx = ax - bx;
+    let dy = ay - by;
+    let dz = az - bz;
+    let xx = bitcast<f32>(bitcast<u32>(dx * dx) | p.zero);
+    let yy = bitcast<f32>(bitcast<u32>(dy * dy) | p.zero);
+    let zz = bitcast<f32>(bitcast<u32>(dz * dz) | p.zero);
+    return xx + yy + zz;
+}
