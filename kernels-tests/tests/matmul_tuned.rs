@@ -144,7 +144,7 @@ fn long_k_up_to_the_llvmpipe_loop_limit() {
 
 #[test]
 fn every_tiling_matches_cpu() {
-    use logan_engine::ops::matmul::{matmul_tiled, Tile};
+    use logan_engine::ops::matmul::{matmul_planned, Plan, Tile};
     device();
     // The GPU tiling (4 x 4, 64 invocations) and the other CPU ones, whatever adapter runs.
     let tiles = [
@@ -163,7 +163,10 @@ fn every_tiling_matches_cpu() {
                 let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
                 let bias = Tensor::from_f32(&bv, &[n]).unwrap();
                 let relu = ta == tb;
-                let got = matmul_tiled(&at, &bt, Some(&bias), ta, tb, relu, Some(tile)).unwrap().to_vec_f32().unwrap();
+                let got = matmul_planned(&at, &bt, Some(&bias), ta, tb, relu, Some(Plan::Tiled(tile)))
+                    .unwrap()
+                    .to_vec_f32()
+                    .unwrap();
                 let want = matmul_cpu(&a, &b, Some(&bv), m, n, k, ta, tb, relu);
                 let (abs, rel) = tol(k);
                 assert_close(&format!("{tile:?} m={m} k={k} n={n} ta={ta} tb={tb}"), &got, &want, abs, rel);

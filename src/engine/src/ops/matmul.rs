@@ -38,7 +38,7 @@ fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, 
 
 /// How the kernel tiles C: each invocation owns `tm` rows x `4 tq` columns, `wg`
 /// invocations a workgroup, side by side along the columns (or the rows). The ops pick it
-/// themselves ([`tile_for`]); public for tests and benchmarks ([`matmul_tiled`]).
+/// themselves ([`tile_for`]); public for tests and benchmarks ([`matmul_planned`] with [`Plan::Tiled`]).
 #[doc(hidden)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tile {
@@ -121,26 +121,6 @@ pub fn plan_for(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> Plan {
 
 fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
     matmul_planned(a, b, bias, ta, tb, relu, None)
-}
-
-/// relu?(op(a) op(b) + bias) with a given tile of `matmul.wgsl`, not recorded on the
-/// tape. For tests and benchmarks of the kernel's tilings.
-#[doc(hidden)]
-pub fn matmul_tiled(
-    a: &Tensor,
-    b: &Tensor,
-    bias: Option<&Tensor>,
-    ta: bool,
-    tb: bool,
-    relu: bool,
-    tile: Option<Tile>,
-) -> Result<Tensor> {
-    let (m, n, _) = dims("matmul", a, b, ta, tb)?;
-    let tile = match tile {
-        Some(t) => t,
-        None => tile_for(gpu()?.info.device_type, m, n),
-    };
-    matmul_planned(a, b, bias, ta, tb, relu, Some(Plan::Tiled(tile)))
 }
 
 /// relu?(op(a) op(b) + bias) with a given plan (`None`: the one [`plan_for`] picks), not
