@@ -4,32 +4,16 @@
 //! nearer the dense ground truth than the sparse output repeated m times.
 
 mod common;
-use common::tiny_model;
+use common::{sample, shape_params, tiny_model};
 use logan_gpu::config::{AeTrainConfig, TranslatorConfig, UpsamplerConfig};
 use logan_gpu::data::pairs::{Domain, PairLayout, Split};
 use logan_gpu::io::ply::write_ply;
 use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate, stage_upsample};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 
 const SPARSE: usize = 128;
 const M: usize = 4;
-
-/// A ring (A) or an upright bar (B) in the xy plane: (scale, cx, cy) drawn once per shape,
-/// then `n` points of it.
-fn sample(kind: usize, (s, cx, cy): (f32, f32, f32), n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
-    (0..n)
-        .map(|_| {
-            if kind == 0 {
-                let t = rng.random_range(0.0..std::f32::consts::TAU);
-                let r = s * rng.random_range(0.85f32..1.0);
-                [cx + r * t.cos(), cy + r * t.sin(), 0.0]
-            } else {
-                [cx + rng.random_range(-0.03f32..0.03), cy + rng.random_range(-s..s), 0.0]
-            }
-        })
-        .collect()
-}
 
 /// `<root>/sparse/ring-bar` (SPARSE points) and `<root>/dense/ring-bar` (SPARSE * M points
 /// of the same shapes, same file names).
@@ -41,11 +25,7 @@ fn make_pairs(root: &Path, per_split: usize) -> (PathBuf, PathBuf) {
         for split in [Split::Train, Split::Test] {
             let count = if split == Split::Train { per_split } else { 4 };
             for i in 0..count {
-                let p = (
-                    rng.random_range(0.25f32..0.45),
-                    rng.random_range(-0.05f32..0.05),
-                    rng.random_range(-0.05f32..0.05),
-                );
+                let p = shape_params(&mut rng);
                 let name = format!("s{i:03}.ply");
                 write_ply(&sparse.dir(d, split).join(&name), &sample(kind, p, SPARSE, &mut rng)).unwrap();
                 write_ply(&dense.dir(d, split).join(&name), &sample(kind, p, SPARSE * M, &mut rng)).unwrap();

@@ -9,8 +9,19 @@ use std::path::{Path, PathBuf};
 
 /// A ring (A) or an upright bar (B) in the xy plane, randomly scaled and shifted.
 pub fn shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+    let params = shape_params(rng);
+    sample(kind, params, n, rng)
+}
+
+/// A shape's (scale, cx, cy), as `shape` draws them.
+pub fn shape_params(rng: &mut impl Rng) -> (f32, f32, f32) {
     let s = rng.random_range(0.25f32..0.45);
-    let (cx, cy) = (rng.random_range(-0.05f32..0.05), rng.random_range(-0.05f32..0.05));
+    (s, rng.random_range(-0.05f32..0.05), rng.random_range(-0.05f32..0.05))
+}
+
+/// `n` points of the ring (kind 0) or bar (kind 1) with these (scale, cx, cy): one
+/// shape sampled at several densities (the upsampler test).
+pub fn sample(kind: usize, (s, cx, cy): (f32, f32, f32), n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
     (0..n)
         .map(|_| {
             if kind == 0 {
