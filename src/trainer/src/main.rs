@@ -82,14 +82,8 @@ enum Cmd {
         /// Displacements per point (8: 2,048 -> 16,384 points).
         #[arg(long)]
         m: Option<usize>,
-        #[arg(long)]
-        epochs: Option<usize>,
-        #[arg(long)]
-        batch: Option<usize>,
-        #[arg(long)]
-        lr: Option<f32>,
-        #[arg(long)]
-        seed: Option<u64>,
+        #[command(flatten)]
+        sched: Schedule,
         /// Points per cloud in the EMD loss (4,096).
         #[arg(long)]
         sample_points: Option<usize>,
@@ -205,14 +199,9 @@ struct TrainArgs {
     preset: String,
     #[arg(long)]
     points: Option<usize>,
-    #[arg(long)]
-    epochs: Option<usize>,
-    #[arg(long)]
-    batch: Option<usize>,
-    #[arg(long)]
-    lr: Option<f32>,
-    #[arg(long)]
-    seed: Option<u64>,
+    /// The autoencoder's schedule (the translators take only --seed; see --gan-epochs).
+    #[command(flatten)]
+    sched: Schedule,
     #[arg(long)]
     checkpoint_every: Option<usize>,
     /// Translator epochs (`train` only).
@@ -234,10 +223,9 @@ struct TrainArgs {
     no_cycle_loss: bool,
 }
 
-#[derive(Args, Clone)]
-struct GanArgs {
-    #[arg(long)]
-    run: PathBuf,
+/// Overrides of a stage's schedule; each stage's config has its own defaults.
+#[derive(Args, Clone, Default)]
+struct Schedule {
     #[arg(long)]
     epochs: Option<usize>,
     #[arg(long)]
@@ -246,6 +234,23 @@ struct GanArgs {
     lr: Option<f32>,
     #[arg(long)]
     seed: Option<u64>,
+}
+
+impl Schedule {
+    fn apply(&self, epochs: &mut usize, batch: &mut usize, lr: &mut f32, seed: &mut u64) {
+        *epochs = self.epochs.unwrap_or(*epochs);
+        *batch = self.batch.unwrap_or(*batch);
+        *lr = self.lr.unwrap_or(*lr);
+        *seed = self.seed.unwrap_or(*seed);
+    }
+}
+
+#[derive(Args, Clone)]
+struct GanArgs {
+    #[arg(long)]
+    run: PathBuf,
+    #[command(flatten)]
+    sched: Schedule,
     #[arg(long)]
     lambda2: Option<f32>,
     #[arg(long)]
@@ -275,27 +280,28 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
         train.lr = 1e-3;
         train.checkpoint_every = 2;
     }
-    train.epochs = a.epochs.unwrap_or(train.epochs);
-    train.batch = a.batch.unwrap_or(train.batch);
-    train.lr = a.lr.unwrap_or(train.lr);
-    train.seed = a.seed.unwrap_or(train.seed);
+    a.sched.apply(&mut train.epochs, &mut train.batch, &mut train.lr, &mut train.seed);
     train.checkpoint_every = a.checkpoint_every.unwrap_or(train.checkpoint_every);
     Ok((model, train))
 }
 
-fn gan_config(
-    epochs: Option<usize>,
-    batch: Option<usize>,
-    lr: Option<f32>,
-    seed: Option<u64>,
-    no_fp: bool,
-    no_cy: bool,
-) -> TranslatorConfig {
+fn ae_options(a: &TrainArgs) -> Result<stage_ae::AeOptions> {
+    let (model, train) = ae_configs(a)?;
+    Ok(stage_ae::AeOptions {
+        data: a.data.clone(),
+        out: a.out.clone(),
+        model,
+        train,
+        resume: a.resume,
+        force: a.force,
+        skip_bad: a.skip_bad,
+        limit: a.limit,
+    })
+}
+
+fn gan_config(sched: &Schedule, no_fp: bool, no_cy: bool) -> TranslatorConfig {
     let mut c = TranslatorConfig::default();
-    c.epochs = epochs.unwrap_or(c.epochs);
-    c.batch = batch.unwrap_or(c.batch);
-    c.lr = lr.unwrap_or(c.lr);
-    c.seed = seed.unwrap_or(c.seed);
+    sched.apply(&mut c.epochs, &mut c.batch, &mut c.lr, &mut c.seed);
     c.feature_loss = !no_fp;
     c.cycle_loss = !no_cy;
     c
@@ -342,33 +348,11 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Info => logan_gpu::info::print_info(),
-        Cmd::TrainAe(a) => {
-            let (model, train) = ae_configs(&a)?;
-            let opts = stage_ae::AeOptions {
-                data: a.data,
-                out: a.out,
-                model,
-                train,
-                resume: a.resume,
-                force: a.force,
-                skip_bad: a.skip_bad,
-                limit: a.limit,
-            };
-            stage_ae::train_ae(&opts).map(|_| ())
-        }
+        Cmd::TrainAe(a) => stage_ae::train_ae(&ae_options(&a)?).map(|_| ()),
         Cmd::Train(a) => {
-            let (model, train) = ae_configs(&a)?;
+            let opts = ae_options(&a)?;
+            let train = opts.train.clone();
             let ae_done = a.out.join(logan_gpu::run::AE_CKPT).exists() && a.resume;
-            let opts = stage_ae::AeOptions {
-                data: a.data.clone(),
-                out: a.out.clone(),
-                model,
-                train: train.clone(),
-                resume: a.resume,
-                force: a.force,
-                skip_bad: a.skip_bad,
-                limit: a.limit,
-            };
             if ae_done {
                 eprintln!("stage 1/3: autoencoder (resuming if unfinished)");
             } else {
@@ -378,7 +362,8 @@ fn run(cli: Cli) -> Result<()> {
             eprintln!("stage 2/3: encoding every shape");
             stage_encode::encode(&a.out, &a.data, a.skip_bad, &stage_ae::emd_params(&train))?;
             eprintln!("stage 3/3: latent translators");
-            let mut cfg = gan_config(a.gan_epochs, None, None, a.seed, a.no_feature_loss, a.no_cycle_loss);
+            let sched = Schedule { epochs: a.gan_epochs, seed: a.sched.seed, ..Default::default() };
+            let mut cfg = gan_config(&sched, a.no_feature_loss, a.no_cycle_loss);
             if a.preset == "small" && a.gan_epochs.is_none() {
                 cfg.epochs = 100;
                 cfg.lr_halve_every = 50;
@@ -426,19 +411,16 @@ fn run(cli: Cli) -> Result<()> {
             stage_encode::reconstruct(&run, &files, &out)
         }
         Cmd::TrainTranslator(g) => {
-            let mut cfg = gan_config(g.epochs, g.batch, g.lr, g.seed, g.no_feature_loss, g.no_cycle_loss);
+            let mut cfg = gan_config(&g.sched, g.no_feature_loss, g.no_cycle_loss);
             if let Some(l) = g.lambda2 {
                 cfg.lambda2 = l;
             }
             stage_gan::train_translator(&g.run, &stage_gan::GanOptions { cfg, resume: g.resume, force: g.force })
         }
-        Cmd::TrainUpsampler { run, dense_data, domain, m, epochs, batch, lr, seed, sample_points, limit, force } => {
+        Cmd::TrainUpsampler { run, dense_data, domain, m, sched, sample_points, limit, force } => {
             let mut cfg = logan_gpu::config::UpsamplerConfig::default();
             cfg.m = m.unwrap_or(cfg.m);
-            cfg.epochs = epochs.unwrap_or(cfg.epochs);
-            cfg.batch = batch.unwrap_or(cfg.batch);
-            cfg.lr = lr.unwrap_or(cfg.lr);
-            cfg.seed = seed.unwrap_or(cfg.seed);
+            sched.apply(&mut cfg.epochs, &mut cfg.batch, &mut cfg.lr, &mut cfg.seed);
             cfg.sample_points = sample_points.unwrap_or(cfg.sample_points);
             let domains = logan_gpu::stage_upsample::parse_domains(&run, &domain)?;
             let opts = logan_gpu::stage_upsample::UpsampleOptions { cfg, dense_data, domains, limit, force };
