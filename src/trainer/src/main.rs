@@ -193,8 +193,8 @@ struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     out: PathBuf,
-    /// `paper` (2,048 points, the paper's widths) or `small` (256 points, narrower, 64 shapes per
-    /// domain, 10 + 100 epochs: a run of about ten minutes on a CPU driver).
+    /// `paper` (2,048 points, the paper's widths) or `small` (256 points, narrower layers,
+    /// 8 + 100 epochs: the README's main job, about five minutes on a CPU driver).
     #[arg(long, default_value = "paper")]
     preset: String,
     #[arg(long)]
