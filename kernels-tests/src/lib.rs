@@ -72,22 +72,9 @@ pub fn check_gradient(
     tol_abs: f64,
     tol_rel: f64,
 ) {
-    device();
     let data: Vec<Vec<f32>> =
         shapes.iter().enumerate().map(|(i, s)| randn(s.iter().product(), seed + i as u64)).collect();
-    let params: Vec<Tensor> = data.iter().zip(shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
-    let out = gpu_f(&params).unwrap();
-    let w = randn(out.numel(), seed + 100);
-    let wt = Tensor::from_f32(&w, out.shape()).unwrap();
-    let loss = logan_engine::ops::sum_all(&logan_engine::ops::mul(&out, &wt).unwrap()).unwrap();
-    let refs: Vec<&Tensor> = params.iter().collect();
-    let grads = logan_engine::grad(&loss, &refs, false).unwrap();
-    let inputs64: Vec<Vec<f64>> = data.iter().map(|d| d.iter().map(|&v| v as f64).collect()).collect();
-    let w64: Vec<f64> = w.iter().map(|&v| v as f64).collect();
-    let num = fd_grad(cpu_f, &inputs64, &w64, 1e-4);
-    for (i, (g, n)) in grads.iter().zip(&num).enumerate() {
-        assert_close_f64(&format!("{what}: d/d input {i}"), &g.to_vec_f32().unwrap(), n, tol_abs, tol_rel);
-    }
+    check_gradient_data(what, shapes, &data, seed, gpu_f, cpu_f, 1e-4, tol_abs, tol_rel);
 }
 
 /// Moves every value at least `margin` away from 0 (keeping its sign): for ops with a
