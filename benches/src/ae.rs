@@ -8,6 +8,7 @@
 //! synced before the next (`gpu().sync()`): sync-separated wall time, since the engine
 //! has no timestamp queries wired; shares are of the sum of the phases.
 
+use crate::pointcloud::sphere;
 use crate::row::Row;
 use logan_engine::ops::{self, ball_query, emd, fps, group};
 use logan_engine::optim::{Adam, AdamConfig};
@@ -15,7 +16,6 @@ use logan_engine::{gpu, grad, Result, Tensor};
 use logan_gpu::config::{AeConfig, AeTrainConfig};
 use logan_gpu::model::autoencoder::{Autoencoder, Codes};
 use logan_gpu::stage_ae::emd_params;
-use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
 /// The phases of the broken-down step, in order.
@@ -56,20 +56,6 @@ fn cases(quick: bool) -> Vec<Case> {
             c("paper B=4", AeConfig::default(), 4),
         ]
     }
-}
-
-/// `b` clouds of `n` points on a sphere of radius 0.29 (bounding-box diagonal ~1).
-fn sphere(b: usize, n: usize, seed: u64) -> Vec<f32> {
-    let mut r = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut out = Vec::with_capacity(b * n * 3);
-    while out.len() < b * n * 3 {
-        let v = [r.random_range(-1.0f32..1.0), r.random_range(-1.0f32..1.0), r.random_range(-1.0f32..1.0)];
-        let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        if (0.1..=1.0).contains(&len) {
-            out.extend(v.iter().map(|x| 0.29 * x / len));
-        }
-    }
-    out
 }
 
 struct Model {

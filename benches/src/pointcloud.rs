@@ -73,8 +73,8 @@ fn randn(n: usize, seed: u64) -> Vec<f32> {
     (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect()
 }
 
-/// `b` clouds of `n` points on a sphere of radius 0.29.
-fn sphere(b: usize, n: usize, seed: u64) -> Vec<f32> {
+/// `b` clouds of `n` points on a sphere of radius 0.29 (bounding-box diagonal ~1).
+pub fn sphere(b: usize, n: usize, seed: u64) -> Vec<f32> {
     let mut r = rng(seed);
     let mut out = Vec::with_capacity(b * n * 3);
     while out.len() < b * n * 3 {
