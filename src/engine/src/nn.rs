@@ -121,6 +121,17 @@ impl BatchNorm {
         Ok(y)
     }
 
+    /// Sets the stored statistics to those of `x` `[rows, features]`: its mean and biased
+    /// variance, as a batch of all of `x` would be normalised in training.
+    pub fn set_statistics(&self, x: &Tensor) -> Result<()> {
+        no_grad(|| {
+            let mean = mean_rows(x)?;
+            let xc = sub_row(x, &mean)?;
+            copy_into(&mean_rows(&mul(&xc, &xc)?)?, &self.running_var)?;
+            copy_into(&mean, &self.running_mean)
+        })
+    }
+
     pub fn params(&self) -> Vec<Param> {
         vec![
             Param { name: format!("{}.gamma", self.name), tensor: self.gamma.clone() },

@@ -257,6 +257,9 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
         log.append(&json!({"epoch": epoch, "critic_loss": cl, "translator_loss": tl, "wasserstein": wd, "lr": lr, "seconds": secs}))?;
         let done = epoch + 1;
         if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.epochs {
+            // Inference statistics of each translator from its whole source domain.
+            gan.t_ab.calibrate(&Tensor::from_f32(xa, &[na, d])?)?;
+            gan.t_ba.calibrate(&Tensor::from_f32(xb, &[nb, d])?)?;
             let mut ck = Checkpoint::new();
             ck.meta.insert("kind".into(), "logan-translator".into());
             ck.meta.insert("config".into(), serde_json::to_string(&cfg).unwrap_or_default());
@@ -277,14 +280,15 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
     Ok(())
 }
 
-/// Translates codes `[n, dim]` with T_AB (`to_b`) or T_BA, in batches of up to 128
-/// normalised by their own statistics (see [`Mlp::infer`]).
+/// Translates codes `[n, dim]` with T_AB (`to_b`) or T_BA in inference mode: each code is
+/// normalised by the source domain's statistics ([`Mlp::calibrate`]), so the result does
+/// not depend on which other codes share its batch.
 pub fn translate_codes(gan: &LatentGan, codes: &[f32], dim: usize, to_b: bool) -> Result<Vec<f32>> {
     let t = if to_b { &gan.t_ab } else { &gan.t_ba };
     let mut out = Vec::with_capacity(codes.len());
     for chunk in codes.chunks(128 * dim) {
         let z = Tensor::from_f32(chunk, &[chunk.len() / dim, dim])?;
-        out.extend(logan_engine::no_grad(|| t.infer(&z))?.to_vec_f32()?);
+        out.extend(logan_engine::no_grad(|| t.forward(&z, false, 0))?.to_vec_f32()?);
     }
     Ok(out)
 }

@@ -7,8 +7,8 @@ use common::{shape, tiny_model};
 use logan_gpu::checkpoint::Checkpoint;
 use logan_gpu::config::{AeTrainConfig, TranslatorConfig};
 use logan_gpu::data::pairs::PairLayout;
-use logan_gpu::io::ply::write_ply;
-use logan_gpu::{stage_ae, stage_encode, stage_gan};
+use logan_gpu::io::ply::{read_ply, write_ply};
+use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate};
 use rand::{Rng, SeedableRng};
 use std::path::Path;
 
@@ -97,6 +97,24 @@ fn autoencoder_learns_and_translators_move_codes() {
     let cfg = TranslatorConfig { epochs: 4, batch: 16, seed: 2, checkpoint_every: 2, ..TranslatorConfig::default() };
     stage_gan::train_translator(&run, &stage_gan::GanOptions { cfg, resume: false, force: false }).unwrap();
     assert!(run.join("gan.safetensors").exists() && run.join("gan_loss.png").exists());
+
+    // One shape alone translates exactly as it does among others in a folder (the
+    // translators normalise by stored statistics; resampling is seeded per cloud). The
+    // files hold more points than the model, so resampling is exercised too.
+    let folder = tmp.join("inputs");
+    std::fs::create_dir_all(&folder).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+    for i in 0..5 {
+        write_ply(&folder.join(format!("x{i}.ply")), &shape(i % 2, 200, &mut rng)).unwrap();
+    }
+    stage_translate::translate_files(&run, true, &folder, &tmp.join("out_all"), false).unwrap();
+    for i in [0, 3] {
+        let single = tmp.join(format!("out_{i}"));
+        stage_translate::translate_files(&run, true, &folder.join(format!("x{i}.ply")), &single, false).unwrap();
+        let alone = read_ply(&single.join(format!("x{i}.ply"))).unwrap();
+        let among = read_ply(&tmp.join("out_all").join(format!("x{i}.ply"))).unwrap();
+        assert_eq!(alone, among, "x{i}: translated alone and in its folder differ");
+    }
     let _ = std::fs::remove_dir_all(&tmp);
 }
 
@@ -138,6 +156,11 @@ fn translator_maps_cluster_a_onto_cluster_b() {
     let (a_test, _) = codes.get(logan_gpu::data::pairs::Domain::A, logan_gpu::data::pairs::Split::Test).unwrap();
     let (b_test, _) = codes.get(logan_gpu::data::pairs::Domain::B, logan_gpu::data::pairs::Split::Test).unwrap();
     let moved = stage_gan::translate_codes(&gan, a_test, dim, true).unwrap();
+    // Feature preservation holds for B codes normalised as B's own (training normalised
+    // each batch by itself); inference normalises by the stored statistics, which are A's
+    // for T_AB, so store B's for this check.
+    let (b_train, _) = codes.get(logan_gpu::data::pairs::Domain::B, logan_gpu::data::pairs::Split::Train).unwrap();
+    gan.t_ab.calibrate(&logan_engine::Tensor::from_f32(b_train, &[b_train.len() / dim, dim]).unwrap()).unwrap();
     let kept = stage_gan::translate_codes(&gan, b_test, dim, true).unwrap();
     let mean_dist = |x: &[f32], c: &[f32]| -> f32 {
         x.chunks(dim).map(|r| r.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt()).sum::<f32>()

@@ -150,9 +150,20 @@ impl PairLayout {
 }
 
 /// Reads clouds and resamples each to `n` points (one warning on stderr per distinct
-/// size). A file that cannot be read is an error naming it, or with `skip_bad` a warning
+/// size). Each cloud's resampling is seeded by one draw of `rng` (taken once per call)
+/// and the cloud's own coordinates, so a shape gets the same points whichever files
+/// are loaded with it (`translate` of one file and of its folder agree). A file that cannot be read is an error naming it, or with `skip_bad` a warning
 /// and a count. Returns the clouds, the files they came from, and how many were skipped.
 /// No readable file at all is an error.
+/// A generator seeded by `base` and the bits of a cloud's coordinates (FNV-1a).
+fn cloud_rng(base: u64, pts: &[[f32; 3]]) -> rand::rngs::StdRng {
+    let mut h = 0xcbf2_9ce4_8422_2325u64 ^ base;
+    for v in pts.iter().flatten() {
+        h = (h ^ v.to_bits() as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    rand::SeedableRng::seed_from_u64(h)
+}
+
 #[allow(clippy::type_complexity)]
 pub fn load_clouds(
     files: &[PathBuf],
@@ -167,12 +178,13 @@ pub fn load_clouds(
     let mut used = Vec::with_capacity(files.len());
     let mut skipped = 0usize;
     let mut resized: BTreeMap<usize, usize> = BTreeMap::new();
+    let base: u64 = rng.random();
     for f in files {
         match read_ply(f) {
             Ok(pts) => {
                 let pts = if pts.len() != n {
                     *resized.entry(pts.len()).or_default() += 1;
-                    resample(&pts, n, rng)
+                    resample(&pts, n, &mut cloud_rng(base, &pts))
                 } else {
                     pts
                 };

@@ -13,6 +13,15 @@ pub mod upsampler;
 use logan_engine::nn::{BatchNorm, Linear, Param};
 use logan_engine::{ops, Result, Tensor};
 
+/// How a batch-norm layer normalises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Norm {
+    /// The batch's own statistics (training); `update` also moves the running averages.
+    Batch { update: bool },
+    /// The stored (running or population) statistics: rows are independent (inference).
+    Running,
+}
+
 /// Linear -> batch norm -> ReLU (-> dropout), the hidden layer of heads, translators
 /// and critics.
 pub struct BnLayer {
@@ -28,9 +37,21 @@ impl BnLayer {
         })
     }
 
-    /// `dropout`: (probability, seed) when training with dropout.
+    /// `dropout`: (probability, seed) when training with dropout. Training mode normalises
+    /// with the batch's statistics and moves the running averages toward them.
     pub fn forward(&self, x: &Tensor, training: bool, dropout: Option<(f32, u32)>) -> Result<Tensor> {
-        let h = ops::relu(&self.bn.forward(&self.fc.forward(x, false)?, training)?)?;
+        self.forward_with(x, if training { Norm::Batch { update: true } } else { Norm::Running }, dropout)
+    }
+
+    /// [`Self::forward`] with the normalisation chosen explicitly; dropout applies only to
+    /// batch-normalised (training) calls.
+    pub fn forward_with(&self, x: &Tensor, norm: Norm, dropout: Option<(f32, u32)>) -> Result<Tensor> {
+        let z = self.fc.forward(x, false)?;
+        let (h, training) = match norm {
+            Norm::Batch { update } => (self.bn.forward_train(&z, update)?, true),
+            Norm::Running => (self.bn.forward(&z, false)?, false),
+        };
+        let h = ops::relu(&h)?;
         match dropout {
             Some((p, seed)) if training && p > 0.0 => ops::dropout(&h, p, seed),
             _ => Ok(h),

@@ -7,7 +7,7 @@
 //! - translator loss: -E[F_Y(T_XY(x))] + alpha * mean|y - T_XY(y)|
 //!   + beta * (mean|T_YX(T_XY(x)) - x| + mean|T_XY(T_YX(y)) - y|).
 
-use super::BnLayer;
+use super::{BnLayer, Norm};
 use crate::config::TranslatorConfig;
 use logan_engine::nn::{Linear, Param};
 use logan_engine::ops::{self, row_norm};
@@ -38,29 +38,34 @@ impl Mlp {
         Ok(Mlp { hidden: layers, out: Linear::new(&format!("{name}.out"), w, output, rng)?, dropout })
     }
 
-    /// `seed` picks the dropout masks of this call (training only).
+    /// `seed` picks the dropout masks of this call (training only). Training normalises
+    /// each batch by its own statistics and leaves the stored ones alone: a translator
+    /// sees batches of both domains (its source for the adversarial and cycle terms, its
+    /// target for feature preservation), so running averages would mix them. Inference
+    /// uses the statistics [`Mlp::calibrate`] stored, so rows are independent.
     pub fn forward(&self, x: &Tensor, training: bool, seed: u32) -> Result<Tensor> {
+        let norm = if training { Norm::Batch { update: false } } else { Norm::Running };
         let mut h = x.clone();
         for (i, l) in self.hidden.iter().enumerate() {
-            h = l.forward(&h, training, Some((self.dropout, seed.wrapping_mul(31).wrapping_add(i as u32))))?;
+            h = l.forward_with(&h, norm, Some((self.dropout, seed.wrapping_mul(31).wrapping_add(i as u32))))?;
         }
         self.out.forward(&h, false)
     }
 
-    /// Inference on a batch normalised with its own statistics (no dropout, no update of
-    /// the running averages). Translators are trained on single-domain batches (A batches
-    /// for the adversarial and cycle terms, B batches for feature preservation), so their
-    /// running averages mix both domains; normalising a batch by itself is what training
-    /// did. A single code falls back to the running averages.
-    pub fn infer(&self, x: &Tensor) -> Result<Tensor> {
-        if x.dim(0) < 2 {
-            return self.forward(x, false, 0);
-        }
-        let mut h = x.clone();
-        for l in &self.hidden {
-            h = ops::relu(&l.bn.forward_train(&l.fc.forward(&h, false)?, false)?)?;
-        }
-        self.out.forward(&h, false)
+    /// Stores in every batch-norm layer the population statistics (mean, biased variance)
+    /// of `x` `[rows, input]` passed through the layers below it without dropout. Called
+    /// with a translator's whole source-domain training set, this makes inference
+    /// normalise a code the same way whether it is translated alone or in a folder.
+    pub fn calibrate(&self, x: &Tensor) -> Result<()> {
+        logan_engine::no_grad(|| {
+            let mut h = x.clone();
+            for l in &self.hidden {
+                let z = l.fc.forward(&h, false)?;
+                l.bn.set_statistics(&z)?;
+                h = ops::relu(&l.bn.forward(&z, false)?)?;
+            }
+            Ok(())
+        })
     }
 
     pub fn params(&self) -> Vec<Param> {
