@@ -108,10 +108,19 @@ enum Cmd {
     /// Chamfer distance between two clouds.
     Chamfer { a: PathBuf, b: PathBuf },
     /// Translate the test set and compare with the ground truth (gt_<B>_test, gt_<A>_test):
-    /// Chamfer, EMD/n and, for 2D clouds, the paper's image MSE / IOU; writes eval.json, eval.md.
+    /// Chamfer, EMD/n and, for 2D clouds, the paper's image MSE / IOU against the glyph
+    /// images; writes eval.json, eval.md.
     Eval {
         #[arg(long)]
         run: PathBuf,
+        /// Score another pair folder of the same two domains (default: the run's own data).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Which shapes: `test` (the test split), or `all` (both splits: for a folder the run
+        /// was not trained on; train shapes take the same-name shape of the other domain as
+        /// ground truth).
+        #[arg(long, default_value = "test", value_parser = ["test", "all"])]
+        split: String,
         /// Where eval.json and eval.md go (default: the run directory).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -451,11 +460,18 @@ fn run(cli: Cli) -> Result<()> {
             let out = out.unwrap_or_else(|| run.clone());
             logan_gpu::stage_upsample::evaluate_dense(&run, &dense, &out).map(|_| ())
         }
-        Cmd::Eval { run, out, radius, dense_data: None } => logan_gpu::stage_eval::evaluate(
-            &run,
-            &logan_gpu::stage_eval::EvalOptions { out, radius, ..Default::default() },
-        )
-        .map(|_| ()),
+        Cmd::Eval { run, out, radius, data, split, dense_data: None } => {
+            let split = if split == "all" {
+                logan_gpu::stage_eval::EvalSplit::All
+            } else {
+                logan_gpu::stage_eval::EvalSplit::Test
+            };
+            logan_gpu::stage_eval::evaluate(
+                &run,
+                &logan_gpu::stage_eval::EvalOptions { out, radius, data, split, ..Default::default() },
+            )
+            .map(|_| ())
+        }
     }
 }
 

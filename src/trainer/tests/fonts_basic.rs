@@ -207,6 +207,19 @@ fn content_pair_layout_and_ground_truth() {
     assert_eq!(gt_r, r, "ground truth of G's test shape = the same font's R");
     assert_eq!(read_points(&pair.join("gt_G_test/DejaVuSans.ply")), g);
     assert!(pair.join("manifest.tsv").is_file());
+    // Each cloud has its glyph image beside it, in the same frame: the rendered letter.
+    let font = load(&p);
+    for (sub, letter) in [("G_test", 'G'), ("R_test", 'R'), ("gt_R_test", 'R'), ("gt_G_test", 'G')] {
+        let (ink, size) = logan_gpu::io::glyph::read_mask_png(&pair.join(sub).join("DejaVuSans.png")).unwrap();
+        assert_eq!(size, 256, "{sub}");
+        assert_eq!(ink, render_glyph(&font, letter, 256).unwrap().ink, "{sub}: glyph image is the rendered {letter}");
+    }
+    // Every sampled point lies on an inked pixel of its glyph image (same frame).
+    let (ink, _) = logan_gpu::io::glyph::read_mask_png(&pair.join("G_test/DejaVuSans.png")).unwrap();
+    for q in &g {
+        let (c, r) = (((q[0] + 0.5) * 256.0) as usize, ((0.5 - q[1]) * 256.0) as usize);
+        assert!(ink[r.min(255) * 256 + c.min(255)], "point {q:?} off the glyph image");
+    }
     // Deterministic and rebuildable in place; all in train with fraction 0.
     let rep2 = build_pair(&faces, &kind, &d, 64, 0.0, 3).unwrap();
     assert_eq!(read_points(&pair.join("G_train/DejaVuSans.ply")), g, "same seed, same samples");

@@ -122,3 +122,35 @@ fn hull_radius_scales_with_density() {
     assert_eq!(hull_radius_for_points(512), 20.0);
     assert!(hull_radius_for_points(0).is_finite());
 }
+
+#[test]
+fn glyph_png_round_trip_and_bad_files() {
+    let dir = std::env::temp_dir().join(format!("logan-glyph-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mask = synthetic_mask();
+    let p = dir.join("g.png");
+    logan_gpu::io::glyph::write_mask_png(&p, &mask.ink, 256).unwrap();
+    let (ink, size) = logan_gpu::io::glyph::read_mask_png(&p).unwrap();
+    assert_eq!((size, ink), (256, mask.ink.clone()));
+    // A mask of the wrong length is refused, and nothing is written.
+    let q = dir.join("short.png");
+    assert!(logan_gpu::io::glyph::write_mask_png(&q, &mask.ink[..100], 256).is_err());
+    assert!(!q.exists());
+    // Not a PNG, truncated, not square: one-line errors naming the file.
+    std::fs::write(&q, b"not a png").unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    let t = dir.join("truncated.png");
+    std::fs::write(&t, &bytes[..bytes.len() / 2]).unwrap();
+    let r = dir.join("rect.png");
+    render_rect(&r);
+    for bad in [&q, &t, &r] {
+        let e = logan_gpu::io::glyph::read_mask_png(bad).unwrap_err().to_string();
+        assert!(e.contains(&bad.display().to_string()) && !e.contains('\n'), "{e}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A 4 x 2 RGB picture (not square).
+fn render_rect(path: &std::path::Path) {
+    logan_gpu::render::Image::new(4, 2, logan_gpu::render::WHITE).save_png(path).unwrap();
+}

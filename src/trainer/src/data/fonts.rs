@@ -1405,10 +1405,10 @@ pub fn build_pair_sides(
                     let dom = if in_a { &na } else { &nb };
                     for &l in &letters {
                         match sample_letter(&font, l, points, seed, &f.postscript) {
-                            Ok(cloud) => {
+                            Ok(letter) => {
                                 let sub = format!("{dom}_{split}");
                                 let file = format!("{stem}_{l}.ply");
-                                write_cloud(&pair_dir.join(&sub).join(&file), &cloud)?;
+                                write_cloud(&pair_dir.join(&sub).join(&file), &letter)?;
                                 *counts.entry(sub).or_default() += 1;
                                 wrote = true;
                             }
@@ -1525,7 +1525,7 @@ fn load_guarded(f: &Face) -> Result<FontVec> {
 
 /// Renders letter `l` and samples `points` points, with an RNG seeded from (seed, face,
 /// letter), so a shape does not depend on which other faces are built.
-fn sample_letter(font: &FontVec, l: char, points: usize, seed: u64, face: &str) -> Result<Vec<[f32; 3]>> {
+fn sample_letter(font: &FontVec, l: char, points: usize, seed: u64, face: &str) -> Result<Letter> {
     let mask = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| render_glyph(font, l, GLYPH_SIZE)))
         .map_err(|_| Error::new(format!("'{l}': the rasteriser panicked")))?
         .ok_or_else(|| Error::new(format!("no outline for '{l}'")))?;
@@ -1534,11 +1534,19 @@ fn sample_letter(font: &FontVec, l: char, points: usize, seed: u64, face: &str) 
     if cloud.is_empty() {
         return Err(Error::new(format!("'{l}' renders empty")));
     }
-    Ok(cloud)
+    Ok(Letter { mask, cloud })
 }
 
-fn write_cloud(path: &Path, pts: &[[f32; 3]]) -> Result<()> {
-    crate::io::ply::write_ply(path, pts)
+/// A rendered letter and the cloud sampled from it.
+struct Letter {
+    mask: GlyphMask,
+    cloud: Vec<[f32; 3]>,
+}
+
+/// Writes the cloud as `<path>` (PLY) and its glyph image beside it (`.png`, the same frame).
+fn write_cloud(path: &Path, letter: &Letter) -> Result<()> {
+    crate::io::ply::write_ply(path, &letter.cloud)?;
+    crate::io::glyph::write_mask_png(&crate::io::glyph::glyph_path(path), &letter.mask.ink, letter.mask.size)
 }
 
 // ---------------------------------------------------------------------------------------

@@ -78,3 +78,41 @@ pub fn make_ring_bar_pair(parent: &Path, train: usize, points: usize) -> PathBuf
     }
     layout.root
 }
+
+/// A glyph image for a synthetic shape: a dense sampling of it rendered in the glyph frame
+/// (the tests' stand-in for the font builder's rendered letter).
+pub fn glyph_of(kind: usize, params: (f32, f32, f32)) -> Vec<bool> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(99);
+    logan_gpu::metrics::cloud_to_image(&sample(kind, params, 6000, &mut rng), 256, 3.0)
+}
+
+/// Writes `n` points of a shape as `<path>` and its glyph image beside it (`.png`).
+pub fn write_shape_with_glyph(path: &Path, kind: usize, params: (f32, f32, f32), n: usize, rng: &mut impl Rng) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    write_ply(path, &sample(kind, params, n, rng)).unwrap();
+    logan_gpu::io::glyph::write_mask_png(&logan_gpu::io::glyph::glyph_path(path), &glyph_of(kind, params), 256)
+        .unwrap();
+}
+
+/// A ring-bar content pair with ground truth and glyph images: face `i` has a ring and a
+/// bar of the same (scale, centre), so a translation that keeps the face's style scores
+/// well against the other letter. Train faces `f{i}` in both domains, test faces `s{i}`
+/// with `gt_<B>_test` / `gt_<A>_test`.
+pub fn make_styled_pair(parent: &Path, train: usize, test: usize, points: usize, seed: u64) -> PathBuf {
+    let layout = PairLayout::create(parent, "ring", "bar").unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    for (split, count, prefix) in [(Split::Train, train, "f"), (Split::Test, test, "s")] {
+        for i in 0..count {
+            let params = shape_params(&mut rng);
+            let name = format!("{prefix}{i:03}.ply");
+            for (d, kind) in [(Domain::A, 0), (Domain::B, 1)] {
+                write_shape_with_glyph(&layout.dir(d, split).join(&name), kind, params, points, &mut rng);
+                if split == Split::Test {
+                    let gt = layout.root.join(format!("gt_{}_test", layout.name(d)));
+                    write_shape_with_glyph(&gt.join(&name), kind, params, points, &mut rng);
+                }
+            }
+        }
+    }
+    layout.root
+}
