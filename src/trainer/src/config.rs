@@ -50,13 +50,20 @@ impl Default for AeConfig {
 }
 
 impl AeConfig {
+    /// Divides the decoder's hidden widths by `div` (at least 32 each); 1 keeps the paper's.
+    pub fn with_decoder_div(mut self, div: usize) -> AeConfig {
+        let paper = AeConfig::default().decoder;
+        self.decoder = paper.iter().map(|w| (w / div.max(1)).max(32)).collect();
+        self
+    }
+
     /// The code width: the sum of the branch heads' last widths (256 by default).
     pub fn code_dim(&self) -> usize {
         self.sa.iter().map(|s| *s.head.last().unwrap_or(&0)).sum()
     }
 
     /// A reduced model for CPU drivers: fewer points, centroids and neighbours, narrower
-    /// layers, the same structure. `scale` divides widths (1 = paper widths).
+    /// layers, the same structure. `width_div` divides every width (1 = the paper's).
     pub fn small(points: usize, width_div: usize) -> AeConfig {
         let mut c = AeConfig::default();
         let f = points as f32 / 2048.0;
@@ -106,6 +113,23 @@ pub struct AeTrainConfig {
     /// Auction EMD: final epsilon and round cap during training.
     pub emd_eps: f32,
     pub emd_rounds: u32,
+    /// Cosine decay of the learning rate from `lr` to this over all steps of `epochs`;
+    /// `None`: constant (the paper's). Short runs end nearer a minimum with it.
+    #[serde(default)]
+    pub lr_final: Option<f32>,
+}
+
+impl AeTrainConfig {
+    /// The learning rate of step `step` of `total`.
+    pub fn lr_at(&self, step: usize, total: usize) -> f32 {
+        match self.lr_final {
+            Some(end) if total > 1 => {
+                let t = step.min(total - 1) as f64 / (total - 1) as f64;
+                (end as f64 + (self.lr - end) as f64 * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())) as f32
+            }
+            _ => self.lr,
+        }
+    }
 }
 
 impl Default for AeTrainConfig {
@@ -118,6 +142,7 @@ impl Default for AeTrainConfig {
             checkpoint_every: 10,
             emd_eps: 0.005,
             emd_rounds: 2000,
+            lr_final: None,
         }
     }
 }
@@ -148,6 +173,10 @@ pub struct TranslatorConfig {
     pub critic_steps: usize,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// Iterations per epoch; `None`: the paper's count from the data size (which is 1 for
+    /// a few hundred codes, so small sets give it explicitly and keep the epoch schedule).
+    #[serde(default)]
+    pub iterations_per_epoch: Option<usize>,
 }
 
 impl Default for TranslatorConfig {
@@ -171,6 +200,7 @@ impl Default for TranslatorConfig {
             critic_steps: 2,
             seed: 1,
             checkpoint_every: 50,
+            iterations_per_epoch: None,
         }
     }
 }
@@ -182,9 +212,10 @@ impl TranslatorConfig {
         (self.lr * 0.5f32.powi(halvings)).max(self.lr_min)
     }
 
-    /// floor(floor(min(|X|, |Y|) / batch) / 2), at least 1.
+    /// The configured count, else the paper's floor(floor(min(|X|, |Y|) / batch) / 2);
+    /// at least 1.
     pub fn iterations_per_epoch(&self, nx: usize, ny: usize) -> usize {
-        ((nx.min(ny) / self.batch.max(1)) / 2).max(1)
+        self.iterations_per_epoch.unwrap_or((nx.min(ny) / self.batch.max(1)) / 2).max(1)
     }
 }
 
@@ -240,6 +271,51 @@ impl Default for UpsamplerConfig {
             checkpoint_every: 10,
             emd_eps: 0.005,
             emd_rounds: 2000,
+        }
+    }
+}
+
+/// The named starting points of `train` (`--preset`); each owns every default it changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The paper's network and schedule: 2,048 points, its widths, 400 + 600 epochs.
+    Paper,
+    /// The README's main job: about ten minutes on lavapipe on 2 cores, train to eval.
+    Small,
+    /// About an hour on lavapipe on 2 cores: the same network as `small`, trained longer.
+    Long,
+}
+
+impl Preset {
+    /// The autoencoder; `points` overrides the preset's point count.
+    pub fn autoencoder(self, points: Option<usize>) -> AeConfig {
+        match self {
+            Preset::Paper => AeConfig { points: points.unwrap_or(2048), ..AeConfig::default() },
+            // Narrow encoder (its grouped MLPs are most of the step), the paper's decoder
+            // (its cost is small beside the encoder's, and it sets how sharp outputs are).
+            Preset::Small | Preset::Long => AeConfig::small(points.unwrap_or(256), 4).with_decoder_div(1),
+        }
+    }
+
+    pub fn ae_training(self) -> AeTrainConfig {
+        let paper = AeTrainConfig::default();
+        match self {
+            Preset::Paper => paper,
+            Preset::Small => AeTrainConfig { epochs: 8, lr: 1e-3, checkpoint_every: 2, ..paper },
+            Preset::Long => AeTrainConfig { epochs: 60, lr: 1e-3, checkpoint_every: 5, ..paper },
+        }
+    }
+
+    pub fn translator(self) -> TranslatorConfig {
+        let paper = TranslatorConfig::default();
+        match self {
+            Preset::Paper => paper,
+            Preset::Small => {
+                TranslatorConfig { epochs: 100, lr_halve_every: 50, iterations_per_epoch: Some(1), ..paper }
+            }
+            Preset::Long => {
+                TranslatorConfig { epochs: 600, lr_halve_every: 100, iterations_per_epoch: Some(4), ..paper }
+            }
         }
     }
 }

@@ -2,7 +2,7 @@
 //! naming the file or cause and exits non-zero.
 
 use clap::{Args, Parser, Subcommand};
-use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig};
+use logan_gpu::config::{AeConfig, AeTrainConfig, Preset, TranslatorConfig};
 use logan_gpu::error::{Error, Result};
 use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate};
 use std::path::PathBuf;
@@ -202,22 +202,41 @@ struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     out: PathBuf,
-    /// `paper` (2,048 points, the paper's widths) or `small` (256 points, narrower layers,
-    /// 8 + 100 epochs: the README's main job, about five minutes on a CPU driver).
-    #[arg(long, default_value = "paper")]
-    preset: String,
+    /// `paper`: the paper's network and schedule (2,048 points, 400 + 600 epochs; a GPU's
+    /// job). `small`: the README's main job, about ten minutes on lavapipe on 2 cores.
+    /// `long`: the same network as `small` trained about an hour on lavapipe.
+    #[arg(long, value_enum, default_value = "paper")]
+    preset: Preset,
+    /// Points per shape (the preset's by default; shapes are resampled to it).
     #[arg(long)]
     points: Option<usize>,
+    /// Divide the encoder's layer widths by this (1 = the paper's; the preset's by default).
+    #[arg(long)]
+    width_div: Option<usize>,
+    /// Divide the decoder's hidden widths by this (1 = the paper's; the preset's by default).
+    #[arg(long)]
+    decoder_div: Option<usize>,
     /// The autoencoder's schedule (the translators take only --seed; see --gan-epochs).
     #[command(flatten)]
     sched: Schedule,
+    /// Decay the autoencoder's learning rate to this (cosine over the run; default: the
+    /// preset's; `--lr-final 0` is not constant, it decays to zero).
+    #[arg(long)]
+    lr_final: Option<f32>,
+    /// Save a checkpoint every this many epochs.
     #[arg(long)]
     checkpoint_every: Option<usize>,
     /// Translator epochs (`train` only).
     #[arg(long)]
     gan_epochs: Option<usize>,
+    /// Translator iterations per epoch (`train` only; default: the preset's, else the
+    /// paper's count from the data size).
+    #[arg(long)]
+    gan_iters_per_epoch: Option<usize>,
+    /// Continue the run from its checkpoints (an unfinished or extended stage).
     #[arg(long)]
     resume: bool,
+    /// Replace an existing run directory's checkpoints.
     #[arg(long)]
     force: bool,
     /// Skip unreadable shapes with a warning instead of stopping.
@@ -226,8 +245,10 @@ struct TrainArgs {
     /// Train on at most this many shapes of each domain.
     #[arg(long)]
     limit: Option<usize>,
+    /// Train the translators without the feature-preservation loss (an ablation).
     #[arg(long)]
     no_feature_loss: bool,
+    /// Train the translators without the cycle loss (an ablation).
     #[arg(long)]
     no_cycle_loss: bool,
 }
@@ -235,12 +256,16 @@ struct TrainArgs {
 /// Overrides of a stage's schedule; each stage's config has its own defaults.
 #[derive(Args, Clone, Default)]
 struct Schedule {
+    /// Training epochs (the stage's or preset's default otherwise).
     #[arg(long)]
     epochs: Option<usize>,
+    /// Shapes (or codes) per batch.
     #[arg(long)]
     batch: Option<usize>,
+    /// Adam's learning rate (the translators': its value before the halvings).
     #[arg(long)]
     lr: Option<f32>,
+    /// Seed of initialisation, shuffles and sampling: the same seed gives the same run.
     #[arg(long)]
     seed: Option<u64>,
 }
@@ -256,41 +281,70 @@ impl Schedule {
 
 #[derive(Args, Clone)]
 struct GanArgs {
+    /// Run directory (with the autoencoder's codes, `logan-gpu encode`).
     #[arg(long)]
     run: PathBuf,
+    /// Start from this preset's translator settings (default: the preset the run was
+    /// trained with, else `paper`).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
     #[command(flatten)]
     sched: Schedule,
+    /// Iterations per epoch (default: the preset's, else the paper's count from the data size).
+    #[arg(long)]
+    iters_per_epoch: Option<usize>,
+    /// Gradient-penalty weight lambda_2 (10; the paper used 40 for its smallest sets).
     #[arg(long)]
     lambda2: Option<f32>,
+    /// Train without the feature-preservation loss (an ablation).
     #[arg(long)]
     no_feature_loss: bool,
+    /// Train without the cycle loss (an ablation).
     #[arg(long)]
     no_cycle_loss: bool,
+    /// Continue from the run's translator checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Replace the run's translators.
     #[arg(long)]
     force: bool,
 }
 
+/// The preset a run was trained with, as `train`/`train-ae` recorded it in `run.json`.
+fn run_preset(run: &std::path::Path) -> Option<Preset> {
+    let j = logan_gpu::run::read_json(&run.join("run.json")).ok()?;
+    <Preset as clap::ValueEnum>::from_str(j.get("preset")?.as_str()?, true).ok()
+}
+
+/// Records the preset in `run.json`, for later stages' defaults.
+fn record_preset(run: &std::path::Path, preset: Preset) -> Result<()> {
+    let path = run.join("run.json");
+    let mut j = logan_gpu::run::read_json(&path)?;
+    let name = clap::ValueEnum::to_possible_value(&preset).map(|v| v.get_name().to_string()).unwrap_or_default();
+    j["preset"] = serde_json::Value::String(name);
+    logan_gpu::run::write_json(&path, &j)
+}
+
 fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
-    let mut model = match a.preset.as_str() {
-        "paper" => AeConfig::default(),
-        "small" => AeConfig::small(a.points.unwrap_or(256), 4),
-        p => return Err(Error::new(format!("--preset {p}: expected paper or small"))),
-    };
-    if let Some(p) = a.points {
-        if a.preset == "paper" {
-            model = AeConfig { points: p, ..model };
+    let mut model = a.preset.autoencoder(a.points);
+    if let Some(div) = a.width_div {
+        let decoder = model.decoder.clone();
+        model = AeConfig { decoder, ..AeConfig::small(model.points, div.max(1)) };
+        if a.preset == Preset::Paper {
+            // The paper's centroids and neighbours, narrower layers only.
+            let paper = AeConfig::default();
+            for (s, p) in model.sa.iter_mut().zip(&paper.sa) {
+                s.nsample = p.nsample;
+            }
         }
     }
-    let mut train = AeTrainConfig::default();
-    if a.preset == "small" {
-        train.epochs = 8;
-        train.lr = 1e-3;
-        train.checkpoint_every = 2;
+    if let Some(div) = a.decoder_div {
+        model = model.with_decoder_div(div);
     }
+    let mut train = a.preset.ae_training();
     a.sched.apply(&mut train.epochs, &mut train.batch, &mut train.lr, &mut train.seed);
     train.checkpoint_every = a.checkpoint_every.unwrap_or(train.checkpoint_every);
+    train.lr_final = a.lr_final.or(train.lr_final);
     Ok((model, train))
 }
 
@@ -308,8 +362,8 @@ fn ae_options(a: &TrainArgs) -> Result<stage_ae::AeOptions> {
     })
 }
 
-fn gan_config(sched: &Schedule, no_fp: bool, no_cy: bool) -> TranslatorConfig {
-    let mut c = TranslatorConfig::default();
+fn gan_config(preset: Preset, sched: &Schedule, no_fp: bool, no_cy: bool) -> TranslatorConfig {
+    let mut c = preset.translator();
     sched.apply(&mut c.epochs, &mut c.batch, &mut c.lr, &mut c.seed);
     c.feature_loss = !no_fp;
     c.cycle_loss = !no_cy;
@@ -357,7 +411,10 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Info => logan_gpu::info::print_info(),
-        Cmd::TrainAe(a) => stage_ae::train_ae(&ae_options(&a)?).map(|_| ()),
+        Cmd::TrainAe(a) => {
+            stage_ae::train_ae(&ae_options(&a)?)?;
+            record_preset(&a.out, a.preset)
+        }
         Cmd::Train(a) => {
             let opts = ae_options(&a)?;
             let train = opts.train.clone();
@@ -368,15 +425,13 @@ fn run(cli: Cli) -> Result<()> {
                 eprintln!("stage 1/3: autoencoder");
             }
             stage_ae::train_ae(&opts)?;
+            record_preset(&a.out, a.preset)?;
             eprintln!("stage 2/3: encoding every shape");
             stage_encode::encode(&a.out, &a.data, a.skip_bad, &stage_ae::emd_params(&train))?;
             eprintln!("stage 3/3: latent translators");
             let sched = Schedule { epochs: a.gan_epochs, seed: a.sched.seed, ..Default::default() };
-            let mut cfg = gan_config(&sched, a.no_feature_loss, a.no_cycle_loss);
-            if a.preset == "small" && a.gan_epochs.is_none() {
-                cfg.epochs = 100;
-                cfg.lr_halve_every = 50;
-            }
+            let mut cfg = gan_config(a.preset, &sched, a.no_feature_loss, a.no_cycle_loss);
+            cfg.iterations_per_epoch = a.gan_iters_per_epoch.or(cfg.iterations_per_epoch);
             stage_gan::train_translator(
                 &a.out,
                 &stage_gan::GanOptions { cfg, resume: a.resume, force: a.force || !a.resume },
@@ -420,7 +475,9 @@ fn run(cli: Cli) -> Result<()> {
             stage_encode::reconstruct(&run, &files, &out)
         }
         Cmd::TrainTranslator(g) => {
-            let mut cfg = gan_config(&g.sched, g.no_feature_loss, g.no_cycle_loss);
+            let preset = g.preset.or_else(|| run_preset(&g.run)).unwrap_or(Preset::Paper);
+            let mut cfg = gan_config(preset, &g.sched, g.no_feature_loss, g.no_cycle_loss);
+            cfg.iterations_per_epoch = g.iters_per_epoch.or(cfg.iterations_per_epoch);
             if let Some(l) = g.lambda2 {
                 cfg.lambda2 = l;
             }

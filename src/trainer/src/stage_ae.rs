@@ -208,7 +208,8 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
                     }
                 }
             });
-            for _ in 0..steps {
+            for step in 0..steps {
+                adam.cfg.lr = opts.train.lr_at(epoch * steps + step, opts.train.epochs * steps);
                 let data = rx.recv().map_err(|_| Error::new("data loader stopped"))?;
                 let x = Tensor::from_f32(&data, &[batch, n, 3])?;
                 let out = ae.loss(&x, &emd)?;
