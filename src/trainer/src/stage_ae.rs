@@ -252,9 +252,10 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         }
     }
     let curve = log.column("loss");
-    crate::render::plot_curves(
-        &[("autoencoder loss", &curve)],
-        "autoencoder loss per epoch",
+    crate::render::plot_epoch_loss(
+        "autoencoder",
+        "EMD(D(z)) + λ1·Σ EMD(D(z_k)) per shape",
+        &curve,
         &opts.out.join("ae_loss.png"),
     )?;
     Ok(losses)

@@ -4,6 +4,7 @@ use crate::checkpoint::Checkpoint;
 use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
+use crate::render::{grid_sheet, Cell, Picture, SheetStyle, CLOUD_INK};
 use crate::run::{self, CODES};
 use crate::stage_ae::load_ae;
 use logan_engine::ops::emd::AuctionParams;
@@ -148,7 +149,7 @@ pub fn reconstruct(run_dir: &Path, inputs: &[PathBuf], out: &Path) -> Result<()>
     std::fs::create_dir_all(out).map_err(|e| Error::new(format!("{}: {e}", out.display())))?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let (clouds, used, _) = load_clouds(inputs, ae.cfg.points, false, &mut rng)?;
-    let mut rows = Vec::new();
+    let mut cells = Vec::new();
     for (cloud, file) in clouds.iter().zip(&used) {
         let flat: Vec<f32> = cloud.iter().flatten().copied().collect();
         let x = Tensor::from_f32(&flat, &[1, ae.cfg.points, 3])?;
@@ -156,21 +157,25 @@ pub fn reconstruct(run_dir: &Path, inputs: &[PathBuf], out: &Path) -> Result<()>
         let inputs = logan_engine::no_grad(|| ae.decoder_inputs(&codes))?;
         let y = logan_engine::no_grad(|| ae.decoder.forward(&inputs))?.to_vec_f32()?;
         let stem = file_stem(file);
-        let mut row = vec![crate::render::render_cloud(cloud, 160)];
+        let mut row = vec![Picture::Cloud(cloud.clone(), CLOUD_INK)];
         let names = ["z", "z1", "z2", "z3", "z4"];
         let mut decoded = Vec::new();
         for (k, c) in y.chunks(ae.cfg.points * 3).enumerate() {
             let mut pts: Vec<[f32; 3]> = c.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
             keep_flat(cloud, &mut pts);
             crate::io::ply::write_ply(&out.join(format!("{stem}_{}.ply", names[k])), &pts)?;
-            decoded.push(crate::render::render_cloud(&pts, 160));
+            decoded.push(Picture::Cloud(pts, CLOUD_INK));
         }
         // Grid order: input, z1..z4, z.
         row.extend(decoded.drain(1..));
         row.push(decoded.remove(0));
-        rows.push(row);
+        cells.push(Cell { name: stem, pictures: row });
     }
-    let sheet = crate::render::contact_sheet(&rows, 160);
+    let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let title = format!("run {run_name}: each shape decoded from each part code z_k alone and from the whole code z");
+    let headers = ["input", "from z1", "from z2", "from z3", "from z4", "from z"];
+    let style = SheetStyle { title: &title, headers: &headers, per_row: 2, pic: 128, arrow: true };
+    let sheet = grid_sheet(&style, &cells);
     sheet.save_png(&out.join("reconstruction.png"))?;
     eprintln!("wrote {} reconstructions and reconstruction.png to {}", used.len(), out.display());
     Ok(())

@@ -272,11 +272,7 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
         }
     }
     let (c, t, w) = (log.column("critic_loss"), log.column("translator_loss"), log.column("wasserstein"));
-    crate::render::plot_curves(
-        &[("critic", &c), ("translator", &t), ("Wasserstein", &w)],
-        "translator training",
-        &run_dir.join("gan_loss.png"),
-    )?;
+    crate::render::plot_gan_losses(&c, &t, &w, "epoch", &run_dir.join("gan_loss.png"))?;
     Ok(())
 }
 

@@ -4,7 +4,7 @@
 use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::io::ply::write_ply;
-use crate::render::{contact_sheet, render_cloud, side_by_side};
+use crate::render::{grid_sheet, Cell, Picture, SheetStyle, CLOUD_INK};
 use crate::run;
 use crate::stage_ae::load_ae;
 use crate::stage_encode::{decode_codes, encode_clouds, file_stem, keep_flat};
@@ -70,8 +70,11 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path, ups
     for ((cloud, file), y) in clouds.iter().zip(&used).zip(&outputs) {
         let stem = file_stem(file);
         write_ply(&out.join(format!("{stem}.ply")), y)?;
-        side_by_side(&[render_cloud(cloud, 256), render_cloud(y, 256)], &["input", "output"])
-            .save_png(&out.join(format!("{stem}.png")))?;
+        let cell = Cell {
+            name: stem.clone(),
+            pictures: vec![Picture::Cloud(cloud.clone(), CLOUD_INK), Picture::Cloud(y.clone(), CLOUD_INK)],
+        };
+        grid_sheet(&single_style(&["input", "output"]), &[cell]).save_png(&out.join(format!("{stem}.png")))?;
     }
     if let Some(up) = &up {
         let stems: Vec<String> = used.iter().map(|f| file_stem(f)).collect();
@@ -80,6 +83,14 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path, ups
     eprintln!("translated {} shapes into {}", used.len(), out.display());
     Ok(used.len())
 }
+
+/// The style of a one-shape picture `<stem>.png`: the cell alone, 256-pixel pictures.
+fn single_style<'a>(headers: &'a [&'a str]) -> SheetStyle<'a> {
+    SheetStyle { title: "", headers, per_row: 1, pic: 256, arrow: true }
+}
+
+/// At most this many shapes on a contact sheet (12 rows of 8 pairs).
+const SHEET_MAX: usize = 96;
 
 /// EMD/n of `query` to each of `pool`; returns (index, EMD/n) of the nearest.
 fn nearest(query: &[[f32; 3]], pool: &[Vec<[f32; 3]>], emd: &AuctionParams) -> Result<(usize, f32)> {
@@ -129,6 +140,12 @@ pub fn translate_test_set(
         for (c, y) in clouds.iter().zip(outputs.iter_mut()) {
             keep_flat(c, y);
         }
+        // Ground truth for the pictures, read (and checked) before anything is written.
+        let gt = crate::stage_eval::gt_dir(&layout, to);
+        let truths: Vec<Picture> =
+            used.iter().map(|f| crate::render::truth_picture(&gt, &file_stem(f))).collect::<Result<_>>()?;
+        let has_truth = truths.iter().any(|t| !matches!(t, Picture::Missing));
+        let headers: &[&str] = if has_truth { &["input", "output", "ground truth"] } else { &["input", "output"] };
         let dir = out.join(format!("{src}-to-{dst}"));
         std::fs::create_dir_all(&dir).map_err(|e| Error::new(format!("{}: {e}", dir.display())))?;
         if let Some(up) = &up {
@@ -141,15 +158,20 @@ pub fn translate_test_set(
             Vec::new()
         };
         let target_names: Vec<String> = layout.files(to, Split::Train)?.iter().map(|p| file_stem(p)).collect();
-        let mut rows = Vec::new();
+        let mut cells = Vec::new();
         let mut shapes = Vec::new();
-        for (i, ((cloud, file), y)) in clouds.iter().zip(&used).zip(&outputs).enumerate() {
+        for ((cloud, file), (y, truth)) in clouds.iter().zip(&used).zip(outputs.iter().zip(&truths)) {
             let stem = file_stem(file);
             write_ply(&dir.join(format!("{stem}.ply")), y)?;
-            let pair = vec![render_cloud(cloud, 128), render_cloud(y, 128)];
-            side_by_side(&pair, &["input", "output"]).save_png(&dir.join(format!("{stem}.png")))?;
-            if i < 24 {
-                rows.push(pair);
+            let mut pictures = vec![Picture::Cloud(cloud.clone(), CLOUD_INK), Picture::Cloud(y.clone(), CLOUD_INK)];
+            if has_truth {
+                pictures.push(truth.clone());
+            }
+            let cell = Cell { name: stem.clone(), pictures };
+            grid_sheet(&single_style(headers), std::slice::from_ref(&cell))
+                .save_png(&dir.join(format!("{stem}.png")))?;
+            if cells.len() < SHEET_MAX {
+                cells.push(cell);
             }
             let mut entry = json!({"file": stem});
             if retrieval && !targets.is_empty() {
@@ -160,7 +182,11 @@ pub fn translate_test_set(
             }
             shapes.push(entry);
         }
-        contact_sheet(&rows, 128).save_png(&dir.join("contact_sheet.png"))?;
+        let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let shown = if used.len() > cells.len() { format!("the first {} of ", cells.len()) } else { String::new() };
+        let title = format!("{src} → {dst}, test set, run {run_name}: {shown}{} shapes", used.len());
+        let style = SheetStyle { title: &title, headers, per_row: if has_truth { 6 } else { 8 }, pic: 96, arrow: true };
+        grid_sheet(&style, &cells).save_png(&dir.join("contact_sheet.png"))?;
         // Latent analysis: mean |T(z) - z| per code dimension over the test set.
         let n = codes.len() / dim;
         let mut change = vec![0f32; dim];
@@ -171,7 +197,10 @@ pub fn translate_test_set(
         }
         let mut order: Vec<usize> = (0..dim).collect();
         order.sort_by(|&x, &y| change[y].total_cmp(&change[x]));
-        crate::render::bar_chart(&change, 64, &dir.join("latent_change.png"))?;
+        let bar_title = format!("{src} → {dst}: mean |T(z) − z| per code dimension over the test set");
+        let labels =
+            crate::render::BarLabels { title: &bar_title, x_label: "code dimension", y_label: "mean |T(z) − z|" };
+        crate::render::bar_chart(&change, 64, &labels, &dir.join("latent_change.png"))?;
         let latent = json!({"mean_abs_change": change, "top64": &order[..64.min(dim)], "bottom64": &order[dim.saturating_sub(64)..]});
         run::write_json(&dir.join("latent_analysis.json"), &latent)?;
         eprintln!("{src} -> {dst}: {} test shapes translated into {}", used.len(), dir.display());

@@ -260,11 +260,7 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
         }
     }
     let curve = log.column("loss");
-    crate::render::plot_curves(
-        &[("upsampler EMD / point", &curve)],
-        "upsampler loss per epoch",
-        &run_dir.join("upsampler_loss.png"),
-    )?;
+    crate::render::plot_epoch_loss("upsampler", "EMD per point", &curve, &run_dir.join("upsampler_loss.png"))?;
     Ok(losses)
 }
 
