@@ -554,58 +554,6 @@ fn median_spacing(pts: &[(f32, f32, f32)]) -> f32 {
     d[d.len() / 2]
 }
 
-/// Reads a PNG (any colour type or bit depth; transparency composited over white) as RGB.
-pub fn read_png(path: &Path) -> Result<Image> {
-    let f = fs::File::open(path).ctx(path.display())?;
-    let mut dec = png::Decoder::new(std::io::BufReader::new(f));
-    dec.set_transformations(png::Transformations::normalize_to_color8());
-    let bad = |e: png::DecodingError| Error::new(format!("{}: not a readable PNG ({e})", path.display()));
-    let mut reader = dec.read_info().map_err(bad)?;
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| Error::new(format!("{}: PNG too large to decode", path.display())))?;
-    let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(bad)?;
-    let (w, h) = (info.width, info.height);
-    let ch = match info.color_type {
-        png::ColorType::Grayscale => 1,
-        png::ColorType::GrayscaleAlpha => 2,
-        png::ColorType::Rgb => 3,
-        png::ColorType::Rgba => 4,
-        png::ColorType::Indexed => {
-            return Err(Error::new(format!("{}: indexed PNG was not expanded", path.display())));
-        }
-    };
-    let mut img = Image::new(w, h, WHITE);
-    for y in 0..h as usize {
-        let row = &buf[y * info.line_size..];
-        for x in 0..w as usize {
-            let p = &row[x * ch..x * ch + ch];
-            let (c, a) = match ch {
-                1 => ([p[0]; 3], 255),
-                2 => ([p[0]; 3], p[1]),
-                3 => ([p[0], p[1], p[2]], 255),
-                _ => ([p[0], p[1], p[2]], p[3]),
-            };
-            img.blend(x as i64, y as i64, c, a as f32 / 255.0);
-        }
-    }
-    Ok(img)
-}
-
-/// A picture recoloured so its dark parts are drawn in `ink` (darkness kept as weight):
-/// a black-on-white glyph image becomes an `ink`-on-white one.
-pub fn tinted(img: &Image, ink: Rgb) -> Image {
-    let mut out = Image::new(img.w, img.h, WHITE);
-    for (o, p) in out.rgb.chunks_mut(3).zip(img.rgb.chunks(3)) {
-        let dark = 1.0 - (p[0] as f32 * 0.299 + p[1] as f32 * 0.587 + p[2] as f32 * 0.114) / 255.0;
-        for k in 0..3 {
-            o[k] = (255.0 + (ink[k] as f32 - 255.0) * dark).round().clamp(0.0, 255.0) as u8;
-        }
-    }
-    out
-}
-
 // ---------------------------------------------------------------------------------------
 // Strips and sheets
 // ---------------------------------------------------------------------------------------
@@ -1121,12 +1069,17 @@ pub fn plot_gan_losses(
 
 /// The ground-truth picture of shape `stem` in a ground-truth folder `dir` (e.g.
 /// `gt_R_test`): the glyph image `<stem>.png` when there is one, else the cloud
-/// `<stem>.ply`, both in [`TRUTH_INK`]; [`Picture::Missing`] when neither exists. A file that
+/// `<stem>.ply` (read with `io::glyph` and `io::ply`), both in [`TRUTH_INK`]; [`Picture::Missing`] when neither exists. A file that
 /// exists but cannot be read is an error naming it.
 pub fn truth_picture(dir: &Path, stem: &str) -> Result<Picture> {
     let png = dir.join(format!("{stem}.png"));
     if png.is_file() {
-        return Ok(Picture::Image(tinted(&read_png(&png)?, TRUTH_INK)));
+        let (ink, size) = crate::io::glyph::read_mask_png(&png)?;
+        let mut img = Image::new(size as u32, size as u32, WHITE);
+        for (i, _) in ink.iter().enumerate().filter(|p| *p.1) {
+            img.put((i % size) as i64, (i / size) as i64, TRUTH_INK);
+        }
+        return Ok(Picture::Image(img));
     }
     let ply = dir.join(format!("{stem}.ply"));
     if ply.is_file() {

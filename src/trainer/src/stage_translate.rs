@@ -140,7 +140,7 @@ pub fn translate_test_set(
         for (c, y) in clouds.iter().zip(outputs.iter_mut()) {
             keep_flat(c, y);
         }
-        // Ground truth for the pictures, read (and checked) before anything is written.
+        // Ground truth for the pictures, read (and checked) before this direction writes anything.
         let gt = crate::stage_eval::gt_dir(&layout, to);
         let truths: Vec<Picture> =
             used.iter().map(|f| crate::render::truth_picture(&gt, &file_stem(f))).collect::<Result<_>>()?;

@@ -250,14 +250,11 @@ fn names_are_written_under_their_cells() {
 
 #[test]
 fn a_third_picture_shows_the_ground_truth() {
-    // The ground truth as an image (a black square in a white 256 frame), tinted.
+    // The ground truth as an image: a square in a 256 frame.
     let mut gt = Image::new(256, 256, WHITE);
-    gt.fill_rect(64, 64, 192, 192, BLACK);
-    let tint = tinted(&gt, TRUTH_INK);
-    assert_eq!(tint.get(100, 100), Some(TRUTH_INK));
-    assert_eq!(tint.get(10, 10), Some(WHITE));
+    gt.fill_rect(64, 64, 192, 192, TRUTH_INK);
     let mut cells = vec![pair_cell("a"), pair_cell("b")];
-    cells[0].pictures.push(Picture::Image(tint));
+    cells[0].pictures.push(Picture::Image(gt));
     cells[1].pictures.push(Picture::Missing);
     let headers = ["input", "output", "ground truth"];
     let style = SheetStyle { title: "t", headers: &headers, per_row: 2, pic: 64, arrow: true };
@@ -296,13 +293,12 @@ fn a_cell_draws_its_clouds_in_one_frame() {
 #[test]
 fn truth_pictures_come_from_png_then_ply() {
     let d = tmp_dir("truth");
-    let mut img = Image::new(16, 16, WHITE);
-    img.fill_rect(4, 4, 12, 12, BLACK);
-    img.save_png(&d.join("a.png")).unwrap();
+    let mask: Vec<bool> = (0..256).map(|i| (4..12).contains(&(i % 16)) && (4..12).contains(&(i / 16))).collect();
+    logan_gpu::io::glyph::write_mask_png(&d.join("a.png"), &mask, 16).unwrap();
     logan_gpu::io::ply::write_ply(&d.join("a.ply"), &letter_l()).unwrap();
     logan_gpu::io::ply::write_ply(&d.join("b.ply"), &letter_l()).unwrap();
     match truth_picture(&d, "a").unwrap() {
-        Picture::Image(im) => assert_eq!((im.w, im.get(8, 8)), (16, Some(TRUTH_INK))),
+        Picture::Image(im) => assert_eq!((im.w, im.get(8, 8), im.get(1, 1)), (16, Some(TRUTH_INK), Some(WHITE))),
         p => panic!("the PNG wins over the PLY: {p:?}"),
     }
     assert!(matches!(truth_picture(&d, "b").unwrap(), Picture::Cloud(c, _) if c.len() == letter_l().len()));
@@ -310,27 +306,6 @@ fn truth_pictures_come_from_png_then_ply() {
     std::fs::write(d.join("c.png"), b"\x89PNG\r\n\x1a\nnot really").unwrap();
     let e = truth_picture(&d, "c").unwrap_err();
     assert!(e.to_string().contains("c.png"), "{e}");
-    std::fs::remove_dir_all(&d).unwrap();
-}
-
-#[test]
-fn png_of_any_colour_type_reads_as_rgb() {
-    let d = tmp_dir("pngread");
-    let write = |name: &str, ct: png::ColorType, data: &[u8]| {
-        let p = d.join(name);
-        let f = std::io::BufWriter::new(std::fs::File::create(&p).unwrap());
-        let mut e = png::Encoder::new(f, 2, 1);
-        e.set_color(ct);
-        e.set_depth(png::BitDepth::Eight);
-        e.write_header().unwrap().write_image_data(data).unwrap();
-        p
-    };
-    let g = read_png(&write("g.png", png::ColorType::Grayscale, &[0, 200])).unwrap();
-    assert_eq!(g.rgb, vec![0, 0, 0, 200, 200, 200]);
-    // Transparent black over white is white; opaque red stays red.
-    let a = read_png(&write("a.png", png::ColorType::Rgba, &[0, 0, 0, 0, 255, 0, 0, 255])).unwrap();
-    assert_eq!(a.rgb, vec![255, 255, 255, 255, 0, 0]);
-    assert!(read_png(&d.join("missing.png")).unwrap_err().to_string().contains("missing.png"));
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -416,7 +391,7 @@ fn each_quantity_fills_its_own_panel() {
     assert!(ink_in(&img, 0, rects[2][3] + 30, img.w, img.h) > 30);
     let d = tmp_dir("panels");
     plot_chart(&chart, &d.join("c.png")).unwrap();
-    assert_eq!(read_png(&d.join("c.png")).map(|i| (i.w, i.h)).unwrap(), (img.w, img.h));
+    assert_eq!(read_png_raw(&d.join("c.png")).0, img.w);
     std::fs::remove_dir_all(&d).unwrap();
 }
 

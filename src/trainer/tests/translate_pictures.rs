@@ -6,11 +6,20 @@ mod common;
 use common::{make_ring_bar_pair, tiny_model};
 use logan_gpu::config::{AeTrainConfig, TranslatorConfig};
 use logan_gpu::data::pairs::{Domain, PairLayout, Split};
-use logan_gpu::render::{read_png, sheet_layout, Image, SheetStyle, TRUTH_INK};
+use logan_gpu::render::{sheet_layout, Image, SheetStyle, TRUTH_INK};
 use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_translate};
 
 fn truth_pixels(img: &Image) -> usize {
     img.rgb.chunks(3).filter(|c| c == &TRUTH_INK).count()
+}
+
+/// An 8-bit RGB PNG as written by `Image::save_png`.
+fn read_png(path: &std::path::Path) -> Result<Image, png::DecodingError> {
+    let mut r = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path)?)).read_info()?;
+    let mut rgb = vec![0; r.output_buffer_size().unwrap_or(0)];
+    let info = r.next_frame(&mut rgb)?;
+    rgb.truncate(info.buffer_size());
+    Ok(Image { w: info.width, h: info.height, rgb })
 }
 
 #[test]
@@ -25,9 +34,9 @@ fn test_set_sheets_are_grids_with_ground_truth() {
     std::fs::create_dir_all(&gt).unwrap();
     let bar = logan_gpu::io::ply::read_ply(&layout.dir(Domain::B, Split::Test).join("s000.ply")).unwrap();
     logan_gpu::io::ply::write_ply(&gt.join("s000.ply"), &bar).unwrap();
-    let mut mask = Image::new(256, 256, [255, 255, 255]);
-    mask.fill_rect(120, 20, 136, 236, [0, 0, 0]);
-    mask.save_png(&gt.join("s001.png")).unwrap();
+    let mask: Vec<bool> =
+        (0..256 * 256).map(|i| (120..136).contains(&(i % 256)) && (20..236).contains(&(i / 256))).collect();
+    logan_gpu::io::glyph::write_mask_png(&gt.join("s001.png"), &mask, 256).unwrap();
 
     let run = tmp.join("run");
     let train =
