@@ -113,6 +113,12 @@ pub struct AeTrainConfig {
     /// Auction EMD: final epsilon and round cap during training.
     pub emd_eps: f32,
     pub emd_rounds: u32,
+    /// Weight of an added Chamfer term, per decoding: `chamfer_weight * n * Chamfer`
+    /// (the summed squared nearest-neighbour distances) beside its EMD; 0 (the paper's)
+    /// leaves EMD alone. At 1 a point 1/2 unit off the shape feels the EMD's pull again;
+    /// at 10, one 0.05 off: it pulls stray points onto strokes, which EMD alone does slowly.
+    #[serde(default)]
+    pub chamfer_weight: f32,
     /// Cosine decay of the learning rate from `lr` to this over all steps of `epochs`;
     /// `None`: constant (the paper's). Short runs end nearer a minimum with it.
     #[serde(default)]
@@ -142,6 +148,7 @@ impl Default for AeTrainConfig {
             checkpoint_every: 10,
             emd_eps: 0.005,
             emd_rounds: 2000,
+            chamfer_weight: 0.0,
             lr_final: None,
         }
     }

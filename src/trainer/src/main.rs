@@ -223,6 +223,10 @@ struct TrainArgs {
     /// preset's; `--lr-final 0` is not constant, it decays to zero).
     #[arg(long)]
     lr_final: Option<f32>,
+    /// Add this weight of Chamfer to the autoencoder's EMD loss (see
+    /// `AeTrainConfig::chamfer_weight`; default: the preset's, 0 for the paper).
+    #[arg(long)]
+    chamfer_weight: Option<f32>,
     /// Save a checkpoint every this many epochs.
     #[arg(long)]
     checkpoint_every: Option<usize>,
@@ -345,6 +349,7 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     a.sched.apply(&mut train.epochs, &mut train.batch, &mut train.lr, &mut train.seed);
     train.checkpoint_every = a.checkpoint_every.unwrap_or(train.checkpoint_every);
     train.lr_final = a.lr_final.or(train.lr_final);
+    train.chamfer_weight = a.chamfer_weight.unwrap_or(train.chamfer_weight);
     Ok((model, train))
 }
 

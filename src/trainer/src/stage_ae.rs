@@ -212,7 +212,7 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
                 adam.cfg.lr = opts.train.lr_at(epoch * steps + step, opts.train.epochs * steps);
                 let data = rx.recv().map_err(|_| Error::new("data loader stopped"))?;
                 let x = Tensor::from_f32(&data, &[batch, n, 3])?;
-                let out = ae.loss(&x, &emd)?;
+                let out = ae.loss_with(&x, &emd, opts.train.chamfer_weight)?;
                 let refs: Vec<&Tensor> = params.iter().collect();
                 let grads = grad(&out.loss, &refs, false)?;
                 adam.step(&grads)?;

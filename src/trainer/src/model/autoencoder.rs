@@ -195,6 +195,12 @@ impl Autoencoder {
 
     /// The autoencoder loss of a batch of clouds `[B, points, 3]`.
     pub fn loss(&self, x: &Tensor, emd_params: &emd::AuctionParams) -> Result<AeLoss> {
+        self.loss_with(x, emd_params, 0.0)
+    }
+
+    /// [`Self::loss`] with `chamfer_weight * points * Chamfer` added to each decoding's EMD
+    /// (`AeTrainConfig::chamfer_weight`); `costs` stays the EMD alone.
+    pub fn loss_with(&self, x: &Tensor, emd_params: &emd::AuctionParams, chamfer_weight: f32) -> Result<AeLoss> {
         let b = x.dim(0);
         let n = self.cfg.points;
         let codes = self.encoder.forward(x, true)?;
@@ -207,7 +213,13 @@ impl Autoencoder {
             w[i * k] = 1.0;
         }
         let weights = Tensor::from_f32(&w, &[b * k])?;
-        let loss = ops::scale(&ops::sum_all(&ops::mul(&cost, &weights)?)?, 1.0 / b as f32)?;
+        let per_decoding = if chamfer_weight > 0.0 {
+            let ch = chamfer::chamfer(&recon, &target)?;
+            ops::add(&cost, &ops::scale(&ch, chamfer_weight * n as f32)?)?
+        } else {
+            cost.clone()
+        };
+        let loss = ops::scale(&ops::sum_all(&ops::mul(&per_decoding, &weights)?)?, 1.0 / b as f32)?;
         Ok(AeLoss { loss, costs: cost })
     }
 
