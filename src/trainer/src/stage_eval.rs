@@ -621,7 +621,8 @@ pub fn markdown(r: &Value) -> String {
             }
             s += "\n";
         }
-        s += "\nNo translator decoded by this autoencoder can do better than its reconstruction of the target.\n";
+        s += "\nThe autoencoder's reconstruction of a domain's shapes bounds what a translation into that domain, \
+              decoded by the same decoder, can be expected to reach.\n\n";
     } else if flat {
         s += "No glyph images beside the ground truth (`<name>.png`; rebuild the pair with `logan-gpu data fonts`): \
               the image measures below compare with the ground-truth cloud rendered the same way.\n\n";
