@@ -713,7 +713,8 @@ fn buffer_pool_reuses_buffers_across_steps() {
 #[test]
 fn too_large_tensors_are_an_error_naming_the_tensor() {
     let _g = shared();
-    let limit = gpu().unwrap().max_binding();
+    // Past one storage binding ops split their work; past one buffer a tensor is refused.
+    let limit = gpu().unwrap().max_buffer();
     let n = (limit / 4) as usize + 1;
     match Tensor::empty(&[n], DType::F32, "huge_activation") {
         Err(EngineError::TooLarge { tensor, bytes, limit: l }) => {

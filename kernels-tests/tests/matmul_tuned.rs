@@ -135,11 +135,8 @@ fn long_k_up_to_the_llvmpipe_loop_limit() {
     for &(m, k, n, ta) in &[(8, 65_539, 8, true), (4, 262_136, 4, false)] {
         check(m, k, n, ta, false, false, false, 11);
     }
-    if logan_engine::ops::fps::loop_trip_limit().unwrap().is_some() {
-        let a = Tensor::zeros(&[1, 262_140]).unwrap();
-        let b = Tensor::zeros(&[262_140, 1]).unwrap();
-        assert!(matmul(&a, &b, false, false).is_err(), "past the loop limit must be an error");
-    }
+    // Past the limit the product splits over K (tests/split.rs covers the splits).
+    check(1, 262_140, 1, false, false, false, false, 12);
 }
 
 #[test]

@@ -5,6 +5,7 @@
 //! when devices are created repeatedly; [`init`] chooses the adapter before first use.
 
 use crate::error::{EngineError, Result};
+use std::cell::Cell;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -89,6 +90,56 @@ impl Pending {
         }
         self.pass.as_mut().expect("just set")
     }
+}
+
+/// `size` bytes of a buffer from `offset` (`None`: to its end), as one binding.
+#[derive(Debug, Clone, Copy)]
+pub struct Binding<'a> {
+    pub buffer: &'a wgpu::Buffer,
+    pub offset: u64,
+    pub size: Option<u64>,
+}
+
+impl<'a> Binding<'a> {
+    pub fn whole(buffer: &'a wgpu::Buffer) -> Binding<'a> {
+        Binding { buffer, offset: 0, size: None }
+    }
+    /// Bytes bound.
+    pub fn len(&self) -> u64 {
+        self.size.unwrap_or(self.buffer.size().saturating_sub(self.offset))
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Split thresholds below the adapter's, so tests reach the splitting paths at tiny
+/// sizes: ops split their work as if a storage binding held at most `binding_bytes`
+/// and a split-able reduction (a matrix product's K) could loop `loop_trips` times.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SplitLimits {
+    pub binding_bytes: u64,
+    pub loop_trips: u64,
+}
+
+thread_local! {
+    // Per thread: tensors live on the thread that made them, and parallel tests must
+    // not lower each other's limits.
+    static SPLIT_LIMITS: Cell<Option<SplitLimits>> = const { Cell::new(None) };
+}
+
+/// Runs `f` with ops on this thread splitting their work at `limits` (or the adapter's,
+/// where lower).
+pub fn with_split_limits<R>(limits: SplitLimits, f: impl FnOnce() -> R) -> R {
+    let prev = SPLIT_LIMITS.with(|l| l.replace(Some(limits)));
+    let r = f();
+    SPLIT_LIMITS.with(|l| l.set(prev));
+    r
+}
+
+/// The lowered limits of [`with_split_limits`], if any.
+pub fn split_limits_override() -> Option<SplitLimits> {
+    SPLIT_LIMITS.with(|l| l.get())
 }
 
 /// Counters for tests and benchmarks.
@@ -260,9 +311,26 @@ impl Gpu {
         self.uniform_staging.as_ref()
     }
 
-    /// Largest buffer a kernel may bind.
+    /// Largest buffer range a kernel may bind.
     pub fn max_binding(&self) -> u64 {
         self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
+    }
+
+    /// Largest tensor: one buffer, bound by ops in ranges of at most [`Gpu::split_binding`].
+    pub fn max_buffer(&self) -> u64 {
+        self.limits.max_buffer_size
+    }
+
+    /// The most bytes an op binds at once: [`Gpu::max_binding`], or a lower test
+    /// override ([`with_split_limits`]).
+    pub fn split_binding(&self) -> u64 {
+        let dev = self.max_binding();
+        split_limits_override().map_or(dev, |l| l.binding_bytes.clamp(4, dev))
+    }
+
+    /// Byte alignment of a binding's offset (at least 16, for vec4 views).
+    pub fn binding_alignment(&self) -> u64 {
+        (self.limits.min_storage_buffer_offset_alignment as u64).max(16)
     }
 
     /// Turns captured wgpu errors into one engine error naming the op that ran last.
@@ -282,8 +350,9 @@ impl Gpu {
     /// Takes a storage buffer of at least `bytes` from the pool, or creates one.
     pub(crate) fn alloc(&self, bytes: u64, name: &str, readback: bool) -> Result<wgpu::Buffer> {
         let size = bytes.max(4).div_ceil(256) * 256;
-        if !readback && bytes > self.max_binding() {
-            return Err(EngineError::TooLarge { tensor: name.into(), bytes, limit: self.max_binding() });
+        // Ops bind a large tensor in ranges (ops/split.rs); one buffer is the limit.
+        if bytes > self.max_buffer() {
+            return Err(EngineError::TooLarge { tensor: name.into(), bytes, limit: self.max_buffer() });
         }
         if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop()) {
             self.account(size as i64, false);
@@ -375,20 +444,33 @@ impl Gpu {
         buffers: &[(u32, &wgpu::Buffer)],
         groups: [u32; 3],
     ) -> Result<()> {
+        let bound: Vec<(u32, Binding)> = buffers.iter().map(|&(i, b)| (i, Binding::whole(b))).collect();
+        self.dispatch_after_copy(k, constants, params, &bound, groups, None)
+    }
+
+    /// [`Gpu::dispatch`] with buffer ranges (the pieces of a split op, ops/split.rs).
+    pub fn dispatch_bound(
+        &self,
+        k: &Kernel,
+        constants: &[(&str, f64)],
+        params: &[u32],
+        buffers: &[(u32, Binding)],
+        groups: [u32; 3],
+    ) -> Result<()> {
         self.dispatch_after_copy(k, constants, params, buffers, groups, None)
     }
 
-    /// [`Gpu::dispatch`], first copying `(src, dst, bytes)`, recorded together so that no
-    /// other thread's commands land between the two (`dst` may be a shared buffer such as
-    /// the uniform staging one).
+    /// [`Gpu::dispatch_bound`], first copying `bytes` from `src` to the start of `dst`,
+    /// recorded together so that no other thread's commands land between the two (`dst`
+    /// may be a shared buffer such as the uniform staging one).
     pub(crate) fn dispatch_after_copy(
         &self,
         k: &Kernel,
         constants: &[(&str, f64)],
         params: &[u32],
-        buffers: &[(u32, &wgpu::Buffer)],
+        buffers: &[(u32, Binding)],
         groups: [u32; 3],
-        copy: Option<(&wgpu::Buffer, &wgpu::Buffer, u64)>,
+        copy: Option<(Binding, &wgpu::Buffer, u64)>,
     ) -> Result<()> {
         if groups.contains(&0) {
             return Ok(());
@@ -398,6 +480,17 @@ impl Gpu {
             return Err(EngineError::Device {
                 op: k.name.into(),
                 msg: format!("dispatch of {groups:?} workgroups exceeds the limit {max}"),
+            });
+        }
+        // An op that could not split its work: a clear error rather than wgpu's.
+        if let Some((i, b)) = buffers.iter().find(|(_, b)| b.len() > self.max_binding()) {
+            return Err(EngineError::Device {
+                op: k.name.into(),
+                msg: format!(
+                    "binding {i} is {} bytes, more than the adapter's {} bytes per storage binding, and this op does not split its work",
+                    b.len(),
+                    self.max_binding()
+                ),
             });
         }
         let pipeline = self.pipeline(k, constants);
@@ -420,7 +513,14 @@ impl Gpu {
             }),
         }];
         for (binding, b) in buffers {
-            entries.push(wgpu::BindGroupEntry { binding: *binding, resource: b.as_entire_binding() });
+            entries.push(wgpu::BindGroupEntry {
+                binding: *binding,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buffer,
+                    offset: b.offset,
+                    size: b.size.and_then(wgpu::BufferSize::new),
+                }),
+            });
         }
         let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(k.name),
@@ -428,7 +528,7 @@ impl Gpu {
             entries: &entries,
         });
         if let Some((src, dst, bytes)) = copy {
-            pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+            pending.encoder(&self.device).copy_buffer_to_buffer(src.buffer, src.offset, dst, 0, bytes);
         }
         let pass = pending.pass(&self.device);
         pass.set_pipeline(&pipeline);
@@ -448,8 +548,21 @@ impl Gpu {
 
     /// Records a buffer-to-buffer copy.
     pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
+        self.copy_range(src, 0, dst, 0, bytes);
+    }
+
+    /// Records a copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`
+    /// (all multiples of 4).
+    pub(crate) fn copy_range(
+        &self,
+        src: &wgpu::Buffer,
+        src_offset: u64,
+        dst: &wgpu::Buffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
         let mut pending = self.pending.lock().unwrap();
-        pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+        pending.encoder(&self.device).copy_buffer_to_buffer(src, src_offset, dst, dst_offset, bytes);
     }
 
     fn submit_locked(&self, pending: &mut Pending) {

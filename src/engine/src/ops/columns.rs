@@ -6,20 +6,28 @@ use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::reduce::dims2;
+use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::tensor::{DType, Tensor};
 
 const COPY_COLS: Kernel = kernel!("columns.wgsl", "copy_cols");
 
-fn copy_cols(src: &Tensor, dst: &Tensor, src_off: usize, dst_off: usize, len: usize) -> Result<()> {
+/// Copies `len` columns of `src` from `src_off` into `dst` at `dst_off` (same rows).
+pub(crate) fn copy_cols(src: &Tensor, dst: &Tensor, src_off: usize, dst_off: usize, len: usize) -> Result<()> {
     let (rows, sc) = (src.dim(0), src.dim(1));
     let dc = dst.dim(1);
-    gpu()?.dispatch(
-        &COPY_COLS,
-        &[],
-        &[rows as u32, sc as u32, dc as u32, src_off as u32, dst_off as u32, len as u32],
-        &[(1, src.buffer()), (2, dst.buffer())],
-        grid((rows * len) as u64, 256),
-    )
+    let g = gpu()?;
+    // dst is read and written: its other columns stay as they are.
+    let operands =
+        [Operand::rows(src.buffer(), sc, rows * sc, &[1]), Operand::rows_out(dst.buffer(), dc, rows * dc, &[2])];
+    for_each_piece("copy_cols", rows, Cut::ANY, &operands, |p, binds| {
+        g.dispatch_bound(
+            &COPY_COLS,
+            &[],
+            &[p.rows as u32, sc as u32, dc as u32, src_off as u32, dst_off as u32, len as u32],
+            binds,
+            grid((p.rows * len) as u64, 256),
+        )
+    })
 }
 
 /// Columns `start .. start + len` of `x`.

@@ -8,6 +8,7 @@ use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
+use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::tensor::{DType, Tensor};
 
 const UNARY: Kernel = kernel!("elementwise.wgsl", "unary");
@@ -101,13 +102,17 @@ pub fn unary_raw(x: &Tensor, op: Unary, a: f32, b: f32) -> Result<Tensor> {
     let out = Tensor::empty(x.shape(), DType::F32, "unary")?;
     let n = x.numel();
     let v4 = n.is_multiple_of(4);
-    gpu()?.dispatch(
-        &UNARY,
-        &[("UNARY", op as u32 as f64), ("V4", v4 as u32 as f64)],
-        &params(n, 1, a, b),
-        &[(1, x.buffer()), (3, out.buffer()), (4, x.buffer()), (6, out.buffer())],
-        grid(if v4 { n / 4 } else { n } as u64, 256),
-    )?;
+    let g = gpu()?;
+    let operands = [Operand::rows(x.buffer(), 1, n, &[1, 4]), Operand::rows_out(out.buffer(), 1, n, &[3, 6])];
+    for_each_piece("unary", n, Cut::granule(if v4 { 4 } else { 1 }).prefer(256), &operands, |p, binds| {
+        g.dispatch_bound(
+            &UNARY,
+            &[("UNARY", op as u32 as f64), ("V4", v4 as u32 as f64)],
+            &params(p.rows, 1, a, b),
+            binds,
+            grid(if v4 { p.rows / 4 } else { p.rows } as u64, 256),
+        )
+    })?;
     Ok(out)
 }
 
@@ -115,7 +120,10 @@ pub fn unary_raw(x: &Tensor, op: Unary, a: f32, b: f32) -> Result<Tensor> {
 pub fn full(shape: &[usize], value: f32) -> Result<Tensor> {
     let out = Tensor::empty(shape, DType::F32, "full")?;
     let n: usize = shape.iter().product();
-    gpu()?.dispatch(&FILL, &[], &params(n, 1, value, 0.0), &[(3, out.buffer())], grid(n as u64, 256))?;
+    let g = gpu()?;
+    for_each_piece("full", n, Cut::ANY.prefer(256), &[Operand::rows_out(out.buffer(), 1, n, &[3])], |p, binds| {
+        g.dispatch_bound(&FILL, &[], &params(p.rows, 1, value, 0.0), binds, grid(p.rows as u64, 256))
+    })?;
     Ok(out)
 }
 
@@ -213,13 +221,28 @@ fn binary_with(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, cols: usize) -> Re
     let n = x.numel();
     // vec4 views where 4 consecutive outputs read 4 consecutive x (and y, or one y).
     let v4 = n.is_multiple_of(4) && (matches!(bc, Bcast::Same | Bcast::Scalar) || cols.is_multiple_of(4));
-    gpu()?.dispatch(
-        &BINARY,
-        &[("BINARY", op as u32 as f64), ("BROADCAST", bc as u32 as f64), ("V4", v4 as u32 as f64)],
-        &params(n, cols, 0.0, 0.0),
-        &[(1, x.buffer()), (2, y.buffer()), (3, out.buffer()), (4, x.buffer()), (5, y.buffer()), (6, out.buffer())],
-        grid(if v4 { n / 4 } else { n } as u64, 256),
-    )?;
+    // Pieces are runs of elements, or of whole rows where y broadcasts along them.
+    let (rows, stride, y_op) = match bc {
+        Bcast::Same => (n, 1, Operand::rows(y.buffer(), 1, n, &[2, 5])),
+        Bcast::Scalar => (n, 1, Operand::whole(y.buffer(), &[2, 5])),
+        Bcast::Row => (n / cols, cols, Operand::whole(y.buffer(), &[2, 5])),
+        Bcast::Col => (n / cols, cols, Operand::rows(y.buffer(), 1, n / cols, &[2, 5])),
+    };
+    // vec4 pieces of a flat run hold whole vec4s; rows of a broadcast always do.
+    let cut = if stride == 1 { Cut::granule(if v4 { 4 } else { 1 }).prefer(256) } else { Cut::ANY };
+    let operands =
+        [Operand::rows(x.buffer(), stride, n, &[1, 4]), y_op, Operand::rows_out(out.buffer(), stride, n, &[3, 6])];
+    let g = gpu()?;
+    for_each_piece("binary", rows, cut, &operands, |p, binds| {
+        let n = (p.rows * stride).min(n - p.row0 * stride);
+        g.dispatch_bound(
+            &BINARY,
+            &[("BINARY", op as u32 as f64), ("BROADCAST", bc as u32 as f64), ("V4", v4 as u32 as f64)],
+            &params(n, cols, 0.0, 0.0),
+            binds,
+            grid(if v4 { n / 4 } else { n } as u64, 256),
+        )
+    })?;
     Ok(out)
 }
 

@@ -26,6 +26,7 @@ use crate::ops::columns::concat_cols;
 use crate::ops::elementwise::sub;
 use crate::ops::fps::{check_loop_trips, cloud_dims};
 use crate::ops::reduce::expand_mid;
+use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::tensor::{DType, Tensor};
 use std::cell::OnceCell;
 use std::rc::Rc;
@@ -147,13 +148,23 @@ pub fn gather_points_with(x: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let (b, n, l) = (index.batch(), index.sources(), index.entries());
     let c = rows_dims("gather_points", x, b, n)?;
     let out = Tensor::empty(&[b, l, c], DType::F32, "gather_points")?;
-    gpu()?.dispatch(
-        &GATHER,
-        &[],
-        &index.params(c),
-        &[(1, x.buffer()), (2, index.idx().buffer()), (3, out.buffer())],
-        grid((b * l * c) as u64, 256),
-    )?;
+    let g = gpu()?;
+    // Pieces of whole clouds: indices are cloud-local.
+    let operands = [
+        Operand::rows(x.buffer(), n * c, b * n * c, &[1]),
+        Operand::rows(index.idx().buffer(), l, b * l, &[2]),
+        Operand::rows_out(out.buffer(), l * c, b * l * c, &[3]),
+    ];
+    for_each_piece("gather_points", b, Cut::ANY, &operands, |p, binds| {
+        let [_, n, c, l] = index.params(c);
+        g.dispatch_bound(
+            &GATHER,
+            &[],
+            &[p.rows as u32, n, c, l],
+            binds,
+            grid((p.rows * l as usize * c as usize) as u64, 256),
+        )
+    })?;
     let index = index.clone();
     Ok(out.record("gather_points", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scatter_add(g, &index)?)]))))
 }
@@ -165,13 +176,24 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let c = rows_dims("scatter_add", g, b, l)?;
     let inv = index.inverse()?;
     let out = Tensor::empty(&[b, n, c], DType::F32, "scatter_add")?;
-    gpu()?.dispatch(
-        &SCATTER_ADD,
-        &[],
-        &index.params(c),
-        &[(1, g.buffer()), (3, out.buffer()), (5, inv.offsets.buffer()), (7, inv.entries.buffer())],
-        grid((b * n * c) as u64, 256),
-    )?;
+    let dev = gpu()?;
+    // Pieces of whole clouds: the inverse is cloud-local.
+    let operands = [
+        Operand::rows(g.buffer(), l * c, b * l * c, &[1]),
+        Operand::rows_out(out.buffer(), n * c, b * n * c, &[3]),
+        Operand::rows(inv.offsets.buffer(), n + 1, b * (n + 1), &[5]),
+        Operand::rows(inv.entries.buffer(), l, b * l, &[7]),
+    ];
+    for_each_piece("scatter_add", b, Cut::ANY, &operands, |p, binds| {
+        let [_, n, c, l] = index.params(c);
+        dev.dispatch_bound(
+            &SCATTER_ADD,
+            &[],
+            &[p.rows as u32, n, c, l],
+            binds,
+            grid((p.rows * n as usize * c as usize) as u64, 256),
+        )
+    })?;
     let index = index.clone();
     Ok(out.record(
         "scatter_add",

@@ -5,11 +5,13 @@
 //! `matmul(a, b, ta, tb)` = op(a) op(b) with op = transpose where asked;
 //! `linear(x, w, b, relu)` = relu?(x w + b) for x `[rows, in]`, w `[in, out]`, b `[out]`.
 
-use crate::device::{gpu, Gpu, Kernel, UNIFORM_STAGING_BYTES};
+use crate::device::{gpu, Binding, Gpu, Kernel, UNIFORM_STAGING_BYTES};
 use crate::error::{shape_err, Result};
 use crate::kernel;
-use crate::ops::elementwise::{mul, unary_raw, Unary};
+use crate::ops::columns::copy_cols;
+use crate::ops::elementwise::{binary_raw, mul, unary_raw, Bcast, Binary, Unary};
 use crate::ops::reduce::sum_rows;
+use crate::ops::split::{for_each_piece, piece_rows, Cut, Operand};
 use crate::tensor::{DType, Tensor};
 
 const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
@@ -123,8 +125,38 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
     matmul_planned(a, b, bias, ta, tb, relu, None)
 }
 
+/// Loop trips a split-able reduction may make per invocation: llvmpipe's limit
+/// ([`crate::ops::fps::loop_trip_limit`]) or a lower test override
+/// ([`crate::device::with_split_limits`]); `usize::MAX` where there is none.
+fn split_loop_trips() -> Result<usize> {
+    let dev = crate::ops::fps::loop_trip_limit()?.map_or(usize::MAX, |l| l as usize);
+    Ok(crate::device::split_limits_override().map_or(dev, |o| dev.min(o.loop_trips.max(2) as usize)))
+}
+
+/// How a product is split over dispatches (chosen by [`matmul_planned`] from the
+/// device's binding and loop limits).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Split {
+    /// Blocks of rows of C and of A (A not transposed; one block where all fits):
+    /// independent, so bitwise the one-dispatch result.
+    Rows,
+    /// Blocks of rows of C with A transposed: each from a copy of A's columns.
+    TransposedRows,
+    /// Ranges of K with A transposed and B not (both ranges are contiguous rows, bound in
+    /// place), each giving a partial product; the partials are added in order.
+    K,
+    /// Ranges of K in the other cases, each from copies of A's and B's ranges.
+    KByCopies,
+}
+
 /// relu?(op(a) op(b) + bias) with a given plan (`None`: the one [`plan_for`] picks), not
 /// recorded on the tape. For tests and benchmarks.
+///
+/// Products whose operands pass the device's storage-binding limit, or whose K passes
+/// llvmpipe's loop limit, are split ([`Split`]): by blocks of rows of C, and over ranges
+/// of K (the weight gradient x^T g of a layer over many rows). A given plan is used
+/// where one dispatch does the whole product or its rows; pieces made of copies take
+/// the plan [`plan_for`] picks for them.
 #[doc(hidden)]
 pub fn matmul_planned(
     a: &Tensor,
@@ -149,25 +181,199 @@ pub fn matmul_planned(
     if refused {
         return shape_err("matmul", format!("{plan:?} does not fit {m}x{n}x{k} (ta={ta}) on this device"));
     }
-    // Each invocation loops over K in steps of 4 (the k tail is straight code); llvmpipe
-    // would silently cut a loop this long short.
-    crate::ops::fps::check_loop_trips("matmul", (k / 4) as u64)?;
     if let Some(bias) = bias {
         if bias.numel() != n {
             return shape_err("linear", format!("bias of {} values for {n} outputs", bias.numel()));
         }
     }
-    let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
     if m == 0 || n == 0 {
-        return Ok(out);
+        return Tensor::empty(&[m, n], DType::F32, "matmul");
     }
     let g = gpu()?;
-    let p = Product { a, b, bias, out: &out, m, n, k, ta, tb, relu };
-    match plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)) {
-        Plan::Tiled(t) => dispatch_tiled(g, &p, t)?,
-        Plan::Subgroup { rows, tq, uniform_b } => dispatch_sg(g, &p, rows, tq, uniform_b)?,
+    // Each invocation loops over K in steps of 4 (the k tail is straight code); llvmpipe
+    // silently cuts a loop short past its limit, so longer K is split into ranges.
+    let trips = split_loop_trips()?;
+    let long_k = k / 4 >= trips;
+    let cap = trips.saturating_sub(1).saturating_mul(4);
+    let limit = g.split_binding() as usize;
+    let fits = |values: usize| values * 4 <= limit;
+    let split = if ta && !fits(m * n) {
+        Split::TransposedRows
+    } else if ta && (long_k || !fits(k * m) || !fits(k * n)) {
+        if tb {
+            Split::KByCopies
+        } else {
+            Split::K
+        }
+    } else if !ta && (long_k || !fits(k * n)) {
+        Split::KByCopies
+    } else {
+        Split::Rows
+    };
+    let p = Product { m, n, k, ta, tb, relu, bias: bias.is_some() };
+    let summed = match split {
+        Split::Rows => {
+            let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
+            record_rows(g, a, b, bias, &out, p, plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)))?;
+            return Ok(out);
+        }
+        Split::TransposedRows => return transposed_rows(g, a, b, bias, p),
+        Split::K => record_split_k(g, a, b, p, plan, cap)?,
+        Split::KByCopies => split_k_by_copies(g, a, b, p, cap)?,
+    };
+    // A split K adds the bias and applies the ReLU after the sum.
+    let with_bias = match bias {
+        Some(bias) => binary_raw(&summed, bias, Binary::Add, Bcast::Row)?,
+        None => summed,
+    };
+    if relu {
+        unary_raw(&with_bias, Unary::Relu, 0.0, 0.0)
+    } else {
+        Ok(with_bias)
+    }
+}
+
+/// C = op(A) op(B) with A transposed ([K, M]) in blocks of rows of C too large for one
+/// binding: each block's A columns copied out, its product made (and split) on its own.
+fn transposed_rows(g: &Gpu, a: &Tensor, b: &Tensor, bias: Option<&Tensor>, p: Product) -> Result<Tensor> {
+    let Product { m, n, k, tb, relu, .. } = p;
+    let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
+    let rows = piece_rows("matmul", g, m, Cut::ANY.prefer(32), &[Operand::rows(out.buffer(), n, m * n, &[])])?;
+    for i0 in (0..m).step_by(rows) {
+        let r = rows.min(m - i0);
+        let cols = Tensor::empty(&[k, r], DType::F32, "matmul A columns")?;
+        copy_cols(a, &cols, i0, 0, r)?;
+        let block = matmul_planned(&cols, b, bias, true, tb, relu, None)?;
+        g.copy_range(block.buffer(), 0, out.buffer(), (i0 * n * 4) as u64, (r * n * 4) as u64);
     }
     Ok(out)
+}
+
+/// The partial products over K ranges where A's or B's ranges are not contiguous
+/// (columns of A not transposed, of B transposed): each range copied out first. The
+/// partials are added in order.
+fn split_k_by_copies(g: &Gpu, a: &Tensor, b: &Tensor, p: Product, cap: usize) -> Result<Tensor> {
+    let Product { m, n, k, ta, tb, .. } = p;
+    // Each range's copy of B ([kr, n] or [n, kr]) fits one binding, and so does A's with
+    // A transposed ([kr, m]); A's rows ([m, kr]) split further in the range's product.
+    let per = (g.split_binding() as usize / 4 / n.max(if ta { m } else { 1 })).min(cap) / 4 * 4;
+    if per == 0 {
+        return shape_err("matmul", format!("cannot split {m}x{n}x{k} over K: a row passes the storage binding"));
+    }
+    // Rows k0 .. k0 + kr of a [K, C] operand (contiguous), or its columns of a [C, K] one.
+    let range = |t: &Tensor, transposed_k: bool, k0: usize, kr: usize| -> Result<Tensor> {
+        let c = t.numel() / k;
+        if transposed_k {
+            let out = Tensor::empty(&[c, kr], DType::F32, "matmul K range")?;
+            copy_cols(t, &out, k0, 0, kr)?;
+            Ok(out)
+        } else {
+            let out = Tensor::empty(&[kr, c], DType::F32, "matmul K range")?;
+            g.copy_range(t.buffer(), (k0 * c * 4) as u64, out.buffer(), 0, (kr * c * 4) as u64);
+            Ok(out)
+        }
+    };
+    let mut sum: Option<Tensor> = None;
+    for k0 in (0..k).step_by(per) {
+        let kr = per.min(k - k0);
+        let part = matmul_planned(&range(a, !ta, k0, kr)?, &range(b, tb, k0, kr)?, None, ta, tb, false, None)?;
+        sum = Some(match sum {
+            Some(s) => binary_raw(&s, &part, Binary::Add, Bcast::Same)?,
+            None => part,
+        });
+    }
+    Ok(sum.expect("K > 0 gives one range"))
+}
+
+/// The shape and options of one product: out [m, n] = relu?(op(a) op(b) + bias).
+#[derive(Clone, Copy)]
+struct Product {
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    relu: bool,
+    bias: bool,
+}
+
+/// The binding slots of each operand, per kernel (matmul.wgsl also reads vec4 views).
+struct Slots {
+    a: &'static [u32],
+    b: &'static [u32],
+    bias: &'static [u32],
+    out: &'static [u32],
+}
+
+fn slots(plan: Plan) -> Slots {
+    match plan {
+        Plan::Tiled(_) => Slots { a: &[1, 5], b: &[2, 6], bias: &[3], out: &[4, 7] },
+        Plan::Subgroup { .. } => Slots { a: &[5], b: &[6], bias: &[3], out: &[7] },
+    }
+}
+
+/// The product in blocks of rows of A and C (one block where everything fits).
+fn record_rows(
+    g: &Gpu,
+    a: &Tensor,
+    b: &Tensor,
+    bias: Option<&Tensor>,
+    out: &Tensor,
+    p: Product,
+    plan: Plan,
+) -> Result<()> {
+    let s = slots(plan);
+    // Without a bias, binding 3 still needs a buffer: A's rows serve.
+    let a_slots: Vec<u32> = s.a.iter().copied().chain(bias.is_none().then_some(3)).collect();
+    let mut operands = vec![
+        Operand::rows(a.buffer(), p.k, p.m * p.k, &a_slots),
+        Operand::whole(b.buffer(), s.b),
+        Operand::rows_out(out.buffer(), p.n, p.m * p.n, s.out),
+    ];
+    if let Some(bias) = bias {
+        operands.push(Operand::whole(bias.buffer(), s.bias));
+    }
+    // Pieces of 32 rows keep every block where the one-dispatch grid has it (each
+    // element is computed the same way wherever it is).
+    for_each_piece("matmul", p.m, Cut::ANY.prefer(32), &operands, |piece, binds| {
+        dispatch(g, binds, Product { m: piece.rows, ..p }, plan)
+    })
+}
+
+/// op(A) B over K ranges of at most `cap` (A stored [K, M], B [K, N]): one partial
+/// product per range, then the partials added in order (elementwise, so that adding
+/// splits too).
+fn record_split_k(g: &Gpu, a: &Tensor, b: &Tensor, p: Product, plan: Option<Plan>, cap: usize) -> Result<Tensor> {
+    let Product { m, n, k, .. } = p;
+    let plan_of = |kr: usize| plan.unwrap_or_else(|| plan_for(g, m, n, kr, true));
+    // Every range has the same kind of plan (K % 4 is that of every range), so one set
+    // of slots; binding 3 (bias) is unused here but must be bound: A's range serves.
+    let s = slots(plan_of(k));
+    let a_slots: Vec<u32> = s.a.iter().copied().chain(std::iter::once(3)).collect();
+    let operands = [Operand::rows(a.buffer(), m, k * m, &a_slots), Operand::rows(b.buffer(), n, k * n, s.b)];
+    // K ranges of multiples of 4 keep the vec4 paths (and matmul_sg's K % 4 == 0).
+    let cut = Cut::granule(4).cap(cap);
+    let ranges = k.div_ceil(piece_rows("matmul", g, k, cut, &operands)?);
+    let parts: Vec<Tensor> =
+        (0..ranges).map(|_| Tensor::empty(&[m, n], DType::F32, "matmul partial")).collect::<Result<_>>()?;
+    for_each_piece("matmul", k, cut, &operands, |piece, binds| {
+        let mut binds = binds.to_vec();
+        binds.extend(s.out.iter().map(|&slot| (slot, Binding::whole(parts[piece.index].buffer()))));
+        dispatch(g, &binds, Product { k: piece.rows, relu: false, bias: false, ..p }, plan_of(piece.rows))
+    })?;
+    let mut sum = parts[0].clone();
+    for part in &parts[1..] {
+        sum = binary_raw(&sum, part, Binary::Add, Bcast::Same)?;
+    }
+    Ok(sum)
+}
+
+/// Records one product on the given bindings.
+fn dispatch(g: &Gpu, binds: &[(u32, Binding)], p: Product, plan: Plan) -> Result<()> {
+    match plan {
+        Plan::Tiled(t) => dispatch_tiled(g, binds, p, t),
+        Plan::Subgroup { rows, tq, uniform_b } => dispatch_sg(g, binds, p, rows, tq, uniform_b),
+    }
 }
 
 /// Row blocks past 65,535 spill into z (the shaders read wid.y + wid.z * nwg.y).
@@ -180,53 +386,35 @@ fn row_grid(blocks: u64) -> (u32, u32) {
     }
 }
 
-/// One product to record: out [m, n] = relu?(op(a) op(b) + bias), inner size k.
-#[derive(Clone, Copy)]
-struct Product<'t> {
-    a: &'t Tensor,
-    b: &'t Tensor,
-    bias: Option<&'t Tensor>,
-    out: &'t Tensor,
-    m: usize,
-    n: usize,
-    k: usize,
-    ta: bool,
-    tb: bool,
-    relu: bool,
-}
-
-fn dispatch_sg(g: &Gpu, p: &Product, rows: u32, tq: u32, uniform_b: bool) -> Result<()> {
-    let Product { a, b, bias, out, m, n, k, ta, tb, relu } = *p;
+fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32, uniform_b: bool) -> Result<()> {
+    let Product { m, n, k, ta, tb, relu, bias } = p;
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
-    let copy = uniform_b.then(|| (b.buffer(), staging, (k * n * 4) as u64));
+    let b = binds.iter().find(|(s, _)| *s == 6).map(|(_, b)| *b).expect("B is bound at 6");
+    let copy = uniform_b.then_some((b, staging, (k * n * 4) as u64));
     let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
     let (gy, gz) = row_grid(m.div_ceil(rows as usize) as u64);
+    let mut all = binds.to_vec();
+    all.push((8, Binding::whole(staging)));
     g.dispatch_after_copy(
         &MATMUL_SG,
         &[
             ("TA", ta as u32 as f64),
             ("TB", tb as u32 as f64),
-            ("BIAS", bias.is_some() as u32 as f64),
+            ("BIAS", bias as u32 as f64),
             ("RELU", relu as u32 as f64),
             ("TQ", tq as f64),
             ("RB", (rows / 8) as f64),
             ("UBO", uniform_b as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
-        &[
-            (3, bias.map(|t| t.buffer()).unwrap_or(a.buffer())),
-            (5, a.buffer()),
-            (6, b.buffer()),
-            (7, out.buffer()),
-            (8, staging),
-        ],
+        &all,
         [gx, gy, gz],
         copy,
     )
 }
 
-fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
-    let Product { a, b, bias, out, m, n, k, ta, tb, relu } = *p;
+fn dispatch_tiled(g: &Gpu, binds: &[(u32, Binding)], p: Product, t: Tile) -> Result<()> {
+    let Product { m, n, k, ta, tb, relu, bias } = p;
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
@@ -235,8 +423,7 @@ fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
         if t.lanes_on_rows { (t.tm * t.wg, 4 * t.tq) } else { (t.tm, 4 * t.tq * t.wg) };
     let gx = n.div_ceil(cols_per_group as usize) as u32;
     let (gy, gz) = row_grid(m.div_ceil(rows_per_group as usize) as u64);
-    let b_or_dummy = bias.map(|t| t.buffer()).unwrap_or(a.buffer());
-    g.dispatch(
+    g.dispatch_bound(
         &MATMUL,
         &[
             ("TA", ta as u32 as f64),
@@ -244,7 +431,7 @@ fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
             ("VA", va as u32 as f64),
             ("VB", vb as u32 as f64),
             ("VC", vc as u32 as f64),
-            ("BIAS", bias.is_some() as u32 as f64),
+            ("BIAS", bias as u32 as f64),
             ("RELU", relu as u32 as f64),
             ("TM", t.tm as f64),
             ("TQ", t.tq as f64),
@@ -252,15 +439,7 @@ fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
             ("LANES_ON_ROWS", t.lanes_on_rows as u32 as f64),
         ],
         &[m as u32, n as u32, k as u32],
-        &[
-            (1, a.buffer()),
-            (2, b.buffer()),
-            (3, b_or_dummy),
-            (4, out.buffer()),
-            (5, a.buffer()),
-            (6, b.buffer()),
-            (7, out.buffer()),
-        ],
+        binds,
         [gx, gy, gz],
     )
 }

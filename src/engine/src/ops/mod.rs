@@ -7,6 +7,7 @@ pub mod emd;
 pub mod loss;
 pub mod matmul;
 pub mod reduce;
+pub(crate) mod split;
 
 pub use columns::{concat_cols, pad_cols, slice_cols};
 pub use elementwise::{

@@ -2,10 +2,11 @@
 //! Shader: `shaders/reduce.wgsl`. Every reduction works on a `[A, K, I]` view and
 //! reduces the middle axis K: rows of a matrix are `[1, R, C]`, columns `[R, C, 1]`.
 
-use crate::device::{gpu, grid, Kernel};
+use crate::device::{gpu, grid, Binding, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::scale;
+use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::tensor::{DType, Tensor};
 
 const SUM_MID: Kernel = kernel!("reduce.wgsl", "sum_mid");
@@ -33,17 +34,50 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
         return Tensor::zeros(&[a, i]);
     }
     // Long axes are always chunked: llvmpipe stops an invocation's loops after 65,535
-    // trips in all, silently, so no invocation may loop that long.
+    // trips in all, silently, so no invocation may loop that long. A chunk of rows must
+    // also fit one binding (only very wide rows make it smaller).
+    let g = gpu()?;
     let chunk = if a * i < WIDE && k > CHUNK { CHUNK } else { k.min(MAX_LOOP) };
+    // (At least 2 rows a chunk, so that each pass shortens the axis.)
+    let chunk = chunk.min((g.split_binding() as usize / 4 / i.max(1)).max(2));
     let chunks = k.div_ceil(chunk);
     let out = Tensor::empty(&[a, chunks, i], DType::F32, "sum")?;
-    gpu()?.dispatch(
-        &SUM_MID,
-        &[],
-        &[a as u32, k as u32, i as u32, chunk as u32],
-        &[(1, x.buffer()), (3, out.buffer())],
-        grid((a * chunks * i) as u64, 256),
-    )?;
+    let record = |a: usize, binds: &[(u32, Binding)], k: usize| {
+        let chunks = k.div_ceil(chunk);
+        g.dispatch_bound(
+            &SUM_MID,
+            &[],
+            &[a as u32, k as u32, i as u32, chunk as u32],
+            binds,
+            grid((a * chunks * i) as u64, 256),
+        )
+    };
+    // Pieces of whole chunks of one [k, i] slab (each chunk sums in the same order as in
+    // one dispatch), the slab `base` values into x.
+    let by_chunks = |xb: usize, ob: usize| {
+        let operands = [
+            Operand::rows(x.buffer(), chunk * i, k * i, &[1]).at(xb),
+            Operand::rows_out(out.buffer(), i, chunks * i, &[3]).at(ob),
+        ];
+        for_each_piece("sum", chunks, Cut::ANY, &operands, |p, binds| {
+            record(1, binds, (k - p.row0 * chunk).min(p.rows * chunk))
+        })
+    };
+    if a == 1 {
+        by_chunks(0, 0)?;
+    } else if (k * i * 4) as u64 <= g.split_binding() {
+        // Pieces of whole slabs.
+        let operands = [
+            Operand::rows(x.buffer(), k * i, a * k * i, &[1]),
+            Operand::rows_out(out.buffer(), chunks * i, a * chunks * i, &[3]),
+        ];
+        for_each_piece("sum", a, Cut::ANY, &operands, |p, binds| record(p.rows, binds, k))?;
+    } else {
+        // Slabs larger than a binding: each on its own, in chunks.
+        for aa in 0..a {
+            by_chunks(aa * k * i, aa * chunks * i)?;
+        }
+    }
     if chunks == 1 {
         out.reshape(&[a, i])
     } else {
@@ -66,13 +100,26 @@ pub fn sum_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
 pub fn expand_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("expand", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "expand")?;
-    gpu()?.dispatch(
-        &EXPAND_MID,
-        &[],
-        &[a as u32, k as u32, i as u32, 0],
-        &[(1, x.buffer()), (3, out.buffer())],
-        grid((a * k * i) as u64, 256),
-    )?;
+    let g = gpu()?;
+    if a > 1 {
+        let operands =
+            [Operand::rows(x.buffer(), i, a * i, &[1]), Operand::rows_out(out.buffer(), k * i, a * k * i, &[3])];
+        for_each_piece("expand", a, Cut::ANY, &operands, |p, binds| {
+            g.dispatch_bound(
+                &EXPAND_MID,
+                &[],
+                &[p.rows as u32, k as u32, i as u32, 0],
+                binds,
+                grid((p.rows * k * i) as u64, 256),
+            )
+        })?;
+    } else {
+        // One row repeated: pieces of the copies.
+        let operands = [Operand::whole(x.buffer(), &[1]), Operand::rows_out(out.buffer(), i, k * i, &[3])];
+        for_each_piece("expand", k, Cut::ANY, &operands, |p, binds| {
+            g.dispatch_bound(&EXPAND_MID, &[], &[1, p.rows as u32, i as u32, 0], binds, grid((p.rows * i) as u64, 256))
+        })?;
+    }
     let shape = x.shape().to_vec();
     Ok(out.record(
         "expand",
@@ -126,13 +173,17 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
         return shape_err("argmax", "empty axis");
     }
     let out = Tensor::empty(&[a, i], DType::U32, "argmax")?;
-    gpu()?.dispatch(
-        &ARGMAX_MID,
-        &[],
-        &[a as u32, k as u32, i as u32, 0],
-        &[(1, x.buffer()), (4, out.buffer())],
-        grid((a * i) as u64, 256),
-    )?;
+    let g = gpu()?;
+    let operands = [Operand::rows(x.buffer(), k * i, a * k * i, &[1]), Operand::rows_out(out.buffer(), i, a * i, &[4])];
+    for_each_piece("argmax", a, Cut::ANY, &operands, |p, binds| {
+        g.dispatch_bound(
+            &ARGMAX_MID,
+            &[],
+            &[p.rows as u32, k as u32, i as u32, 0],
+            binds,
+            grid((p.rows * i) as u64, 256),
+        )
+    })?;
     Ok(out)
 }
 
@@ -140,13 +191,21 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
 pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("gather_mid", x, a, k, i)?;
     let out = Tensor::empty(&[a, i], DType::F32, "gather_mid")?;
-    gpu()?.dispatch(
-        &GATHER_MID,
-        &[],
-        &[a as u32, k as u32, i as u32, 0],
-        &[(1, x.buffer()), (2, idx.buffer()), (3, out.buffer())],
-        grid((a * i) as u64, 256),
-    )?;
+    let g = gpu()?;
+    let operands = [
+        Operand::rows(x.buffer(), k * i, a * k * i, &[1]),
+        Operand::rows(idx.buffer(), i, a * i, &[2]),
+        Operand::rows_out(out.buffer(), i, a * i, &[3]),
+    ];
+    for_each_piece("gather_mid", a, Cut::ANY, &operands, |p, binds| {
+        g.dispatch_bound(
+            &GATHER_MID,
+            &[],
+            &[p.rows as u32, k as u32, i as u32, 0],
+            binds,
+            grid((p.rows * i) as u64, 256),
+        )
+    })?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "gather_mid",
@@ -159,13 +218,21 @@ pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Res
 pub fn scatter_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("scatter_mid", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "scatter_mid")?;
-    gpu()?.dispatch(
-        &SCATTER_MID,
-        &[],
-        &[a as u32, k as u32, i as u32, 0],
-        &[(1, x.buffer()), (2, idx.buffer()), (3, out.buffer())],
-        grid((a * k * i) as u64, 256),
-    )?;
+    let g = gpu()?;
+    let operands = [
+        Operand::rows(x.buffer(), i, a * i, &[1]),
+        Operand::rows(idx.buffer(), i, a * i, &[2]),
+        Operand::rows_out(out.buffer(), k * i, a * k * i, &[3]),
+    ];
+    for_each_piece("scatter_mid", a, Cut::ANY, &operands, |p, binds| {
+        g.dispatch_bound(
+            &SCATTER_MID,
+            &[],
+            &[p.rows as u32, k as u32, i as u32, 0],
+            binds,
+            grid((p.rows * k * i) as u64, 256),
+        )
+    })?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "scatter_mid",
