@@ -249,11 +249,19 @@ fn resample_sizes() {
     xs.sort();
     xs.dedup();
     assert_eq!(xs.len(), 40);
-    // Fewer: every point, then repeats.
+    // Fewer: every point, then repeats, each point 2 or 3 times (250 = 2 x 100 + 50).
     let r = resample(&pts, 250, &mut rng);
     assert_eq!(r.len(), 250);
     assert_eq!(&r[..100], &pts[..]);
-    assert!(r[100..].iter().all(|p| pts.contains(p)));
+    let mut counts = [0usize; 100];
+    r.iter().for_each(|p| counts[p[0] as usize] += 1);
+    assert!(counts.iter().all(|&c| c == 2 || c == 3), "{counts:?}");
+    assert_eq!(counts.iter().filter(|&&c| c == 3).count(), 50);
+    // An exact multiple: each point exactly 4 times (512 stored -> 2,048 asked).
+    let r = resample(&pts, 400, &mut rng);
+    let mut counts = [0usize; 100];
+    r.iter().for_each(|p| counts[p[0] as usize] += 1);
+    assert!(counts.iter().all(|&c| c == 4), "{counts:?}");
     // Equal: unchanged.
     assert_eq!(resample(&pts, 100, &mut rng), pts);
     assert!(resample(&[], 10, &mut rng).is_empty());

@@ -188,7 +188,12 @@ pub fn load_clouds(
     }
     for (size, count) in resized {
         let files = if count == 1 { "file" } else { "files" };
-        eprintln!("warning: {count} {files} had {size} points, resampled to {n}");
+        let how = if size < n {
+            format!(" (each point {} or {} times: {size} distinct points a shape)", n / size, n.div_ceil(size))
+        } else {
+            String::new()
+        };
+        eprintln!("warning: {count} {files} had {size} points, resampled to {n}{how}");
     }
     if clouds.is_empty() && !files.is_empty() {
         return Err(Error::new(format!(

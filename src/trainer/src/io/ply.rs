@@ -557,8 +557,11 @@ pub fn is_flat_2d(points: &[[f32; 3]]) -> bool {
 }
 
 /// Resamples to exactly `n` points: a random subset without replacement (in random order)
-/// when there are more, all points followed by random repeats when there are fewer, the
-/// points unchanged when there are exactly `n`. An empty input gives an empty output.
+/// when there are more; when there are fewer, all points as many whole times as fit, then
+/// a random subset without replacement of them for the rest, so every point appears
+/// `n / len` or `n / len + 1` times (the cloud's density is kept: 512 points become
+/// 2,048 as each point four times); the points unchanged when there are exactly `n`.
+/// An empty input gives an empty output.
 pub fn resample(points: &[[f32; 3]], n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
     use std::cmp::Ordering;
     if points.is_empty() {
@@ -569,10 +572,11 @@ pub fn resample(points: &[[f32; 3]], n: usize, rng: &mut impl rand::Rng) -> Vec<
         Ordering::Greater => rand::seq::index::sample(rng, points.len(), n).into_iter().map(|i| points[i]).collect(),
         Ordering::Less => {
             let mut out = Vec::with_capacity(n);
-            out.extend_from_slice(points);
-            while out.len() < n {
-                out.push(points[rng.random_range(0..points.len())]);
+            for _ in 0..n / points.len() {
+                out.extend_from_slice(points);
             }
+            let rest = n % points.len();
+            out.extend(rand::seq::index::sample(rng, points.len(), rest).into_iter().map(|i| points[i]));
             out
         }
     }
