@@ -1,12 +1,15 @@
 //! One autoencoder training step (the loss forward with the auction EMD, the backward,
 //! Adam), as `stage_ae` runs it, at the paper's size (`AeConfig::default()`, B = 32,
-//! 2,048 points) where the adapter allows it, and at reduced presets that run here.
+//! 2,048 points; on lavapipe its ops split their work to fit the driver's limits) and at
+//! reduced presets.
 //!
 //! Per case: the wall time of a whole step (recorded without syncs, synced at its end),
-//! the dispatches it records, the device-memory peak, and the projected time of 400
-//! epochs on 10,000 shapes. Then the step broken into kernel families, each phase
-//! synced before the next (`gpu().sync()`): sync-separated wall time, since the engine
-//! has no timestamp queries wired; shares are of the sum of the phases.
+//! the dispatches it records, the device memory (the peak of live tensors, and all the
+//! buffer pool holds), and the projected time of 400 epochs on 10,000 shapes. Then the
+//! step broken into kernel families, each phase synced before the next
+//! (`gpu().sync()`): sync-separated wall time, since the engine has no timestamp queries
+//! wired; shares are of the sum of the phases. A step slower than [`SLOW_STEP_S`] is
+//! timed once and not broken down (the paper's step on lavapipe takes minutes).
 
 use crate::pointcloud::sphere;
 use crate::row::Row;
@@ -35,6 +38,8 @@ const PHASES: &[&str] = &[
 /// Shapes and epochs of the projection (the paper's schedule).
 const PROJ_SHAPES: usize = 10_000;
 const PROJ_EPOCHS: usize = 400;
+/// Seconds past which a step is timed once, without the phase breakdown.
+const SLOW_STEP_S: f64 = 20.0;
 
 struct Case {
     label: String,
@@ -51,8 +56,8 @@ fn cases(quick: bool) -> Vec<Case> {
             c("paper B=32", AeConfig::default(), 32),
             c("small(256,4) B=32", AeConfig::small(256, 4), 32),
             c("small(1024,2) B=8", AeConfig::small(1024, 2), 8),
-            // Paper widths and points at the largest batch whose SA1 weight-gradient
-            // product stays under llvmpipe's loop-trip limit (B*512*64/4 trips).
+            // Paper widths and points at a batch that lavapipe runs in seconds: the
+            // phase breakdown of the paper's network there.
             c("paper B=4", AeConfig::default(), 4),
         ]
     }
@@ -177,18 +182,26 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     m.step(&batches[0])?;
     g.sync()?;
 
-    // Dispatches and peak memory of one step.
+    // Dispatches and memory of one step (timed too: the only timing of a slow case).
     g.reset_peak();
     let s0 = g.stats();
+    let t = Instant::now();
     m.step(&batches[1])?;
     g.sync()?;
+    let mut best = t.elapsed().as_secs_f64();
     let s1 = g.stats();
     let dispatches = s1.dispatches - s0.dispatches;
     let submits = s1.submits - s0.submits;
+    let slow = best > SLOW_STEP_S;
 
     // Whole steps, recorded back to back and synced at the end of each; the best.
-    let reps = if quick { 2 } else { 3 };
-    let mut best = f64::INFINITY;
+    let reps = if slow {
+        0
+    } else if quick {
+        2
+    } else {
+        3
+    };
     for r in 0..reps {
         let t = Instant::now();
         m.step(&batches[r % 2])?;
@@ -216,19 +229,26 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     );
     let c = &case.cfg;
     let sa: Vec<String> = c.sa.iter().map(|s| format!("{}/{}", s.npoint, s.nsample)).collect();
-    let mut rows = vec![Row::new(format!("step {}", case.label), best * 1e3, None).note(format!(
+    let step = Row::new(format!("step {}", case.label), best * 1e3, None).note(format!(
         "n={n}, SA npoint/k {}, mlp1 {:?}, dec {:?}; {dispatches} dispatches/step ({submits} submits), peak {:.1} MiB \
-         (after reset_peak, live {:.1} MiB before); {shapes_s:.1} shapes/s; {PROJ_EPOCHS} ep x {PROJ_SHAPES} shapes \
-         ({} steps of B={}) -> {}",
+         live (after reset_peak, live {:.1} MiB before), {:.1} MiB held by the buffer pool; {shapes_s:.2} shapes/s; \
+         {PROJ_EPOCHS} ep x {PROJ_SHAPES} shapes ({} steps of B={}) -> {}{}",
         sa.join(","),
         c.sa[0].mlp,
         c.decoder,
         mib(s1.bytes_peak),
         mib(s0.bytes_live),
+        mib(s1.bytes_held),
         steps_per_epoch * PROJ_EPOCHS,
         case.b,
-        fmt_dur(proj)
-    ))];
+        fmt_dur(proj),
+        if slow { format!("; one timed step (over {SLOW_STEP_S} s), no phase breakdown") } else { String::new() }
+    ));
+    let headline = case.cfg == AeConfig::default() && case.b == AeTrainConfig::default().batch;
+    let mut rows = vec![if headline { step.headline() } else { step }];
+    if slow {
+        return Ok(rows);
+    }
     for (name, v) in PHASES.iter().zip(&phases) {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",
@@ -246,19 +266,17 @@ pub fn run(quick: bool) -> Vec<Row> {
         match run_case(&case, quick) {
             Ok(r) => rows.extend(r),
             Err(e) => {
-                // Clear what the refused step left recorded or captured.
+                // Clear what the failed step left recorded or captured.
                 let _ = gpu().map(|g| g.sync());
-                let b = case.b;
-                let mut note = format!("refused on this adapter (B={b}, n={}): {e}", case.cfg.points);
-                // The next limit in line: SA1's weight gradient x^T g reduces over all
-                // B * npoint * nsample grouped rows, k/4 loop trips per invocation.
-                let sa1 = &case.cfg.sa[0];
-                let rows_sa1 = b * sa1.npoint * sa1.nsample;
-                if let Err(e2) = fps::check_loop_trips("matmul", (rows_sa1 / 4) as u64) {
-                    note += &format!("; and SA1 dW ({rows_sa1} rows): {e2}");
-                }
+                let note = format!("failed on this adapter (B={}, n={}): {e}", case.b, case.cfg.points);
                 rows.push(Row::new(format!("step {}", case.label), f64::NAN, None).note(note));
             }
+        }
+    }
+    // The paper's step is the headline; with --quick, the first case's.
+    if !rows.iter().any(|r| r.headline) {
+        if let Some(r) = rows.iter_mut().find(|r| r.name.starts_with("step ")) {
+            r.headline = true;
         }
     }
     rows

@@ -196,6 +196,10 @@ pub fn run(quick: bool) -> Vec<Row> {
                 r.cpu_ms = Some(cpu_ref_ms(m, k, n));
                 r.note += "; cpu: naive 1 thread (matmul_cpu)";
             }
+            if m == 65536 && matches!(prod, Prod::Forward) {
+                // The grouped point MLP's layer: most of a training step's FMAs.
+                r = r.headline();
+            }
             rows.push(r);
         }
     }

@@ -141,5 +141,9 @@ pub fn run(quick: bool) -> Vec<Row> {
             exact_ms_per_cloud * batch as f64
         )));
     }
+    // The autoencoder's batch at the paper's size, default settings: the headline.
+    if let Some(r) = rows.iter_mut().find(|r| r.name == "emd default B=32 n=2048") {
+        r.headline = true;
+    }
     rows
 }

@@ -2,14 +2,17 @@
 //!
 //! cargo run --release -p logan-benches -- [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]
 //!
-//! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]); register it
-//! in [`MODULES`]. `--only` takes one name or a comma-separated list.
+//! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]), one of
+//! its rows marked as the headline; register it in [`MODULES`]. `--only` takes one name
+//! or a comma-separated list. `--list` prints the module names, `--summary DIR` the
+//! table of `benches/gpu-check.sh` from what it wrote in DIR ([`summary`]).
 
 mod ae;
 mod dense;
 mod emd;
 mod pointcloud;
 mod row;
+mod summary;
 mod translator;
 
 use row::{json_str, Row};
@@ -29,17 +32,24 @@ struct Args {
     json: bool,
     quick: bool,
     only: Option<Vec<String>>,
+    list: bool,
+    summary: Option<std::path::PathBuf>,
 }
 
-const USAGE: &str = "usage: bench [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]";
+const USAGE: &str =
+    "usage: bench [--json] [--quick] [--only dense|pointcloud|emd|ae|translator] | bench --list | bench --summary DIR";
 
 fn parse_args() -> Result<Args, String> {
-    let mut args = Args { json: false, quick: false, only: None };
+    let mut args = Args { json: false, quick: false, only: None, list: false, summary: None };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
         match a.as_str() {
             "--json" => args.json = true,
             "--quick" => args.quick = true,
+            "--list" => args.list = true,
+            "--summary" => {
+                args.summary = Some(it.next().ok_or_else(|| format!("--summary needs a folder\n{USAGE}"))?.into());
+            }
             "--only" => {
                 let v = it.next().ok_or_else(|| format!("--only needs a value\n{USAGE}"))?;
                 args.only = Some(v.split(',').map(|s| s.trim().to_string()).collect());
@@ -74,6 +84,15 @@ fn main() {
             std::process::exit(2);
         }
     };
+    let names: Vec<&str> = MODULES.iter().map(|(n, _)| *n).collect();
+    if args.list {
+        println!("{}", names.join("\n"));
+        return;
+    }
+    if let Some(dir) = &args.summary {
+        print!("{}", summary::summary(dir, &names));
+        return;
+    }
     let g = match logan_engine::gpu() {
         Ok(g) => g,
         Err(e) => {

@@ -193,7 +193,9 @@ pub fn run(quick: bool) -> Vec<Row> {
         // Farthest-point sampling.
         let fps_g = gpu_ms(quick, || farthest_point_sample(&xt, lv.m).expect("fps"));
         let fps_c = cpu_ms(quick, || par_batch(b, |r| fps_cpu(clouds(&xyz, &r, n * 3), r.len(), n, lv.m)));
-        rows.push(row(format!("{sa}fps {shape} -> {}", lv.m), fps_g, fps_c));
+        // SA1's sampling: one workgroup a cloud, the serial step of the encoder.
+        let fps_row = row(format!("{sa}fps {shape} -> {}", lv.m), fps_g, fps_c);
+        rows.push(if li == 0 { fps_row.headline() } else { fps_row });
         let fidx = fps_cpu(&xyz, b, n, lv.m);
         let fi_t = farthest_point_sample(&xt, lv.m).expect("fps");
         assert_eq!(fi_t.to_vec_u32().expect("read"), fidx, "fps: GPU and CPU disagree");

@@ -9,12 +9,19 @@ pub struct Row {
     pub cpu_ms: Option<f64>,
     pub gflops: Option<f64>,
     pub note: String,
+    /// The module's headline number (one row a module), for `gpu-check.sh`'s summary.
+    pub headline: bool,
 }
 
 impl Row {
     /// A row with just a name and times; add the rest with [`Row::gflops`] and [`Row::note`].
     pub fn new(name: impl Into<String>, gpu_ms: f64, cpu_ms: Option<f64>) -> Row {
-        Row { name: name.into(), gpu_ms, cpu_ms, gflops: None, note: String::new() }
+        Row { name: name.into(), gpu_ms, cpu_ms, gflops: None, note: String::new(), headline: false }
+    }
+
+    pub fn headline(mut self) -> Row {
+        self.headline = true;
+        self
     }
 
     pub fn gflops(mut self, gflops: f64) -> Row {
@@ -35,12 +42,13 @@ impl Row {
     /// The row as one JSON object (no serde in this crate).
     pub fn to_json(&self) -> String {
         format!(
-            "{{\"name\":{},\"gpu_ms\":{},\"cpu_ms\":{},\"gflops\":{},\"note\":{}}}",
+            "{{\"name\":{},\"gpu_ms\":{},\"cpu_ms\":{},\"gflops\":{},\"note\":{},\"headline\":{}}}",
             json_str(&self.name),
             json_num(Some(self.gpu_ms)),
             json_num(self.cpu_ms),
             json_num(self.gflops),
-            json_str(&self.note)
+            json_str(&self.note),
+            self.headline
         )
     }
 }

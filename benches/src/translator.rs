@@ -105,7 +105,7 @@ fn run_inner(quick: bool) -> Result<Row> {
 
 pub fn run(quick: bool) -> Vec<Row> {
     match run_inner(quick) {
-        Ok(r) => vec![r],
+        Ok(r) => vec![r.headline()],
         Err(e) => {
             let _ = gpu().map(|g| g.sync());
             vec![Row::new("iteration", f64::NAN, None).note(format!("failed: {e}"))]

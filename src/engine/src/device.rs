@@ -146,6 +146,8 @@ pub fn split_limits_override() -> Option<SplitLimits> {
 #[derive(Debug, Default, Clone, Copy)]
 pub struct Stats {
     pub buffers_created: u64,
+    /// Bytes of every buffer created: the pool keeps them, so this is the device memory held.
+    pub bytes_held: u64,
     pub bytes_live: u64,
     pub bytes_peak: u64,
     pub dispatches: u64,
@@ -386,6 +388,7 @@ impl Gpu {
         s.bytes_peak = s.bytes_peak.max(s.bytes_live);
         if created {
             s.buffers_created += 1;
+            s.bytes_held += delta.max(0) as u64;
         }
     }
 

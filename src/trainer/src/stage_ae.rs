@@ -185,8 +185,10 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         logan_engine::gpu()?.info.name
     );
     let mut losses = Vec::new();
+    let device = logan_engine::gpu()?;
     for epoch in start..opts.train.epochs {
         let t0 = Instant::now();
+        device.reset_peak();
         // The shuffle depends only on (seed, epoch), so a resumed run sees the same batches.
         let mut order: Vec<usize> = (0..set.clouds.len()).collect();
         order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
@@ -237,14 +239,25 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
             )));
         }
         let secs = t0.elapsed().as_secs_f64();
+        // Device memory: the epoch's peak of live tensors, and all buffers the pool holds.
+        let stats = device.stats();
+        let mib = |b: u64| (b as f64 / (1024.0 * 1024.0) * 10.0).round() / 10.0;
         eprintln!(
-            "ae epoch {}/{}: loss {loss:.4} (EMD/n of D(z) ~ {:.4}), {:.1} shapes/s",
+            "ae epoch {}/{}: loss {loss:.4} (EMD/n of D(z) ~ {:.4}), {:.1} shapes/s, device memory peak {} MiB",
             epoch + 1,
             opts.train.epochs,
             loss / (1.0 + 4.0 * opts.model.lambda1) / n as f32,
-            (steps * batch) as f64 / secs
+            (steps * batch) as f64 / secs,
+            mib(stats.bytes_peak)
         );
-        log.append(&json!({"epoch": epoch, "loss": loss, "seconds": secs}))?;
+        log.append(&json!({
+            "epoch": epoch,
+            "loss": loss,
+            "seconds": secs,
+            "shapes": steps * batch,
+            "peak_mib": mib(stats.bytes_peak),
+            "held_mib": mib(stats.bytes_held),
+        }))?;
         losses.push(loss);
         let done = epoch + 1;
         if done % opts.train.checkpoint_every.max(1) == 0 || done == opts.train.epochs {

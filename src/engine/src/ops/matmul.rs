@@ -312,7 +312,8 @@ fn slots(plan: Plan) -> Slots {
     }
 }
 
-/// The product in blocks of rows of A and C (one block where everything fits).
+/// The product in blocks of rows of A and C (one block where everything fits; with A
+/// transposed always one, as [`Split::Rows`] is chosen only then).
 fn record_rows(
     g: &Gpu,
     a: &Tensor,

@@ -188,10 +188,12 @@ pub fn load_clouds(
     }
     for (size, count) in resized {
         let files = if count == 1 { "file" } else { "files" };
-        let how = if size < n {
-            format!(" (each point {} or {} times: {size} distinct points a shape)", n / size, n.div_ceil(size))
-        } else {
-            String::new()
+        let how = match (size < n, n % size.max(1) == 0) {
+            (true, true) => format!(" (each point {} times: {size} distinct points a shape)", n / size),
+            (true, false) => {
+                format!(" (each point {} or {} times: {size} distinct points a shape)", n / size, n / size + 1)
+            }
+            (false, _) => String::new(),
         };
         eprintln!("warning: {count} {files} had {size} points, resampled to {n}{how}");
     }
