@@ -7,7 +7,8 @@
 #
 #   bash benches/gpu-check.sh              on a GPU (a discrete one first, as logan-gpu
 #                                          picks; LOGAN_ADAPTER=name for another): 8 minutes at most
-#   bash benches/gpu-check.sh --lavapipe   reduced sizes on Mesa's CPU driver
+#   bash benches/gpu-check.sh --lavapipe   reduced sizes on Mesa's CPU driver (installed
+#                                          first where no Vulkan driver is, as .ci/ does)
 #   options: --out DIR (keep the logs and results there; default a new temporary folder)
 #
 # Needs only this repository and the Rust toolchain. Each bench module and the training
@@ -39,6 +40,7 @@ done
 
 if [ "$lavapipe" = 1 ]; then
     # The CPU driver even where a GPU is present; the paper's network at batch 4, 4 steps.
+    bash .ci/ensure-vulkan.sh
     export LOGAN_ADAPTER=${LOGAN_ADAPTER:-llvmpipe}
     budget=${GPU_CHECK_BUDGET_S:-1200}
     bench_flags=(--quick)
@@ -55,6 +57,17 @@ mkdir -p "$out"
 bin=${CARGO_TARGET_DIR:-target}/release
 start=$SECONDS
 left() { echo $((budget - (SECONDS - start))); }
+# `limited SECONDS COMMAND..`: the command, stopped after that long where coreutils'
+# timeout exists.
+limited() {
+    local s=$1
+    shift
+    if command -v timeout >/dev/null; then
+        timeout --kill-after=10 "$s" "$@"
+    else
+        "$@"
+    fi
+}
 section() { echo; echo "== $* [$((SECONDS - start)) s]"; }
 
 section "build (release)"
@@ -73,7 +86,7 @@ for i in "${!modules[@]}"; do
     share=$(((bench_until - SECONDS) / (${#modules[@]} - i)))
     [ "$share" -lt 10 ] && share=10
     section "bench $m (at most $share s)"
-    if ! timeout --kill-after=10 "$share" "$bin/bench" --json --only "$m" "${bench_flags[@]}" \
+    if ! limited "$share" "$bin/bench" --json --only "$m" "${bench_flags[@]}" \
         >"$out/bench-$m.json" 2> >(tee "$out/bench-$m.log" >&2); then
         echo "gpu-check: bench $m failed or ran out of time" >&2
     fi
@@ -82,7 +95,7 @@ done
 train_s=$(($(left) - 15))
 [ "$train_s" -lt 30 ] && train_s=30
 section "train-ae --preset paper, batch $batch, $((2 * limit / batch)) steps an epoch, 2 epochs (at most $train_s s)"
-if ! timeout --kill-after=10 "$train_s" "$bin/logan-gpu" train-ae --preset paper --data data/G-R \
+if ! limited "$train_s" "$bin/logan-gpu" train-ae --preset paper --data data/G-R \
     --out "$out/paper" --force --limit "$limit" --batch "$batch" --epochs 2 --checkpoint-every 2; then
     echo "gpu-check: training failed or ran out of time" >&2
 fi

@@ -127,6 +127,23 @@ impl GatherIndex {
     }
 }
 
+/// Records `kernel` in pieces of whole clouds of `index` (every operand split by
+/// cloud), `per_cloud` invocations a cloud, `c` columns.
+fn record_clouds(
+    op: &str,
+    kernel: &Kernel,
+    index: &GatherIndex,
+    c: usize,
+    per_cloud: usize,
+    operands: &[Operand],
+) -> Result<()> {
+    let g = gpu()?;
+    let [_, n, c, l] = index.params(c);
+    for_each_piece(op, index.batch(), Cut::ANY, operands, |p, binds| {
+        g.dispatch_bound(kernel, &[], &[p.rows as u32, n, c, l], binds, grid((p.rows * per_cloud) as u64, 256))
+    })
+}
+
 fn rows_dims(op: &str, x: &Tensor, b: usize, rows: usize) -> Result<usize> {
     if x.dims() != 3 || x.dim(0) != b || x.dim(1) != rows || x.dtype() != DType::F32 {
         return shape_err(op, format!("expects f32 [{b}, {rows}, C], got {:?} {:?}", x.dtype(), x.shape()));
@@ -148,23 +165,13 @@ pub fn gather_points_with(x: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let (b, n, l) = (index.batch(), index.sources(), index.entries());
     let c = rows_dims("gather_points", x, b, n)?;
     let out = Tensor::empty(&[b, l, c], DType::F32, "gather_points")?;
-    let g = gpu()?;
     // Pieces of whole clouds: indices are cloud-local.
     let operands = [
         Operand::rows(x.buffer(), n * c, b * n * c, &[1]),
         Operand::rows(index.idx().buffer(), l, b * l, &[2]),
         Operand::rows_out(out.buffer(), l * c, b * l * c, &[3]),
     ];
-    for_each_piece("gather_points", b, Cut::ANY, &operands, |p, binds| {
-        let [_, n, c, l] = index.params(c);
-        g.dispatch_bound(
-            &GATHER,
-            &[],
-            &[p.rows as u32, n, c, l],
-            binds,
-            grid((p.rows * l as usize * c as usize) as u64, 256),
-        )
-    })?;
+    record_clouds("gather_points", &GATHER, index, c, l * c, &operands)?;
     let index = index.clone();
     Ok(out.record("gather_points", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(scatter_add(g, &index)?)]))))
 }
@@ -176,7 +183,6 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let c = rows_dims("scatter_add", g, b, l)?;
     let inv = index.inverse()?;
     let out = Tensor::empty(&[b, n, c], DType::F32, "scatter_add")?;
-    let dev = gpu()?;
     // Pieces of whole clouds: the inverse is cloud-local.
     let operands = [
         Operand::rows(g.buffer(), l * c, b * l * c, &[1]),
@@ -184,16 +190,7 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
         Operand::rows(inv.offsets.buffer(), n + 1, b * (n + 1), &[5]),
         Operand::rows(inv.entries.buffer(), l, b * l, &[7]),
     ];
-    for_each_piece("scatter_add", b, Cut::ANY, &operands, |p, binds| {
-        let [_, n, c, l] = index.params(c);
-        dev.dispatch_bound(
-            &SCATTER_ADD,
-            &[],
-            &[p.rows as u32, n, c, l],
-            binds,
-            grid((p.rows * n as usize * c as usize) as u64, 256),
-        )
-    })?;
+    record_clouds("scatter_add", &SCATTER_ADD, index, c, n * c, &operands)?;
     let index = index.clone();
     Ok(out.record(
         "scatter_add",

@@ -28,6 +28,27 @@ fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     Ok(())
 }
 
+/// Records `kernel` on `[a, k, i]` in pieces of whole slabs of `a` (every operand split
+/// along `a`), `per_slab` invocations a slab.
+fn record_slabs(
+    op: &str,
+    kernel: &Kernel,
+    (a, k, i): (usize, usize, usize),
+    per_slab: usize,
+    operands: &[Operand],
+) -> Result<()> {
+    let g = gpu()?;
+    for_each_piece(op, a, Cut::ANY, operands, |p, binds| {
+        g.dispatch_bound(
+            kernel,
+            &[],
+            &[p.rows as u32, k as u32, i as u32, 0],
+            binds,
+            grid((p.rows * per_slab) as u64, 256),
+        )
+    })
+}
+
 fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("sum", x, a, k, i)?;
     if k == 0 {
@@ -104,15 +125,7 @@ pub fn expand_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     if a > 1 {
         let operands =
             [Operand::rows(x.buffer(), i, a * i, &[1]), Operand::rows_out(out.buffer(), k * i, a * k * i, &[3])];
-        for_each_piece("expand", a, Cut::ANY, &operands, |p, binds| {
-            g.dispatch_bound(
-                &EXPAND_MID,
-                &[],
-                &[p.rows as u32, k as u32, i as u32, 0],
-                binds,
-                grid((p.rows * k * i) as u64, 256),
-            )
-        })?;
+        record_slabs("expand", &EXPAND_MID, (a, k, i), k * i, &operands)?;
     } else {
         // One row repeated: pieces of the copies.
         let operands = [Operand::whole(x.buffer(), &[1]), Operand::rows_out(out.buffer(), i, k * i, &[3])];
@@ -173,17 +186,8 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
         return shape_err("argmax", "empty axis");
     }
     let out = Tensor::empty(&[a, i], DType::U32, "argmax")?;
-    let g = gpu()?;
     let operands = [Operand::rows(x.buffer(), k * i, a * k * i, &[1]), Operand::rows_out(out.buffer(), i, a * i, &[4])];
-    for_each_piece("argmax", a, Cut::ANY, &operands, |p, binds| {
-        g.dispatch_bound(
-            &ARGMAX_MID,
-            &[],
-            &[p.rows as u32, k as u32, i as u32, 0],
-            binds,
-            grid((p.rows * i) as u64, 256),
-        )
-    })?;
+    record_slabs("argmax", &ARGMAX_MID, (a, k, i), i, &operands)?;
     Ok(out)
 }
 
@@ -191,21 +195,12 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
 pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("gather_mid", x, a, k, i)?;
     let out = Tensor::empty(&[a, i], DType::F32, "gather_mid")?;
-    let g = gpu()?;
     let operands = [
         Operand::rows(x.buffer(), k * i, a * k * i, &[1]),
         Operand::rows(idx.buffer(), i, a * i, &[2]),
         Operand::rows_out(out.buffer(), i, a * i, &[3]),
     ];
-    for_each_piece("gather_mid", a, Cut::ANY, &operands, |p, binds| {
-        g.dispatch_bound(
-            &GATHER_MID,
-            &[],
-            &[p.rows as u32, k as u32, i as u32, 0],
-            binds,
-            grid((p.rows * i) as u64, 256),
-        )
-    })?;
+    record_slabs("gather_mid", &GATHER_MID, (a, k, i), i, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "gather_mid",
@@ -218,21 +213,12 @@ pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Res
 pub fn scatter_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     check("scatter_mid", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "scatter_mid")?;
-    let g = gpu()?;
     let operands = [
         Operand::rows(x.buffer(), i, a * i, &[1]),
         Operand::rows(idx.buffer(), i, a * i, &[2]),
         Operand::rows_out(out.buffer(), k * i, a * k * i, &[3]),
     ];
-    for_each_piece("scatter_mid", a, Cut::ANY, &operands, |p, binds| {
-        g.dispatch_bound(
-            &SCATTER_MID,
-            &[],
-            &[p.rows as u32, k as u32, i as u32, 0],
-            binds,
-            grid((p.rows * k * i) as u64, 256),
-        )
-    })?;
+    record_slabs("scatter_mid", &SCATTER_MID, (a, k, i), k * i, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "scatter_mid",
