@@ -174,6 +174,7 @@ fn fmt_dur(secs: f64) -> String {
 /// Measures one case: the whole step, its dispatches and peak, then the phases.
 fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     let g = gpu()?;
+    let held0 = g.stats().bytes_held;
     let n = case.cfg.points;
     let mut m = Model::new(&case.cfg)?;
     let batches: Vec<Tensor> =
@@ -231,7 +232,8 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     let sa: Vec<String> = c.sa.iter().map(|s| format!("{}/{}", s.npoint, s.nsample)).collect();
     let step = Row::new(format!("step {}", case.label), best * 1e3, None).note(format!(
         "n={n}, SA npoint/k {}, mlp1 {:?}, dec {:?}; {dispatches} dispatches/step ({submits} submits), peak {:.1} MiB \
-         live (after reset_peak, live {:.1} MiB before), {:.1} MiB held by the buffer pool; {shapes_s:.2} shapes/s; \
+         live (after reset_peak, live {:.1} MiB before), {:.1} MiB held by the buffer pool ({:.1} MiB of it new in this \
+         case); {shapes_s:.2} shapes/s; \
          {PROJ_EPOCHS} ep x {PROJ_SHAPES} shapes ({} steps of B={}) -> {}{}",
         sa.join(","),
         c.sa[0].mlp,
@@ -239,6 +241,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         mib(s1.bytes_peak),
         mib(s0.bytes_live),
         mib(s1.bytes_held),
+        mib(s1.bytes_held - held0),
         steps_per_epoch * PROJ_EPOCHS,
         case.b,
         fmt_dur(proj),

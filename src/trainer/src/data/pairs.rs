@@ -188,7 +188,7 @@ pub fn load_clouds(
     }
     for (size, count) in resized {
         let files = if count == 1 { "file" } else { "files" };
-        let how = match (size < n, n % size.max(1) == 0) {
+        let how = match (size < n, n.is_multiple_of(size.max(1))) {
             (true, true) => format!(" (each point {} times: {size} distinct points a shape)", n / size),
             (true, false) => {
                 format!(" (each point {} or {} times: {size} distinct points a shape)", n / size, n / size + 1)
