@@ -200,7 +200,14 @@ pub fn load_clouds(
     }
     for (size, count) in resized {
         let files = if count == 1 { "file" } else { "files" };
-        eprintln!("warning: {count} {files} had {size} points, resampled to {n}");
+        let how = match (size < n, n.is_multiple_of(size.max(1))) {
+            (true, true) => format!(" (each point {} times: {size} distinct points a shape)", n / size),
+            (true, false) => {
+                format!(" (each point {} or {} times: {size} distinct points a shape)", n / size, n / size + 1)
+            }
+            (false, _) => String::new(),
+        };
+        eprintln!("warning: {count} {files} had {size} points, resampled to {n}{how}");
     }
     if clouds.is_empty() && !files.is_empty() {
         return Err(Error::new(format!(
