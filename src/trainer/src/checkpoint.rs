@@ -5,7 +5,7 @@
 //! the old one, so a crash mid-write leaves the previous checkpoint intact.
 
 use crate::error::{Context, Error, Result};
-use crate::io::ply::write_atomic;
+use crate::io::write_atomic;
 use logan_engine::nn::Param;
 use std::collections::BTreeMap;
 use std::path::Path;

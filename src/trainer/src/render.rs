@@ -12,8 +12,7 @@
 
 use crate::error::{Context, Error, Result};
 use std::fs;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// An RGB picture, 8 bits per channel, rows top to bottom.
 #[derive(Clone, Debug, PartialEq)]
@@ -228,42 +227,21 @@ impl Image {
                 self.rgb.len()
             )));
         }
-        write_atomic(path, |w| {
-            let mut enc = png::Encoder::new(w, self.w, self.h);
+        let mut bytes = Vec::new();
+        {
+            let png_err = |e: png::EncodingError| Error::new(format!("{}: {e}", path.display()));
+            let mut enc = png::Encoder::new(&mut bytes, self.w, self.h);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc.write_header().map_err(|e| Error::new(e.to_string()))?;
-            writer.write_image_data(&self.rgb).map_err(|e| Error::new(e.to_string()))?;
-            writer.finish().map_err(|e| Error::new(e.to_string()))?;
-            Ok(())
-        })
+            let mut writer = enc.write_header().map_err(png_err)?;
+            writer.write_image_data(&self.rgb).map_err(png_err)?;
+            writer.finish().map_err(png_err)?;
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            fs::create_dir_all(dir).ctx(format!("{}: cannot create folder", path.display()))?;
+        }
+        crate::io::write_atomic(path, &bytes)
     }
-}
-
-/// Writes a file through a temporary sibling and a rename, so `path` is either the old file
-/// or the complete new one. Errors name `path`.
-pub(crate) fn write_atomic(path: &Path, body: impl FnOnce(&mut BufWriter<fs::File>) -> Result<()>) -> Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    fs::create_dir_all(&dir).ctx(format!("{}: cannot create folder", path.display()))?;
-    let name = path.file_name().ok_or_else(|| Error::new(format!("{}: not a file path", path.display())))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    let result = (|| -> Result<()> {
-        let f = fs::File::create(&tmp)?;
-        let mut w = BufWriter::new(f);
-        body(&mut w)?;
-        w.flush()?;
-        let f = w.into_inner().map_err(|e| Error::new(e.to_string()))?;
-        f.sync_all()?;
-        fs::rename(&tmp, path)?;
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result.map_err(|e| e.context(path.display()))
 }
 
 // ---------------------------------------------------------------------------------------

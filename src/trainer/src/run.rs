@@ -68,7 +68,7 @@ impl JsonLog {
                 .collect(),
             _ => Vec::new(),
         };
-        crate::io::ply::write_atomic(&path, kept.concat().as_bytes())?;
+        crate::io::write_atomic(&path, kept.concat().as_bytes())?;
         Ok(JsonLog { path })
     }
 
@@ -91,7 +91,7 @@ impl JsonLog {
 /// Writes a JSON value atomically.
 pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::new(e.to_string()))?;
-    crate::io::ply::write_atomic(path, text.as_bytes())
+    crate::io::write_atomic(path, text.as_bytes())
 }
 
 pub fn read_json(path: &Path) -> Result<serde_json::Value> {

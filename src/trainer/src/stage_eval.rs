@@ -459,7 +459,7 @@ pub fn evaluate(run_dir: &Path, opts: &EvalOptions) -> Result<Value> {
     std::fs::create_dir_all(&out).map_err(|e| Error::new(format!("{}: {e}", out.display())))?;
     let md = markdown(&report);
     run::write_json(&out.join("eval.json"), &report)?;
-    crate::io::ply::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+    crate::io::write_atomic(&out.join("eval.md"), md.as_bytes())?;
     println!("{md}");
     eprintln!("wrote {} and {}", out.join("eval.json").display(), out.join("eval.md").display());
     Ok(report)

@@ -30,7 +30,8 @@ use crate::error::{Error, Result};
 use crate::io::mesh::{
     apply_rotation, bounding_box, compact, normalize_unit_diagonal, parse_obj, sample_surface, Mesh,
 };
-use crate::io::ply::{write_atomic, write_ply};
+use crate::io::ply::write_ply;
+use crate::io::write_atomic;
 
 /// The four furniture classes the pairs are built from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]

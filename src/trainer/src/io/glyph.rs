@@ -32,7 +32,7 @@ pub fn write_mask_png(path: &Path, ink: &[bool], size: usize) -> Result<()> {
         w.write_image_data(&px).map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
         w.finish().map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
     }
-    crate::io::ply::write_atomic(path, &bytes)
+    crate::io::write_atomic(path, &bytes)
 }
 
 /// Reads a glyph PNG as a mask: a pixel is ink when darker than mid-grey (any colour type

@@ -13,13 +13,14 @@
 
 use std::collections::HashSet;
 use std::fs;
-use std::io::{Cursor, Write};
-use std::path::{Path, PathBuf};
+use std::io::Cursor;
+use std::path::Path;
 
 use ply_rs::parser::Parser;
 use ply_rs::ply::{ElementDef, Encoding, Property, PropertyAccess, PropertyType, ScalarType};
 
 use crate::error::{Error, Result};
+use crate::io::write_atomic;
 
 /// The longest header we accept (comments included).
 const MAX_HEADER_BYTES: usize = 1 << 20;
@@ -452,45 +453,6 @@ fn read_impl(path: &Path, want_faces: bool) -> Result<(Vec<[f32; 3]>, Vec<[u32; 
         }
     }
     Ok((verts, faces))
-}
-
-/// The temp name used for atomic writes: `.name.tmp-<pid>` beside `path`.
-fn temp_path(path: &Path) -> Result<PathBuf> {
-    let name = path.file_name().ok_or_else(|| ferr(path, "not a file name"))?.to_string_lossy().into_owned();
-    let tmp = format!(".{name}.tmp-{}", std::process::id());
-    Ok(match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.join(tmp),
-        _ => PathBuf::from(tmp),
-    })
-}
-
-/// Writes `bytes` to `path` atomically: a temp file in the same folder, fsync, rename.
-/// A reader sees the old file or the whole new one, never a part.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if path.is_dir() {
-        return Err(ferr(path, "is a directory"));
-    }
-    let tmp = temp_path(path)?;
-    let res = (|| -> std::io::Result<()> {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)?;
-        // Best effort: make the rename itself durable.
-        if let Some(dir) = path.parent() {
-            let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
-            if let Ok(d) = fs::File::open(dir) {
-                let _ = d.sync_all();
-            }
-        }
-        Ok(())
-    })();
-    if let Err(e) = res {
-        let _ = fs::remove_file(&tmp);
-        return Err(ferr(path, format!("cannot write: {}", one_line(&e.to_string()))));
-    }
-    Ok(())
 }
 
 fn check_writable(path: &Path, points: &[[f32; 3]]) -> Result<()> {

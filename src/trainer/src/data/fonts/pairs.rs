@@ -424,11 +424,7 @@ pub fn build_pair_sides(
             }
         }
         let mpath = pair_dir.join("manifest.tsv");
-        crate::render::write_atomic(&mpath, |w| {
-            use std::io::Write;
-            w.write_all(manifest.as_bytes())?;
-            Ok(())
-        })?;
+        crate::io::write_atomic(&mpath, manifest.as_bytes())?;
         rep.counts = counts.into_iter().collect();
         rep.faces_used = used.len();
         rep.groups_train = gtr.len();
