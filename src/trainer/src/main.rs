@@ -460,20 +460,7 @@ fn run(cli: Cli) -> Result<()> {
             stage_encode::encode(&run, &data, skip_bad, &stage_ae::emd_params(&train)).map(|_| ())
         }
         Cmd::Reconstruct { run, inputs, out } => {
-            let mut files = Vec::new();
-            for i in inputs {
-                if i.is_dir() {
-                    let mut v: Vec<PathBuf> = std::fs::read_dir(&i)
-                        .map_err(|e| Error::new(format!("{}: {e}", i.display())))?
-                        .filter_map(|e| e.ok().map(|e| e.path()))
-                        .filter(|p| p.extension().is_some_and(|x| x == "ply"))
-                        .collect();
-                    v.sort();
-                    files.extend(v);
-                } else {
-                    files.push(i);
-                }
-            }
+            let files = logan_gpu::io::ply_inputs(&inputs)?;
             if files.is_empty() {
                 return Err(Error::new("reconstruct: no input shapes given"));
             }

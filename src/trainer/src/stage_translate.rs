@@ -30,25 +30,6 @@ pub fn direction(run_dir: &Path, to: &str) -> Result<bool> {
     }
 }
 
-fn ply_files(input: &Path) -> Result<Vec<PathBuf>> {
-    if input.is_dir() {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(input)
-            .map_err(|e| Error::new(format!("{}: {e}", input.display())))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("ply")))
-            .collect();
-        v.sort();
-        if v.is_empty() {
-            return Err(Error::new(format!("{}: no .ply files in this folder", input.display())));
-        }
-        Ok(v)
-    } else if input.exists() {
-        Ok(vec![input.to_path_buf()])
-    } else {
-        Err(Error::new(format!("{}: no such file or folder", input.display())))
-    }
-}
-
 /// Translates one file or a folder of PLYs into `out`.
 /// With `upsample`, also the dense clouds `<stem>_dense.ply` / `.png` (the run's upsampler).
 pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path, upsample: bool) -> Result<usize> {
@@ -56,7 +37,7 @@ pub fn translate_files(run_dir: &Path, to_b: bool, input: &Path, out: &Path, ups
     let (gan, _) = load_gan(run_dir, None)?;
     let target = if to_b { Domain::B } else { Domain::A };
     let up = if upsample { Some(crate::stage_upsample::load_for_translate(run_dir, &ae, target)?) } else { None };
-    let files = ply_files(input)?;
+    let files = crate::io::ply_inputs(&[input.to_path_buf()])?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
     // Every input is read (and checked) before anything is written.
     let (clouds, used, _) = load_clouds(&files, ae.cfg.points, false, &mut rng)?;

@@ -122,30 +122,9 @@ impl PairLayout {
         self.root.join(format!("{}_{split}", self.name(domain)))
     }
 
-    /// The `*.ply` files of one domain and split, sorted by name. Hidden files are
-    /// skipped. An empty folder is an error naming it.
+    /// The `*.ply` files of one domain and split ([`crate::io::ply_files`]).
     pub fn files(&self, domain: Domain, split: Split) -> Result<Vec<PathBuf>> {
-        let dir = self.dir(domain, split);
-        let rd = fs::read_dir(&dir).map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
-        let mut out = Vec::new();
-        for ent in rd {
-            let ent = ent.map_err(|e| Error::new(format!("{}: cannot list folder: {e}", dir.display())))?;
-            let p = ent.path();
-            let name = ent.file_name();
-            let name = name.to_string_lossy();
-            if name.starts_with('.') {
-                continue;
-            }
-            let is_ply = p.extension().map(|e| e.eq_ignore_ascii_case("ply")).unwrap_or(false);
-            if is_ply && p.is_file() {
-                out.push(p);
-            }
-        }
-        if out.is_empty() {
-            return Err(Error::new(format!("{}: no .ply files in this folder", dir.display())));
-        }
-        out.sort();
-        Ok(out)
+        crate::io::ply_files(&self.dir(domain, split))
     }
 }
 

@@ -53,3 +53,40 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     Ok(())
 }
+
+/// The `.ply` files of a folder (any case of the extension), sorted by name; hidden files
+/// and subfolders are skipped. An unreadable folder or one without any is an error naming it.
+pub fn ply_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let listing_err = |e: std::io::Error| Error::new(format!("{}: cannot list folder: {e}", dir.display()));
+    let mut out = Vec::new();
+    for ent in fs::read_dir(dir).map_err(listing_err)? {
+        let ent = ent.map_err(listing_err)?;
+        let p = ent.path();
+        let hidden = ent.file_name().to_string_lossy().starts_with('.');
+        let is_ply = p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply"));
+        if !hidden && is_ply && p.is_file() {
+            out.push(p);
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::new(format!("{}: no .ply files in this folder", dir.display())));
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The shapes named on a command line: each file as given, each folder as its
+/// [`ply_files`], in order. A path that does not exist is an error naming it.
+pub fn ply_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for i in inputs {
+        if i.is_dir() {
+            files.extend(ply_files(i)?);
+        } else if i.exists() {
+            files.push(i.clone());
+        } else {
+            return Err(Error::new(format!("{}: no such file or folder", i.display())));
+        }
+    }
+    Ok(files)
+}
