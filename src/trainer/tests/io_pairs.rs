@@ -114,3 +114,25 @@ fn data_hash_tracks_names_and_bytes() {
     assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `translate` and `reconstruct` list an input folder as a domain folder is listed.
+#[test]
+fn input_folders_list_like_domain_folders() {
+    let d = tmpdir("inputs");
+    let dir = d.join("shapes");
+    std::fs::create_dir_all(dir.join("sub.ply")).unwrap();
+    for name in ["b.ply", "a.ply", "c.PLY", ".hidden.ply", "notes.txt"] {
+        std::fs::write(dir.join(name), b"x").unwrap();
+    }
+    let single = d.join("z.Ply");
+    std::fs::write(&single, b"x").unwrap();
+    let got = logan_gpu::io::ply_inputs(&[dir.clone(), single.clone()]).unwrap();
+    assert_eq!(got, [dir.join("a.ply"), dir.join("b.ply"), dir.join("c.PLY"), single]);
+    let e = logan_gpu::io::ply_inputs(&[d.join("missing")]).unwrap_err().to_string();
+    assert!(e.contains("missing") && e.contains("no such file"), "{e}");
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = logan_gpu::io::ply_inputs(&[empty]).unwrap_err().to_string();
+    assert!(e.contains("empty") && e.contains("no .ply files"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
+}
