@@ -90,6 +90,10 @@ enum Cmd {
         /// Train on at most this many shapes per domain.
         #[arg(long)]
         limit: Option<usize>,
+        /// Continue from the run's upsampler checkpoint (same settings; more --epochs allowed).
+        #[arg(long)]
+        resume: bool,
+        /// Replace the run's upsampler.
         #[arg(long)]
         force: bool,
     },
@@ -455,8 +459,7 @@ fn run(cli: Cli) -> Result<()> {
                 ),
             };
             let (_, ck) = stage_ae::load_ae(&run, None)?;
-            let train: AeTrainConfig =
-                serde_json::from_str(ck.get("train", &run.join(logan_gpu::run::AE_CKPT))?).unwrap_or_default();
+            let train: AeTrainConfig = serde_json::from_str(ck.get("train")?).unwrap_or_default();
             stage_encode::encode(&run, &data, skip_bad, &stage_ae::emd_params(&train)).map(|_| ())
         }
         Cmd::Reconstruct { run, inputs, out } => {
@@ -475,13 +478,13 @@ fn run(cli: Cli) -> Result<()> {
             }
             stage_gan::train_translator(&g.run, &stage_gan::GanOptions { cfg, resume: g.resume, force: g.force })
         }
-        Cmd::TrainUpsampler { run, dense_data, domain, m, sched, sample_points, limit, force } => {
+        Cmd::TrainUpsampler { run, dense_data, domain, m, sched, sample_points, limit, resume, force } => {
             let mut cfg = logan_gpu::config::UpsamplerConfig::default();
             cfg.m = m.unwrap_or(cfg.m);
             sched.apply(&mut cfg.epochs, &mut cfg.batch, &mut cfg.lr, &mut cfg.seed);
             cfg.sample_points = sample_points.unwrap_or(cfg.sample_points);
             let domains = logan_gpu::stage_upsample::parse_domains(&run, &domain)?;
-            let opts = logan_gpu::stage_upsample::UpsampleOptions { cfg, dense_data, domains, limit, force };
+            let opts = logan_gpu::stage_upsample::UpsampleOptions { cfg, dense_data, domains, limit, resume, force };
             logan_gpu::stage_upsample::train_upsampler(&run, &opts).map(|_| ())
         }
         Cmd::Translate { run, to, input, out, test_set, no_retrieval, upsample } => {

@@ -1,7 +1,7 @@
 //! Stage 1 driver: train the autoencoder, encode every shape, reconstruct.
 
-use crate::checkpoint::Checkpoint;
-use crate::config::{diff_configs, AeConfig, AeTrainConfig};
+use crate::checkpoint::{Checkpoint, Kind};
+use crate::config::{AeConfig, AeTrainConfig};
 use crate::data::pairs::{data_hash, load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
@@ -56,53 +56,39 @@ fn flatten(clouds: &[&Vec<[f32; 3]>]) -> Vec<f32> {
     clouds.iter().flat_map(|c| c.iter().flatten().copied()).collect()
 }
 
+/// The key prefix of the autoencoder's optimiser state in its checkpoint.
+const ADAM: &str = "adam";
+
 /// Saves the autoencoder (weights, batch-norm statistics, Adam state) at `epoch` done.
 fn save(ae: &Autoencoder, adam: &Adam, opts: &AeOptions, epoch: usize, hash: u64) -> Result<()> {
-    let mut ck = Checkpoint::new();
-    ck.meta.insert("kind".into(), "logan-autoencoder".into());
-    ck.meta.insert("config".into(), serde_json::to_string(&ae.cfg).unwrap_or_default());
-    ck.meta.insert("train".into(), serde_json::to_string(&opts.train).unwrap_or_default());
+    let mut ck = Checkpoint::of_kind(Kind::Autoencoder);
+    ck.put_json("config", &ae.cfg)?;
+    ck.put_json("train", &opts.train)?;
     ck.meta.insert("epoch".into(), epoch.to_string());
-    ck.meta.insert("adam_step".into(), adam.step.to_string());
     ck.meta.insert("data_hash".into(), format!("{hash:016x}"));
     ck.add_params("", &ae.params())?;
     ck.add_params("", &ae.buffers())?;
-    let moments: Vec<_> = adam.params.iter().zip(adam.m.iter().zip(&adam.v)).collect();
-    for (p, (m, v)) in moments {
-        ck.tensors.insert(format!("adam.m.{}", p.name), (m.shape().to_vec(), m.to_vec_f32()?));
-        ck.tensors.insert(format!("adam.v.{}", p.name), (v.shape().to_vec(), v.to_vec_f32()?));
-    }
+    ck.save_adam(ADAM, adam)?;
     ck.save(&opts.out.join(AE_CKPT))
+}
+
+/// Reads the run's autoencoder checkpoint and its model config, refusing one of another
+/// kind or (if `expect` is given) of another config.
+fn ae_checkpoint(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Checkpoint, AeConfig)> {
+    let ck = Checkpoint::load_kind(&run_dir.join(AE_CKPT), Kind::Autoencoder)?;
+    let cfg: AeConfig = ck.json("config")?;
+    if let Some(want) = expect {
+        ck.same_config("checkpoint was made with another model config", want, &cfg)?;
+    }
+    Ok((ck, cfg))
 }
 
 /// Loads an autoencoder checkpoint, refusing one of another kind or configuration.
 pub fn load_ae(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Autoencoder, Checkpoint)> {
-    let path = run_dir.join(AE_CKPT);
-    if !path.exists() {
-        return Err(Error::new(format!(
-            "{}: no autoencoder checkpoint (run `logan-gpu train-ae` first)",
-            path.display()
-        )));
-    }
-    let ck = Checkpoint::load(&path)?;
-    if ck.get("kind", &path)? != "logan-autoencoder" {
-        return Err(Error::new(format!("{}: not an autoencoder checkpoint", path.display())));
-    }
-    let cfg: AeConfig = serde_json::from_str(ck.get("config", &path)?)
-        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
-    if let Some(want) = expect {
-        let d = diff_configs(want, &cfg);
-        if !d.is_empty() {
-            return Err(Error::new(format!(
-                "{}: checkpoint was made with another model config ({})",
-                path.display(),
-                d.join("; ")
-            )));
-        }
-    }
+    let (ck, cfg) = ae_checkpoint(run_dir, expect)?;
     let ae = Autoencoder::new(&cfg, 0)?;
-    ck.restore_params("", &ae.params(), &path)?;
-    ck.restore_params("", &ae.buffers(), &path)?;
+    ck.restore_params("", &ae.params())?;
+    ck.restore_params("", &ae.buffers())?;
     Ok((ae, ck))
 }
 
@@ -121,53 +107,24 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
     let mut start = 0;
     let ck_path = opts.out.join(AE_CKPT);
     if opts.resume && ck_path.exists() {
-        let (loaded, ck) = load_ae(&opts.out, Some(&opts.model))?;
-        let train: AeTrainConfig =
-            serde_json::from_str(ck.get("train", &ck_path)?).map_err(|e| Error::new(e.to_string()))?;
+        let (ck, _) = ae_checkpoint(&opts.out, Some(&opts.model))?;
+        let train: AeTrainConfig = ck.json("train")?;
         // A resumed run may be extended (more epochs) or checkpoint at another rate; every
         // setting that changes the result of an epoch must match.
         let comparable =
             AeTrainConfig { epochs: opts.train.epochs, checkpoint_every: opts.train.checkpoint_every, ..train };
-        let d = diff_configs(&opts.train, &comparable);
-        if !d.is_empty() {
-            return Err(Error::new(format!(
-                "{}: checkpoint was trained with other settings ({})",
-                ck_path.display(),
-                d.join("; ")
-            )));
-        }
-        if ck.get("data_hash", &ck_path)? != format!("{hash:016x}") {
+        ck.same_config("checkpoint was trained with other settings", &opts.train, &comparable)?;
+        if ck.get("data_hash")? != format!("{hash:016x}") {
             return Err(Error::new(format!(
                 "{}: checkpoint was trained on other data than {}",
                 ck_path.display(),
                 opts.data.display()
             )));
         }
-        for (dst, src) in ae.params().iter().chain(&ae.buffers()).zip(loaded.params().iter().chain(&loaded.buffers())) {
-            logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
-        }
-        ck.restore_params(
-            "adam.m.",
-            &adam
-                .params
-                .iter()
-                .zip(&adam.m)
-                .map(|(p, m)| logan_engine::nn::Param { name: p.name.clone(), tensor: m.clone() })
-                .collect::<Vec<_>>(),
-            &ck_path,
-        )?;
-        ck.restore_params(
-            "adam.v.",
-            &adam
-                .params
-                .iter()
-                .zip(&adam.v)
-                .map(|(p, v)| logan_engine::nn::Param { name: p.name.clone(), tensor: v.clone() })
-                .collect::<Vec<_>>(),
-            &ck_path,
-        )?;
-        adam.step = ck.get("adam_step", &ck_path)?.parse().unwrap_or(0);
-        start = ck.get("epoch", &ck_path)?.parse().unwrap_or(0);
+        ck.restore_params("", &ae.params())?;
+        ck.restore_params("", &ae.buffers())?;
+        ck.restore_adam(ADAM, &mut adam)?;
+        start = ck.number("epoch")?;
         eprintln!("resuming autoencoder training at epoch {start}");
     }
     run::write_json(&opts.out.join("run.json"), &json!({"data": opts.data, "ae": opts.model, "ae_train": opts.train}))?;

@@ -1,6 +1,6 @@
 //! `encode` and `reconstruct`: the frozen autoencoder applied to every shape.
 
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{Checkpoint, Kind};
 use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
@@ -63,8 +63,7 @@ pub fn encode(run_dir: &Path, data: &Path, skip_bad: bool, emd: &AuctionParams) 
     let (ae, _) = load_ae(run_dir, None)?;
     let layout = PairLayout::open(data)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-    let mut ck = Checkpoint::new();
-    ck.meta.insert("kind".into(), "logan-codes".into());
+    let mut ck = Checkpoint::of_kind(Kind::Codes);
     ck.meta.insert("a".into(), layout.a.clone());
     ck.meta.insert("b".into(), layout.b.clone());
     let mut metrics = serde_json::Map::new();
@@ -123,19 +122,12 @@ pub fn file_stem(p: &Path) -> String {
 }
 
 pub fn load_codes(run_dir: &Path) -> Result<CodeSets> {
-    let path = run_dir.join(CODES);
-    if !path.exists() {
-        return Err(Error::new(format!("{}: no codes (run `logan-gpu encode` first)", path.display())));
-    }
-    let ck = Checkpoint::load(&path)?;
-    if ck.get("kind", &path)? != "logan-codes" {
-        return Err(Error::new(format!("{}: not a codes file", path.display())));
-    }
-    let (a, b) = (ck.get("a", &path)?.to_string(), ck.get("b", &path)?.to_string());
+    let ck = Checkpoint::load_kind(&run_dir.join(CODES), Kind::Codes)?;
+    let (a, b) = (ck.get("a")?.to_string(), ck.get("b")?.to_string());
     let mut sets = std::collections::BTreeMap::new();
     let mut dim = 0;
     for (name, (shape, data)) in &ck.tensors {
-        let files: Vec<String> = serde_json::from_str(ck.get(&format!("files.{name}"), &path)?).unwrap_or_default();
+        let files: Vec<String> = serde_json::from_str(ck.get(&format!("files.{name}"))?).unwrap_or_default();
         dim = shape[1];
         sets.insert(name.clone(), (data.clone(), files));
     }

@@ -1,7 +1,7 @@
 //! Stage 2 driver: train the latent translators on the codes, and translate shapes.
 
-use crate::checkpoint::Checkpoint;
-use crate::config::{diff_configs, TranslatorConfig};
+use crate::checkpoint::{Checkpoint, Kind};
+use crate::config::TranslatorConfig;
 use crate::data::pairs::{Domain, Split};
 use crate::error::{Error, Result};
 use crate::model::translator::{critic_loss, cycle, feature_preservation, LatentGan, Mlp};
@@ -21,25 +21,6 @@ pub struct GanOptions {
     pub force: bool,
 }
 
-fn adam_state(prefix: &str, adam: &Adam, ck: &mut Checkpoint) -> Result<()> {
-    for (p, (m, v)) in adam.params.iter().zip(adam.m.iter().zip(&adam.v)) {
-        ck.tensors.insert(format!("{prefix}.m.{}", p.name), (m.shape().to_vec(), m.to_vec_f32()?));
-        ck.tensors.insert(format!("{prefix}.v.{}", p.name), (v.shape().to_vec(), v.to_vec_f32()?));
-    }
-    ck.meta.insert(format!("{prefix}.step"), adam.step.to_string());
-    Ok(())
-}
-
-fn restore_adam(prefix: &str, adam: &mut Adam, ck: &Checkpoint, path: &Path) -> Result<()> {
-    let named = |ts: &[Tensor]| -> Vec<Param> {
-        adam.params.iter().zip(ts).map(|(p, t)| Param { name: p.name.clone(), tensor: t.clone() }).collect()
-    };
-    ck.restore_params(&format!("{prefix}.m."), &named(&adam.m), path)?;
-    ck.restore_params(&format!("{prefix}.v."), &named(&adam.v), path)?;
-    adam.step = ck.get(&format!("{prefix}.step"), path)?.parse().unwrap_or(0);
-    Ok(())
-}
-
 fn all_nets(g: &LatentGan) -> [&Mlp; 4] {
     [&g.t_ab, &g.t_ba, &g.f_a, &g.f_b]
 }
@@ -48,35 +29,29 @@ fn net_state(g: &LatentGan) -> Vec<Param> {
     all_nets(g).iter().flat_map(|n| n.params().into_iter().chain(n.buffers())).collect()
 }
 
+/// The optimisers' key prefixes in a translator checkpoint: critic F_A, critic F_B, translators.
+const ADAM_FA: &str = "adam_fa";
+const ADAM_FB: &str = "adam_fb";
+const ADAM_T: &str = "adam_t";
+
+/// Reads the run's translator checkpoint and its config, refusing one of another kind or
+/// (if `expect` is given) of other settings; extending a run (more epochs, another
+/// checkpoint rate) is allowed.
+fn gan_checkpoint(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(Checkpoint, TranslatorConfig)> {
+    let ck = Checkpoint::load_kind(&run_dir.join(GAN_CKPT), Kind::Translator)?;
+    let cfg: TranslatorConfig = ck.json("config")?;
+    if let Some(want) = expect {
+        let want = TranslatorConfig { epochs: cfg.epochs, checkpoint_every: cfg.checkpoint_every, ..want.clone() };
+        ck.same_config("checkpoint was made with other settings", &want, &cfg)?;
+    }
+    Ok((ck, cfg))
+}
+
 /// Loads the translators, refusing a checkpoint of another kind (or config, if given).
 pub fn load_gan(run_dir: &Path, expect: Option<&TranslatorConfig>) -> Result<(LatentGan, Checkpoint)> {
-    let path = run_dir.join(GAN_CKPT);
-    if !path.exists() {
-        return Err(Error::new(format!(
-            "{}: no translator checkpoint (run `logan-gpu train-translator` first)",
-            path.display()
-        )));
-    }
-    let ck = Checkpoint::load(&path)?;
-    if ck.get("kind", &path)? != "logan-translator" {
-        return Err(Error::new(format!("{}: not a translator checkpoint", path.display())));
-    }
-    let cfg: TranslatorConfig = serde_json::from_str(ck.get("config", &path)?)
-        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
-    if let Some(want) = expect {
-        // Extending a run (more epochs, another checkpoint rate) is allowed.
-        let want = TranslatorConfig { epochs: cfg.epochs, checkpoint_every: cfg.checkpoint_every, ..want.clone() };
-        let d = diff_configs(&want, &cfg);
-        if !d.is_empty() {
-            return Err(Error::new(format!(
-                "{}: checkpoint was made with other settings ({})",
-                path.display(),
-                d.join("; ")
-            )));
-        }
-    }
+    let (ck, cfg) = gan_checkpoint(run_dir, expect)?;
     let gan = LatentGan::new(&cfg)?;
-    ck.restore_params("", &net_state(&gan), &path)?;
+    ck.restore_params("", &net_state(&gan))?;
     Ok((gan, ck))
 }
 
@@ -203,14 +178,12 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
         GanOptimisers { fa: adam(gan.f_a.params())?, fb: adam(gan.f_b.params())?, t: adam(gan.translator_params())? };
     let mut start = 0;
     if opts.resume && ckpt.exists() {
-        let (loaded, ck) = load_gan(run_dir, Some(&cfg))?;
-        for (dst, src) in net_state(&gan).iter().zip(net_state(&loaded).iter()) {
-            logan_engine::nn::copy_into(&src.tensor, &dst.tensor)?;
-        }
-        restore_adam("adam_fa", &mut opt.fa, &ck, &ckpt)?;
-        restore_adam("adam_fb", &mut opt.fb, &ck, &ckpt)?;
-        restore_adam("adam_t", &mut opt.t, &ck, &ckpt)?;
-        start = ck.get("epoch", &ckpt)?.parse().unwrap_or(0);
+        let (ck, _) = gan_checkpoint(run_dir, Some(&cfg))?;
+        ck.restore_params("", &net_state(&gan))?;
+        ck.restore_adam(ADAM_FA, &mut opt.fa)?;
+        ck.restore_adam(ADAM_FB, &mut opt.fb)?;
+        ck.restore_adam(ADAM_T, &mut opt.t)?;
+        start = ck.number("epoch")?;
         eprintln!("resuming translator training at epoch {start}");
     }
     let log = JsonLog::open(run_dir.join("gan_log.jsonl"), Some(start))?;
@@ -260,14 +233,13 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
             // Inference statistics of each translator from its whole source domain.
             gan.t_ab.calibrate(&Tensor::from_f32(xa, &[na, d])?)?;
             gan.t_ba.calibrate(&Tensor::from_f32(xb, &[nb, d])?)?;
-            let mut ck = Checkpoint::new();
-            ck.meta.insert("kind".into(), "logan-translator".into());
-            ck.meta.insert("config".into(), serde_json::to_string(&cfg).unwrap_or_default());
+            let mut ck = Checkpoint::of_kind(Kind::Translator);
+            ck.put_json("config", &cfg)?;
             ck.meta.insert("epoch".into(), done.to_string());
             ck.add_params("", &net_state(&gan))?;
-            adam_state("adam_fa", &opt.fa, &mut ck)?;
-            adam_state("adam_fb", &opt.fb, &mut ck)?;
-            adam_state("adam_t", &opt.t, &mut ck)?;
+            ck.save_adam(ADAM_FA, &opt.fa)?;
+            ck.save_adam(ADAM_FB, &opt.fb)?;
+            ck.save_adam(ADAM_T, &opt.t)?;
             ck.save(&ckpt)?;
         }
     }

@@ -12,9 +12,9 @@
 //! fewer), divided by that count, averaged over the batch. Writes
 //! `<run>/upsampler.safetensors`, `upsampler_log.jsonl` and `upsampler_loss.png`.
 
-use crate::checkpoint::Checkpoint;
-use crate::config::{diff_configs, UpsamplerConfig};
-use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
+use crate::checkpoint::{Checkpoint, Kind};
+use crate::config::UpsamplerConfig;
+use crate::data::pairs::{data_hash, load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
 use crate::model::upsampler::Upsampler;
@@ -40,6 +40,8 @@ pub struct UpsampleOptions {
     pub domains: Vec<Domain>,
     /// At most this many training shapes per domain (the first, in name order).
     pub limit: Option<usize>,
+    /// Continue from the run's upsampler checkpoint (same settings and data; more epochs allowed).
+    pub resume: bool,
     pub force: bool,
 }
 
@@ -62,11 +64,22 @@ fn emd_params(cfg: &UpsamplerConfig) -> AuctionParams {
     AuctionParams { eps_final: cfg.emd_eps, max_rounds: cfg.emd_rounds, ..AuctionParams::default() }
 }
 
-fn save(up: &Upsampler, ae: &Autoencoder, opts: &UpsampleOptions, run_dir: &Path, epoch: usize) -> Result<()> {
-    let mut ck = Checkpoint::new();
-    ck.meta.insert("kind".into(), "logan-upsampler".into());
-    ck.meta.insert("config".into(), serde_json::to_string(&up.cfg).unwrap_or_default());
-    ck.meta.insert("ae_config".into(), serde_json::to_string(&ae.cfg).unwrap_or_default());
+/// The key prefix of the upsampler's optimiser state in its checkpoint.
+const ADAM: &str = "adam";
+
+#[allow(clippy::too_many_arguments)]
+fn save(
+    up: &Upsampler,
+    adam: &Adam,
+    ae: &Autoencoder,
+    opts: &UpsampleOptions,
+    run_dir: &Path,
+    epoch: usize,
+    hash: u64,
+) -> Result<()> {
+    let mut ck = Checkpoint::of_kind(Kind::Upsampler);
+    ck.put_json("config", &up.cfg)?;
+    ck.put_json("ae_config", &ae.cfg)?;
     ck.meta.insert("epoch".into(), epoch.to_string());
     ck.meta.insert("features".into(), up.features.to_string());
     let names: Vec<String> = opts.domains.iter().map(|d| format!("{d:?}")).collect();
@@ -75,37 +88,27 @@ fn save(up: &Upsampler, ae: &Autoencoder, opts: &UpsampleOptions, run_dir: &Path
         "dense_data".into(),
         opts.dense_data.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "(training data resampled)".into()),
     );
+    ck.meta.insert("data_hash".into(), format!("{hash:016x}"));
     ck.add_params("", &up.params())?;
+    ck.save_adam(ADAM, adam)?;
     ck.save(&run_dir.join(UPSAMPLER_CKPT))
+}
+
+/// Reads the run's upsampler checkpoint and its config, refusing one of another kind or
+/// made for another autoencoder than `ae`.
+fn upsampler_checkpoint(run_dir: &Path, ae: &Autoencoder) -> Result<(Checkpoint, UpsamplerConfig)> {
+    let ck = Checkpoint::load_kind(&run_dir.join(UPSAMPLER_CKPT), Kind::Upsampler)?;
+    let cfg: UpsamplerConfig = ck.json("config")?;
+    let ae_cfg: crate::config::AeConfig = ck.json("ae_config")?;
+    ck.same_config("upsampler was trained for another autoencoder", &ae.cfg, &ae_cfg)?;
+    Ok((ck, cfg))
 }
 
 /// Loads the run's upsampler, refusing one of another kind or made for another autoencoder.
 pub fn load_upsampler(run_dir: &Path, ae: &Autoencoder) -> Result<(Upsampler, Checkpoint)> {
-    let path = run_dir.join(UPSAMPLER_CKPT);
-    if !path.exists() {
-        return Err(Error::new(format!(
-            "{}: no upsampler checkpoint (run `logan-gpu train-upsampler` first)",
-            path.display()
-        )));
-    }
-    let ck = Checkpoint::load(&path)?;
-    if ck.get("kind", &path)? != "logan-upsampler" {
-        return Err(Error::new(format!("{}: not an upsampler checkpoint", path.display())));
-    }
-    let cfg: UpsamplerConfig = serde_json::from_str(ck.get("config", &path)?)
-        .map_err(|e| Error::new(format!("{}: bad config in checkpoint: {e}", path.display())))?;
-    let ae_cfg: crate::config::AeConfig = serde_json::from_str(ck.get("ae_config", &path)?)
-        .map_err(|e| Error::new(format!("{}: bad autoencoder config in checkpoint: {e}", path.display())))?;
-    let d = diff_configs(&ae.cfg, &ae_cfg);
-    if !d.is_empty() {
-        return Err(Error::new(format!(
-            "{}: upsampler was trained for another autoencoder ({})",
-            path.display(),
-            d.join("; ")
-        )));
-    }
+    let (ck, cfg) = upsampler_checkpoint(run_dir, ae)?;
     let up = Upsampler::for_decoder(&cfg, &ae.decoder, 0)?;
-    ck.restore_params("", &up.params(), &path)?;
+    ck.restore_params("", &up.params())?;
     Ok((up, ck))
 }
 
@@ -132,17 +135,19 @@ pub fn upsample_codes(
 }
 
 /// The training shapes of `domains` and their dense ground truth (`n * m` points each).
-#[allow(clippy::type_complexity)]
-fn load_pairs(
-    data: &Path,
-    opts: &UpsampleOptions,
-    points: usize,
-    dense_points: usize,
-) -> Result<(Vec<Vec<[f32; 3]>>, Vec<Vec<[f32; 3]>>)> {
+struct TrainPairs {
+    sparse: Vec<Vec<[f32; 3]>>,
+    dense: Vec<Vec<[f32; 3]>>,
+    /// The files read: the sparse ones, then the dense ones, for the data hash.
+    files: Vec<PathBuf>,
+}
+
+fn load_pairs(data: &Path, opts: &UpsampleOptions, points: usize, dense_points: usize) -> Result<TrainPairs> {
     let layout = PairLayout::open(data)?;
     let dense_layout = opts.dense_data.as_ref().map(|d| PairLayout::open(d)).transpose()?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(opts.cfg.seed ^ 0x5eed);
     let (mut sparse, mut dense) = (Vec::new(), Vec::new());
+    let (mut sparse_files, mut dense_files_all) = (Vec::new(), Vec::new());
     for &d in &opts.domains {
         let mut files = layout.files(d, Split::Train)?;
         files.truncate(opts.limit.unwrap_or(usize::MAX));
@@ -169,8 +174,11 @@ fn load_pairs(
         };
         sparse.extend(load_clouds(&files, points, false, &mut rng)?.0);
         dense.extend(load_clouds(&dense_files, dense_points, false, &mut rng)?.0);
+        sparse_files.extend(files);
+        dense_files_all.extend(dense_files);
     }
-    Ok((sparse, dense))
+    sparse_files.extend(dense_files_all);
+    Ok(TrainPairs { sparse, dense, files: sparse_files })
 }
 
 /// Trains the upsampler of `run_dir`; returns the per-epoch losses (mean EMD per sampled point).
@@ -186,11 +194,31 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
         return Err(Error::new("upsampler: no domain to train on"));
     }
     let (ae, _) = load_ae(run_dir, None)?;
-    run::prepare_dir(run_dir, UPSAMPLER_CKPT, false, opts.force)?;
     let data = run_data(run_dir)?;
     let up = Upsampler::for_decoder(cfg, &ae.decoder, cfg.seed)?;
     let (n, nd) = (up.points, up.dense_points());
-    let (sparse, dense) = load_pairs(&data, opts, n, nd)?;
+    let TrainPairs { sparse, dense, files } = load_pairs(&data, opts, n, nd)?;
+    let hash = data_hash(&files)?;
+    run::prepare_dir(run_dir, UPSAMPLER_CKPT, opts.resume, opts.force)?;
+    let mut adam = Adam::new(up.params(), AdamConfig { lr: cfg.lr, ..AdamConfig::default() })?;
+    let mut start = 0;
+    let ck_path = run_dir.join(UPSAMPLER_CKPT);
+    if opts.resume && ck_path.exists() {
+        let (ck, found) = upsampler_checkpoint(run_dir, &ae)?;
+        // More epochs or another checkpoint rate are allowed; every other setting must match.
+        let comparable = UpsamplerConfig { epochs: cfg.epochs, checkpoint_every: cfg.checkpoint_every, ..found };
+        ck.same_config("checkpoint was trained with other settings", cfg, &comparable)?;
+        if ck.get("data_hash")? != format!("{hash:016x}") {
+            return Err(Error::new(format!(
+                "{}: checkpoint was trained on other shapes (data, --dense-data, --domain or --limit)",
+                ck_path.display()
+            )));
+        }
+        ck.restore_params("", &up.params())?;
+        ck.restore_adam(ADAM, &mut adam)?;
+        start = ck.number("epoch")?;
+        eprintln!("resuming upsampler training at epoch {start}");
+    }
     let codes = encode_clouds(&ae, &sparse, 32)?;
     let dim = ae.cfg.code_dim();
     let shapes = sparse.len();
@@ -198,20 +226,20 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
     let batch = cfg.batch.min(shapes);
     let steps = shapes / batch;
     let emd = emd_params(cfg);
-    let mut adam = Adam::new(up.params(), AdamConfig { lr: cfg.lr, ..AdamConfig::default() })?;
     let params: Vec<Tensor> = up.params().into_iter().map(|p| p.tensor).collect();
-    let log = JsonLog::open(run_dir.join("upsampler_log.jsonl"), None)?;
+    let log = JsonLog::open(run_dir.join("upsampler_log.jsonl"), Some(start))?;
     eprintln!(
-        "training upsampler on {shapes} shapes ({n} -> {nd} points, m = {}, EMD on {k} points), batch {batch}, {steps} steps/epoch, {} epochs on {}{}",
+        "training upsampler on {shapes} shapes ({n} -> {nd} points, m = {}, EMD on {k} points), batch {batch}, {steps} steps/epoch, epochs {start}..{} on {}{}",
         cfg.m,
         cfg.epochs,
         logan_engine::gpu()?.info.name,
         if opts.dense_data.is_none() { " (ground truth: the sparse training data resampled)" } else { "" }
     );
-    let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_mul(7919));
     let mut losses = Vec::new();
-    for epoch in 0..cfg.epochs {
+    for epoch in start..cfg.epochs {
         let t0 = Instant::now();
+        // The draws depend only on (seed, epoch), so a resumed run sees the same batches.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_mul(7919).wrapping_add(epoch as u64));
         let mut order: Vec<usize> = (0..shapes).collect();
         order.shuffle(&mut rng);
         let bar = run::progress(steps as u64, format!("upsampler epoch {}/{}", epoch + 1, cfg.epochs));
@@ -256,7 +284,7 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
         losses.push(loss);
         let done = epoch + 1;
         if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.epochs {
-            save(&up, &ae, opts, run_dir, done)?;
+            save(&up, &adam, &ae, opts, run_dir, done, hash)?;
         }
     }
     let curve = log.column("loss");

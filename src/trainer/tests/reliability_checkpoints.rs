@@ -1,7 +1,8 @@
 //! Issue #8, parts 2-5: checkpoints survive SIGKILL mid-write, corrupt or foreign
 //! checkpoints are refused, a killed and resumed run ends bitwise identical to an
-//! uninterrupted one, the same seed gives the same losses, and a run directory is not
-//! overwritten without --force.
+//! uninterrupted one (autoencoder, translators, upsampler), the same seed gives the same
+//! losses, and a run directory is not overwritten without
+//! --force.
 //!
 //! Killed runs are child processes: this test binary started again with
 //! `LOGAN_REL_CHILD=<data>|<out>` set, which runs `child_trains_when_asked` only.
@@ -9,9 +10,10 @@
 mod common;
 use common::make_ring_bar_pair;
 use logan_gpu::checkpoint::Checkpoint;
-use logan_gpu::config::{AeConfig, AeTrainConfig};
-use logan_gpu::run::AE_CKPT;
-use logan_gpu::stage_ae;
+use logan_gpu::config::{AeConfig, AeTrainConfig, TranslatorConfig, UpsamplerConfig};
+use logan_gpu::data::pairs::Domain;
+use logan_gpu::run::{AE_CKPT, CODES, GAN_CKPT, UPSAMPLER_CKPT};
+use logan_gpu::{stage_ae, stage_encode, stage_gan, stage_upsample};
 use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -64,11 +66,16 @@ fn losses(run: &Path) -> Vec<u32> {
         .collect()
 }
 
-/// Asserts two checkpoints hold the same tensors, bit for bit, and the same epoch.
+/// Asserts two checkpoints hold the same tensors, bit for bit, and the same epoch and
+/// optimiser steps.
 fn assert_same_tensors(a: &Path, b: &Path) {
     let (ca, cb) = (Checkpoint::load(a).unwrap(), Checkpoint::load(b).unwrap());
     assert_eq!(ca.meta.get("epoch"), cb.meta.get("epoch"));
-    assert_eq!(ca.meta.get("adam_step"), cb.meta.get("adam_step"));
+    fn steps(c: &Checkpoint) -> Vec<(&String, &String)> {
+        c.meta.iter().filter(|(k, _)| k.ends_with("step")).collect()
+    }
+    assert!(!steps(&ca).is_empty(), "{}: no optimiser step count", a.display());
+    assert_eq!(steps(&ca), steps(&cb), "optimiser steps differ");
     let names = |c: &Checkpoint| c.tensors.keys().cloned().collect::<Vec<_>>();
     assert_eq!(names(&ca), names(&cb), "tensor names differ");
     for (k, (sa, da)) in &ca.tensors {
@@ -200,6 +207,28 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     let whole = std::fs::read(&sck).unwrap();
     std::fs::write(staged.join(format!(".{AE_CKPT}.tmp-999999")), &whole[..whole.len() / 3]).unwrap();
     Checkpoint::load(&sck).unwrap();
+    // A checkpoint as earlier versions wrote it (the optimiser's step count as `adam_step`,
+    // written by the safetensors crate's own writer) still resumes.
+    let mut legacy = Checkpoint::load(&sck).unwrap();
+    let step = legacy.meta.remove("adam.step").expect("an adam.step entry");
+    legacy.meta.insert("adam_step".into(), step);
+    let scratch = tmp.join("legacy.safetensors");
+    legacy.save(&scratch).unwrap(); // (fills in the checksum)
+    let raw: Vec<(&String, &Vec<usize>, Vec<u8>)> = legacy
+        .tensors
+        .iter()
+        .map(|(k, (shape, d))| (k, shape, d.iter().flat_map(|f| f.to_le_bytes()).collect()))
+        .collect();
+    let views: Vec<_> = raw
+        .iter()
+        .map(|(k, shape, bytes)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.to_vec(), bytes).unwrap();
+            (k.to_string(), view)
+        })
+        .collect();
+    let meta: std::collections::HashMap<String, String> = legacy.meta.clone().into_iter().collect();
+    std::fs::write(&sck, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+    assert_eq!(Checkpoint::load(&sck).unwrap().meta.get("adam_step"), legacy.meta.get("adam_step"));
     // Resumed in this process to the end.
     stage_ae::train_ae(&opts(&data, &staged, EPOCHS, true)).unwrap();
     assert_same_tensors(&reference.join(AE_CKPT), &sck);
@@ -300,5 +329,145 @@ fn damaged_or_foreign_checkpoints_are_refused_and_runs_not_overwritten() {
     o.train.seed = 6;
     stage_ae::train_ae(&o).unwrap();
     assert_ne!(std::fs::read(run.join(AE_CKPT)).unwrap(), good);
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+const GAN_CHILD_ENV: &str = "LOGAN_REL_GAN_CHILD";
+const GAN_EPOCHS: usize = 6;
+
+fn gan_opts(epochs: usize, resume: bool) -> stage_gan::GanOptions {
+    let cfg = TranslatorConfig {
+        translator_hidden: vec![16; 2],
+        critic_hidden: vec![16; 2],
+        epochs,
+        batch: 8,
+        seed: 3,
+        checkpoint_every: 1,
+        iterations_per_epoch: Some(2),
+        ..TranslatorConfig::default()
+    };
+    stage_gan::GanOptions { cfg, resume, force: false }
+}
+
+/// The translator's child side (see `child_trains_when_asked`).
+#[test]
+fn child_trains_translator_when_asked() {
+    let Ok(run) = std::env::var(GAN_CHILD_ENV) else { return };
+    stage_gan::train_translator(Path::new(&run), &gan_opts(GAN_EPOCHS, true)).unwrap();
+}
+
+fn up_opts(epochs: usize, resume: bool) -> stage_upsample::UpsampleOptions {
+    let cfg = UpsamplerConfig {
+        m: 2,
+        epochs,
+        batch: 8,
+        sample_points: 64,
+        seed: 4,
+        checkpoint_every: 1,
+        ..UpsamplerConfig::default()
+    };
+    stage_upsample::UpsampleOptions {
+        cfg,
+        dense_data: None,
+        domains: vec![Domain::A, Domain::B],
+        limit: None,
+        resume,
+        force: false,
+    }
+}
+
+/// One tiny trained and encoded run, copied to each of `names` under `tmp`.
+fn encoded_runs(tmp: &Path, data: &Path, names: &[&str]) -> Vec<PathBuf> {
+    let base = tmp.join("encoded");
+    let o = opts(data, &base, 2, false);
+    stage_ae::train_ae(&o).unwrap();
+    stage_encode::encode(&base, data, false, &stage_ae::emd_params(&o.train)).unwrap();
+    names
+        .iter()
+        .map(|n| {
+            let dir = tmp.join(n);
+            std::fs::create_dir_all(&dir).unwrap();
+            for f in [AE_CKPT, CODES, "run.json"] {
+                std::fs::copy(base.join(f), dir.join(f)).unwrap();
+            }
+            dir
+        })
+        .collect()
+}
+
+/// The bits of each number of each line of a log (every key but `seconds`).
+fn log_bits(path: &Path) -> Vec<Vec<(String, u64)>> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object()
+                .unwrap()
+                .iter()
+                .filter(|(k, _)| *k != "seconds")
+                .map(|(k, x)| (k.clone(), x.as_f64().unwrap().to_bits()))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn translator_and_upsampler_resume_bitwise_identical() {
+    let tmp = tmp_dir("resume");
+    let data = make_ring_bar_pair(&tmp, 16, POINTS);
+    let runs = encoded_runs(&tmp, &data, &["reference", "again", "killed"]);
+    let (reference, again, killed) = (&runs[0], &runs[1], &runs[2]);
+
+    // Translators: the same seed gives the same losses and tensors.
+    stage_gan::train_translator(reference, &gan_opts(GAN_EPOCHS, false)).unwrap();
+    stage_gan::train_translator(again, &gan_opts(GAN_EPOCHS, false)).unwrap();
+    let ref_log = log_bits(&reference.join("gan_log.jsonl"));
+    assert_eq!(ref_log.len(), GAN_EPOCHS);
+    assert_eq!(log_bits(&again.join("gan_log.jsonl")), ref_log);
+    assert_same_tensors(&reference.join(GAN_CKPT), &again.join(GAN_CKPT));
+
+    // Killed (SIGKILL) in a child once its checkpoint holds epoch 2, resumed here.
+    let ck = killed.join(GAN_CKPT);
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_trains_translator_when_asked", "--test-threads=1", "--nocapture"])
+        .env(GAN_CHILD_ENV, killed)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let epoch_of = |p: &Path| Checkpoint::load(p).ok().and_then(|c| c.meta.get("epoch")?.parse::<usize>().ok());
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while epoch_of(&ck).is_none_or(|e| e < 2) && Instant::now() < deadline {
+        assert!(child.try_wait().unwrap().is_none(), "the translator child ended before epoch 2");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let at = epoch_of(&ck).expect("a whole checkpoint after the kill");
+    println!("translator child killed with its checkpoint at epoch {at}");
+    assert!((2..GAN_EPOCHS).contains(&at), "killed at epoch {at}: not in the middle of the run");
+    stage_gan::train_translator(killed, &gan_opts(GAN_EPOCHS, true)).unwrap();
+    assert_same_tensors(&reference.join(GAN_CKPT), &ck);
+    assert_eq!(log_bits(&killed.join("gan_log.jsonl")), ref_log, "the resumed translator log differs");
+
+    // Upsampler: four epochs straight, or two and then resumed to four.
+    stage_upsample::train_upsampler(reference, &up_opts(4, false)).unwrap();
+    assert_eq!(stage_upsample::train_upsampler(killed, &up_opts(2, false)).unwrap().len(), 2);
+    let uck = killed.join(UPSAMPLER_CKPT);
+    let before = std::fs::read(&uck).unwrap();
+    // Other settings or other shapes are refused, and leave the checkpoint as it was.
+    let mut o = up_opts(4, true);
+    o.cfg.lr = 1e-3;
+    let e = stage_upsample::train_upsampler(killed, &o).unwrap_err().to_string();
+    assert!(e.contains("other settings") && e.contains("lr"), "{e}");
+    let mut o = up_opts(4, true);
+    o.limit = Some(4);
+    let e = stage_upsample::train_upsampler(killed, &o).unwrap_err().to_string();
+    assert!(e.contains("other shapes"), "{e}");
+    assert_eq!(std::fs::read(&uck).unwrap(), before, "a refused resume changed the checkpoint");
+    assert_eq!(stage_upsample::train_upsampler(killed, &up_opts(4, true)).unwrap().len(), 2);
+    assert_same_tensors(&reference.join(UPSAMPLER_CKPT), &uck);
+    assert_eq!(log_bits(&killed.join("upsampler_log.jsonl")), log_bits(&reference.join("upsampler_log.jsonl")));
     let _ = std::fs::remove_dir_all(&tmp);
 }

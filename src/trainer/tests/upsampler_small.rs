@@ -78,6 +78,7 @@ fn upsampler_learns_bounded_displacements() {
         dense_data: Some(dense_data.clone()),
         domains: stage_upsample::parse_domains(&run, "both").unwrap(),
         limit: None,
+        resume: false,
         force: false,
     };
     let losses = stage_upsample::train_upsampler(&run, &up_opts).unwrap();
