@@ -2,7 +2,9 @@
 //! (kind, configuration, epoch, data hash), with a checksum over all of it.
 //!
 //! Written atomically: to a temporary file in the same folder, synced, then renamed over
-//! the old one, so a crash mid-write leaves the previous checkpoint intact.
+//! the old one, so a crash mid-write leaves the previous checkpoint intact. The bytes
+//! depend only on the contents: metadata and tensors are written in name order, so the
+//! same run (same inputs and seed) gives the same file.
 //!
 //! Tensors are stored in named groups, a group being a key prefix: a model's parameters
 //! under `""` (the autoencoder, translators, upsampler), an optimiser's moments under
@@ -139,6 +141,31 @@ fn bytemuck_f32(d: &[f32]) -> &[u8] {
     unsafe { std::slice::from_raw_parts(d.as_ptr() as *const u8, std::mem::size_of_val(d)) }
 }
 
+/// The safetensors bytes of `tensors` and `meta`, every map in name order. (The crate's
+/// own writer takes the metadata as a hash map and so writes it in a different order
+/// each process.)
+fn serialize(meta: &BTreeMap<String, String>, tensors: &BTreeMap<String, (Vec<usize>, Vec<f32>)>) -> Vec<u8> {
+    let mut header = serde_json::Map::new();
+    let mut offset = 0usize;
+    for (name, (shape, data)) in tensors {
+        let end = offset + data.len() * 4;
+        header.insert(name.clone(), serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [offset, end]}));
+        offset = end;
+    }
+    // serde_json's map keeps its keys sorted, so the header is the same for the same contents.
+    header.insert("__metadata__".into(), serde_json::json!(meta));
+    let mut head = serde_json::Value::Object(header).to_string().into_bytes();
+    // The format pads the header with spaces to a multiple of 8 bytes.
+    head.resize(head.len().next_multiple_of(8), b' ');
+    let mut bytes = Vec::with_capacity(8 + head.len() + offset);
+    bytes.extend((head.len() as u64).to_le_bytes());
+    bytes.extend(head);
+    for (_, data) in tensors.values() {
+        bytes.extend(bytemuck_f32(data));
+    }
+    bytes
+}
+
 impl Checkpoint {
     pub fn new() -> Checkpoint {
         Checkpoint { meta: BTreeMap::new(), tensors: BTreeMap::new(), path: PathBuf::new() }
@@ -249,19 +276,7 @@ impl Checkpoint {
     pub fn save(&mut self, path: &Path) -> Result<()> {
         let sum = checksum(&self.meta, &self.tensors);
         self.meta.insert(CHECKSUM.into(), sum);
-        let views: Vec<(String, safetensors::tensor::TensorView)> = self
-            .tensors
-            .iter()
-            .map(|(k, (shape, data))| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytemuck_f32(data))
-                    .map(|v| (k.clone(), v))
-                    .map_err(|e| Error::new(format!("tensor '{k}': {e}")))
-            })
-            .collect::<Result<_>>()?;
-        let meta: std::collections::HashMap<String, String> = self.meta.clone().into_iter().collect();
-        let bytes =
-            safetensors::serialize(views, Some(meta)).map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
-        write_atomic(path, &bytes)
+        write_atomic(path, &serialize(&self.meta, &self.tensors))
     }
 
     /// Reads a checkpoint of any kind, checking its format and checksum.

@@ -421,7 +421,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Info => logan_gpu::info::print_info(),
         Cmd::TrainAe(a) => {
-            stage_ae::train_ae(&ae_options(&a)?)?;
+            let (_, _held) = stage_ae::train_ae_held(&ae_options(&a)?)?;
             record_preset(&a.out, a.preset)
         }
         Cmd::Train(a) => {
@@ -433,7 +433,8 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 eprintln!("stage 1/3: autoencoder");
             }
-            stage_ae::train_ae(&opts)?;
+            // The run stays held from the autoencoder to the translators.
+            let (_, _held) = stage_ae::train_ae_held(&opts)?;
             record_preset(&a.out, a.preset)?;
             eprintln!("stage 2/3: encoding every shape");
             stage_encode::encode(&a.out, &a.data, a.skip_bad, &stage_ae::emd_params(&train))?;

@@ -1,11 +1,11 @@
-//! Stage 1 driver: train the autoencoder, encode every shape, reconstruct.
+//! Stage 1 driver: train the autoencoder (`train-ae`), and read its checkpoint back.
 
 use crate::checkpoint::{Checkpoint, Kind};
 use crate::config::{AeConfig, AeTrainConfig};
 use crate::data::pairs::{data_hash, load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
-use crate::run::{self, JsonLog, AE_CKPT};
+use crate::run::{self, JsonLog, RunLock, AE_CKPT};
 use logan_engine::ops::emd::AuctionParams;
 use logan_engine::optim::{Adam, AdamConfig};
 use logan_engine::{grad, Tensor};
@@ -94,6 +94,12 @@ pub fn load_ae(run_dir: &Path, expect: Option<&AeConfig>) -> Result<(Autoencoder
 
 /// Trains the autoencoder; returns the per-epoch losses of this call.
 pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
+    Ok(train_ae_held(opts)?.0)
+}
+
+/// [`train_ae`], returning also its hold on the run directory, for a caller that goes on
+/// writing the run (`train`).
+pub fn train_ae_held(opts: &AeOptions) -> Result<(Vec<f32>, RunLock)> {
     opts.model.validate().map_err(|e| Error::new(format!("model config: {e}")))?;
     if opts.train.batch == 0 || opts.train.epochs == 0 {
         return Err(Error::new("batch and epochs must be positive"));
@@ -101,7 +107,7 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
     // The data is read and checked before the run directory is made: a bad input leaves nothing.
     let set = load_train_set(&opts.data, opts.model.points, opts.skip_bad, opts.train.seed, opts.limit)?;
     let hash = data_hash(&set.files)?;
-    run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
+    let held = run::prepare_dir(&opts.out, AE_CKPT, opts.resume, opts.force)?;
     let ae = Autoencoder::new(&opts.model, opts.train.seed)?;
     let mut adam = Adam::new(ae.params(), AdamConfig { lr: opts.train.lr, ..AdamConfig::default() })?;
     let mut start = 0;
@@ -229,5 +235,5 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
         &curve,
         &opts.out.join("ae_loss.png"),
     )?;
-    Ok(losses)
+    Ok((losses, held))
 }

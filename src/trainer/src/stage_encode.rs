@@ -68,38 +68,43 @@ pub fn encode(run_dir: &Path, data: &Path, skip_bad: bool, emd: &AuctionParams) 
     ck.meta.insert("b".into(), layout.b.clone());
     let mut metrics = serde_json::Map::new();
     let batch = 32;
+    // Every input is read (and checked) before the run is held and written.
+    let mut sets = Vec::new();
     for d in [Domain::A, Domain::B] {
         for split in [Split::Train, Split::Test] {
             let files = layout.files(d, split)?;
-            let (clouds, used, _) = load_clouds(&files, ae.cfg.points, skip_bad, &mut rng)?;
-            let codes = encode_clouds(&ae, &clouds, batch)?;
-            let name = set_name(layout.name(d), split);
-            let names: Vec<String> = used.iter().map(|p| file_stem(p)).collect();
-            ck.meta.insert(format!("files.{name}"), serde_json::to_string(&names).unwrap_or_default());
-            ck.tensors.insert(name.clone(), (vec![clouds.len(), ae.cfg.code_dim()], codes));
-            if split == Split::Test {
-                let mut emds = Vec::new();
-                let mut chamfers = Vec::new();
-                for chunk in clouds.chunks(batch) {
-                    let flat: Vec<f32> = chunk.iter().flat_map(|c| c.iter().flatten().copied()).collect();
-                    let x = Tensor::from_f32(&flat, &[chunk.len(), ae.cfg.points, 3])?;
-                    let (e, c) = ae.eval_errors(&x, emd)?;
-                    emds.extend(e);
-                    chamfers.extend(c);
-                }
-                let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
-                eprintln!(
-                    "{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes",
-                    mean(&emds),
-                    mean(&chamfers),
-                    emds.len()
-                );
-                metrics.insert(
-                    name,
-                    json!({"emd_per_point_mean": mean(&emds), "chamfer_mean": mean(&chamfers),
-                           "files": names, "emd_per_point": emds, "chamfer": chamfers}),
-                );
+            sets.push((d, split, load_clouds(&files, ae.cfg.points, skip_bad, &mut rng)?));
+        }
+    }
+    let _held = run::lock(run_dir)?;
+    for (d, split, (clouds, used, _)) in sets {
+        let codes = encode_clouds(&ae, &clouds, batch)?;
+        let name = set_name(layout.name(d), split);
+        let names: Vec<String> = used.iter().map(|p| file_stem(p)).collect();
+        ck.meta.insert(format!("files.{name}"), serde_json::to_string(&names).unwrap_or_default());
+        ck.tensors.insert(name.clone(), (vec![clouds.len(), ae.cfg.code_dim()], codes));
+        if split == Split::Test {
+            let mut emds = Vec::new();
+            let mut chamfers = Vec::new();
+            for chunk in clouds.chunks(batch) {
+                let flat: Vec<f32> = chunk.iter().flat_map(|c| c.iter().flatten().copied()).collect();
+                let x = Tensor::from_f32(&flat, &[chunk.len(), ae.cfg.points, 3])?;
+                let (e, c) = ae.eval_errors(&x, emd)?;
+                emds.extend(e);
+                chamfers.extend(c);
             }
+            let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+            eprintln!(
+                "{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes",
+                mean(&emds),
+                mean(&chamfers),
+                emds.len()
+            );
+            metrics.insert(
+                name,
+                json!({"emd_per_point_mean": mean(&emds), "chamfer_mean": mean(&chamfers),
+                           "files": names, "emd_per_point": emds, "chamfer": chamfers}),
+            );
         }
     }
     ck.save(&run_dir.join(CODES))?;

@@ -161,6 +161,7 @@ pub fn train_translator(run_dir: &Path, opts: &GanOptions) -> Result<()> {
     if cfg.batch == 0 || cfg.epochs == 0 {
         return Err(Error::new("batch and epochs must be positive"));
     }
+    let _held = run::lock(run_dir)?;
     let ckpt = run_dir.join(GAN_CKPT);
     if ckpt.exists() && !opts.resume && !opts.force {
         return Err(Error::new(format!("{}: translators already trained; use --resume or --force", ckpt.display())));

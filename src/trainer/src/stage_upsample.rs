@@ -199,7 +199,7 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
     let (n, nd) = (up.points, up.dense_points());
     let TrainPairs { sparse, dense, files } = load_pairs(&data, opts, n, nd)?;
     let hash = data_hash(&files)?;
-    run::prepare_dir(run_dir, UPSAMPLER_CKPT, opts.resume, opts.force)?;
+    let _held = run::prepare_dir(run_dir, UPSAMPLER_CKPT, opts.resume, opts.force)?;
     let mut adam = Adam::new(up.params(), AdamConfig { lr: cfg.lr, ..AdamConfig::default() })?;
     let mut start = 0;
     let ck_path = run_dir.join(UPSAMPLER_CKPT);

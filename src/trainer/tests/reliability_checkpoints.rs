@@ -1,7 +1,7 @@
 //! Issue #8, parts 2-5: checkpoints survive SIGKILL mid-write, corrupt or foreign
 //! checkpoints are refused, a killed and resumed run ends bitwise identical to an
 //! uninterrupted one (autoencoder, translators, upsampler), the same seed gives the same
-//! losses, and a run directory is not overwritten without
+//! losses and the same checkpoint file, and a run directory is not overwritten without
 //! --force.
 //!
 //! Killed runs are child processes: this test binary started again with
@@ -86,6 +86,20 @@ fn assert_same_tensors(a: &Path, b: &Path) {
     }
 }
 
+/// Asserts two files are the same, byte for byte (same inputs and seed: the same checkpoint).
+fn assert_same_file(a: &Path, b: &Path) {
+    let (x, y) = (std::fs::read(a).unwrap(), std::fs::read(b).unwrap());
+    let first = x.iter().zip(&y).position(|(p, q)| p != q);
+    assert!(
+        x == y,
+        "{} and {} differ ({} vs {} bytes, first at {first:?})",
+        a.display(),
+        b.display(),
+        x.len(),
+        y.len()
+    );
+}
+
 /// The child side: trains (resuming when a checkpoint is there) and exits. Does nothing
 /// in a normal test run.
 #[test]
@@ -121,6 +135,7 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     assert_eq!(l1.len(), EPOCHS);
     assert_eq!(l1, l2, "two runs with the same seed logged different losses");
     assert_same_tensors(&reference.join(AE_CKPT), &again.join(AE_CKPT));
+    assert_same_file(&reference.join(AE_CKPT), &again.join(AE_CKPT));
 
     // The same run in a child killed with SIGKILL at random times (checkpoints every
     // epoch, so some kills land in or near a write), resumed each time.
@@ -181,6 +196,7 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     println!("SIGKILLs (after ms, checkpoint epoch then): {kills:?}");
     assert!(!kills.is_empty(), "no kill landed before the run ended");
     assert_same_tensors(&reference.join(AE_CKPT), &ck);
+    assert_same_file(&reference.join(AE_CKPT), &ck);
     assert_eq!(losses(&killed), l1, "the resumed run's log differs from the uninterrupted one");
 
     // Kills at chosen points too: after epoch 1 and after epoch 3 are checkpointed.
@@ -232,6 +248,7 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     // Resumed in this process to the end.
     stage_ae::train_ae(&opts(&data, &staged, EPOCHS, true)).unwrap();
     assert_same_tensors(&reference.join(AE_CKPT), &sck);
+    assert_same_file(&reference.join(AE_CKPT), &sck);
     assert_eq!(losses(&staged), l1);
     let _ = std::fs::remove_dir_all(&tmp);
 }
@@ -419,13 +436,14 @@ fn translator_and_upsampler_resume_bitwise_identical() {
     let runs = encoded_runs(&tmp, &data, &["reference", "again", "killed"]);
     let (reference, again, killed) = (&runs[0], &runs[1], &runs[2]);
 
-    // Translators: the same seed gives the same losses and tensors.
+    // Translators: the same seed gives the same checkpoint file, byte for byte.
     stage_gan::train_translator(reference, &gan_opts(GAN_EPOCHS, false)).unwrap();
     stage_gan::train_translator(again, &gan_opts(GAN_EPOCHS, false)).unwrap();
     let ref_log = log_bits(&reference.join("gan_log.jsonl"));
     assert_eq!(ref_log.len(), GAN_EPOCHS);
     assert_eq!(log_bits(&again.join("gan_log.jsonl")), ref_log);
     assert_same_tensors(&reference.join(GAN_CKPT), &again.join(GAN_CKPT));
+    assert_same_file(&reference.join(GAN_CKPT), &again.join(GAN_CKPT));
 
     // Killed (SIGKILL) in a child once its checkpoint holds epoch 2, resumed here.
     let ck = killed.join(GAN_CKPT);
@@ -449,6 +467,7 @@ fn translator_and_upsampler_resume_bitwise_identical() {
     assert!((2..GAN_EPOCHS).contains(&at), "killed at epoch {at}: not in the middle of the run");
     stage_gan::train_translator(killed, &gan_opts(GAN_EPOCHS, true)).unwrap();
     assert_same_tensors(&reference.join(GAN_CKPT), &ck);
+    assert_same_file(&reference.join(GAN_CKPT), &ck);
     assert_eq!(log_bits(&killed.join("gan_log.jsonl")), ref_log, "the resumed translator log differs");
 
     // Upsampler: four epochs straight, or two and then resumed to four.
@@ -468,6 +487,118 @@ fn translator_and_upsampler_resume_bitwise_identical() {
     assert_eq!(std::fs::read(&uck).unwrap(), before, "a refused resume changed the checkpoint");
     assert_eq!(stage_upsample::train_upsampler(killed, &up_opts(4, true)).unwrap().len(), 2);
     assert_same_tensors(&reference.join(UPSAMPLER_CKPT), &uck);
+    assert_same_file(&reference.join(UPSAMPLER_CKPT), &uck);
     assert_eq!(log_bits(&killed.join("upsampler_log.jsonl")), log_bits(&reference.join("upsampler_log.jsonl")));
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+const LOCK_CHILD_ENV: &str = "LOGAN_REL_LOCK_CHILD";
+
+/// The lock's child side: holds the run named in the environment until it is killed.
+#[test]
+fn child_holds_run_when_asked() {
+    let Ok(run) = std::env::var(LOCK_CHILD_ENV) else { return };
+    let _held = logan_gpu::run::lock(Path::new(&run)).unwrap();
+    std::thread::sleep(Duration::from_secs(600));
+}
+
+/// Runs the binary; returns its exit code and its stderr lines but `train`'s stage headers.
+fn run_bin(args: &[&std::ffi::OsStr]) -> (Option<i32>, Vec<String>) {
+    let out = Command::new(BIN).args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    (out.status.code(), err.lines().filter(|l| !l.starts_with("stage ")).map(String::from).collect())
+}
+
+/// Every file of a run directory with its bytes.
+fn files_of(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+        .collect()
+}
+
+#[test]
+fn one_writer_per_run_and_readers_keep_working() {
+    let tmp = tmp_dir("lock");
+    let data = make_ring_bar_pair(&tmp, 8, POINTS);
+    let run = tmp.join("run");
+    let o = opts(&data, &run, 1, false);
+    stage_ae::train_ae(&o).unwrap();
+    stage_encode::encode(&run, &data, false, &stage_ae::emd_params(&o.train)).unwrap();
+    stage_gan::train_translator(&run, &gan_opts(1, false)).unwrap();
+
+    // Another process holds the run (a child of this test, until it is killed).
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_holds_run_when_asked", "--test-threads=1", "--nocapture"])
+        .env(LOCK_CHILD_ENV, &run)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = child.id().to_string();
+    let lock_file = run.join(logan_gpu::run::LOCK);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !std::fs::read_to_string(&lock_file).unwrap_or_default().starts_with(&format!("{pid} ")) {
+        assert!(Instant::now() < deadline && child.try_wait().unwrap().is_none(), "the child never held the run");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let before = files_of(&run);
+
+    // Every writer is refused in one line naming the holder, and changes nothing.
+    let (d, r, sample) = (data.as_os_str(), run.as_os_str(), data.join("ring_test").join("s000.ply"));
+    let small: [&std::ffi::OsStr; 6] =
+        ["--preset".as_ref(), "small".as_ref(), "--points".as_ref(), "64".as_ref(), "--epochs".as_ref(), "1".as_ref()];
+    let writers: Vec<Vec<&std::ffi::OsStr>> = vec![
+        [&["train-ae".as_ref(), "--data".as_ref(), d, "--out".as_ref(), r, "--resume".as_ref()][..], &small].concat(),
+        [&["train".as_ref(), "--data".as_ref(), d, "--out".as_ref(), r, "--force".as_ref()][..], &small].concat(),
+        vec!["encode".as_ref(), "--run".as_ref(), r],
+        vec!["train-translator".as_ref(), "--run".as_ref(), r, "--force".as_ref()],
+        vec!["train-upsampler".as_ref(), "--run".as_ref(), r, "--m".as_ref(), "1".as_ref()],
+    ];
+    for args in &writers {
+        let (rc, lines) = run_bin(args);
+        let what = format!("`{}`: {lines:?}", args[0].to_string_lossy());
+        assert_eq!(rc, Some(1), "{what}");
+        assert_eq!(lines.len(), 1, "{what}: want one line");
+        assert!(lines[0].starts_with("error: ") && !lines[0].contains("panicked"), "{what}");
+        assert!(lines[0].contains(&format!("process {pid} ")) && lines[0].contains("writing this run"), "{what}");
+    }
+    let e = stage_ae::train_ae(&opts(&data, &run, 2, true)).unwrap_err().to_string();
+    assert!(e.contains(&format!("process {pid} ")), "{e}");
+    assert!(files_of(&run) == before, "a refused writer changed the run directory");
+
+    // Readers keep working meanwhile.
+    let translated = tmp.join("translated");
+    let (rc, lines) = run_bin(&[
+        "translate".as_ref(),
+        "--run".as_ref(),
+        r,
+        "--to".as_ref(),
+        "bar".as_ref(),
+        sample.as_os_str(),
+        "--out".as_ref(),
+        translated.as_os_str(),
+    ]);
+    assert_eq!(rc, Some(0), "translate while the run is held: {lines:?}");
+    assert!(translated.join("s000.ply").exists());
+    let rec = tmp.join("reconstructed");
+    let (rc, lines) =
+        run_bin(&["reconstruct".as_ref(), "--run".as_ref(), r, sample.as_os_str(), "--out".as_ref(), rec.as_os_str()]);
+    assert_eq!(rc, Some(0), "reconstruct while the run is held: {lines:?}");
+
+    // A killed holder leaves nothing stuck: the run is free again.
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let held = logan_gpu::run::lock(&run).unwrap();
+    // Holds within one process nest (`train` holds the run through every stage).
+    drop(logan_gpu::run::lock(&run).unwrap());
+    assert!(std::fs::read_to_string(&lock_file).unwrap().starts_with(&format!("{} ", std::process::id())));
+    let (rc, lines) = run_bin(&["encode".as_ref(), "--run".as_ref(), r]);
+    assert_eq!(rc, Some(1));
+    assert!(lines[0].contains(&format!("process {} ", std::process::id())), "{lines:?}");
+    drop(held);
+    let (rc, lines) = run_bin(&["encode".as_ref(), "--run".as_ref(), r]);
+    assert_eq!(rc, Some(0), "encode once the run is free: {lines:?}");
     let _ = std::fs::remove_dir_all(&tmp);
 }
