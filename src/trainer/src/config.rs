@@ -1,5 +1,5 @@
 //! Every setting of the model and its training, with the paper's values as defaults
-//! (../LOGAN-SPEC.md). One type per stage; each is saved inside its checkpoints, so a
+//! (Yin et al., "LOGAN", TOG 2019: the README names it). One type per stage; each is saved inside its checkpoints, so a
 //! checkpoint of a different configuration is refused with the differing fields named.
 
 use serde::{Deserialize, Serialize};

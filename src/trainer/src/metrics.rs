@@ -253,14 +253,3 @@ pub fn mse_iou(pred: &[bool], gt: &[bool]) -> (f32, f32) {
     let iou = if union == 0 { 1.0 } else { inter as f32 / union as f32 };
     (diff as f32 / n as f32, iou)
 }
-
-/// A binary image as a picture (ink black on white), for checking by eye.
-pub fn mask_to_image(mask: &[bool], size: usize) -> crate::render::Image {
-    let mut img = crate::render::Image::new(size as u32, size as u32, crate::render::WHITE);
-    for (i, &m) in mask.iter().enumerate().take(size * size) {
-        if m {
-            img.put((i % size) as i64, (i / size) as i64, [0, 0, 0]);
-        }
-    }
-    img
-}

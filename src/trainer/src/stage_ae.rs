@@ -157,7 +157,8 @@ pub fn train_ae_held(opts: &AeOptions) -> Result<(Vec<f32>, RunLock)> {
         order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
             opts.train.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
         ));
-        let bar = run::progress(steps as u64, format!("ae epoch {}/{}", epoch + 1, opts.train.epochs));
+        // Counted in shapes, so the rate reads as shapes per second.
+        let bar = run::progress((steps * batch) as u64, format!("ae epoch {}/{}", epoch + 1, opts.train.epochs));
         // Batches are assembled on another thread while the device runs the previous step.
         let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<f32>>(2);
         let clouds = &set.clouds;
@@ -187,7 +188,6 @@ pub fn train_ae_held(opts: &AeOptions) -> Result<(Vec<f32>, RunLock)> {
                     None => l,
                 });
                 bar.inc(batch as u64);
-                bar.set_position(bar.position());
             }
             Ok(())
         })?;

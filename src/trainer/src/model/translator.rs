@@ -1,5 +1,5 @@
 //! Stage 2: latent translators trained as WGANs with gradient penalty, feature
-//! preservation and cycle losses (paper section 4; ../LOGAN-SPEC.md).
+//! preservation and cycle losses (Yin et al., "LOGAN", TOG 2019, section 4).
 //!
 //! For T_XY (swap X and Y for T_YX):
 //! - critic loss:  E[F_Y(T_XY(x))] - E[F_Y(y)] + lambda_2 * GP,

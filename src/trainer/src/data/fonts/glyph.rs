@@ -65,11 +65,6 @@ impl GlyphMask {
         (pieces, holes)
     }
 
-    /// The mask as a picture, ink black on white.
-    pub fn to_image(&self) -> crate::render::Image {
-        crate::metrics::mask_to_image(&self.ink, self.size)
-    }
-
     /// Down-sampled to `n` x `n` bits (a cell is set when at least a quarter of it is inked),
     /// packed row-major into u64 words.
     pub(super) fn thumbnail_bits(&self, n: usize) -> Vec<u64> {
