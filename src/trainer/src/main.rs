@@ -24,23 +24,27 @@ enum Cmd {
     /// Run every stage in order: autoencoder, encoding, translators (resumable).
     Train(TrainArgs),
     /// Stage 1: train the autoencoder.
-    TrainAe(TrainArgs),
+    TrainAe(AeArgs),
     /// Write the latent codes of every shape and the test reconstruction error.
     Encode {
+        /// Run directory (with the autoencoder, `logan-gpu train-ae`).
         #[arg(long, alias = "checkpoint")]
         run: PathBuf,
         /// The domain pair (default: the one the run was trained on).
         #[arg(long)]
         data: Option<PathBuf>,
+        /// Skip unreadable shapes with a warning instead of stopping.
         #[arg(long)]
         skip_bad: bool,
     },
     /// Decode shapes from z and from each z_k alone, with a picture grid.
     Reconstruct {
+        /// Run directory (with the autoencoder).
         #[arg(long)]
         run: PathBuf,
-        /// PLY files or a folder of them.
+        /// PLY files or folders of them.
         inputs: Vec<PathBuf>,
+        /// Folder for the decoded PLYs and reconstruction.png.
         #[arg(long)]
         out: PathBuf,
     },
@@ -48,6 +52,7 @@ enum Cmd {
     TrainTranslator(GanArgs),
     /// Translate shapes: one file, a folder, or the whole test set.
     Translate {
+        /// Run directory (with the autoencoder and the translators).
         #[arg(long)]
         run: PathBuf,
         /// Target domain (its name, or A / B).
@@ -55,6 +60,7 @@ enum Cmd {
         to: Option<String>,
         /// A PLY file or a folder of them.
         input: Option<PathBuf>,
+        /// Output folder (with --test-set: default `<run>/translations`).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Translate the test split of both directions with contact sheets, retrieval check and latent analysis.
@@ -69,6 +75,7 @@ enum Cmd {
     },
     /// Train the upsampling layer (after translation; the autoencoder stays frozen).
     TrainUpsampler {
+        /// Run directory (with the autoencoder).
         #[arg(long)]
         run: PathBuf,
         /// Dense ground truth: a pair folder with the run's training file names (e.g. the
@@ -99,22 +106,32 @@ enum Cmd {
     },
     /// Earth Mover's Distance between two clouds of the same size.
     Emd {
+        /// A PLY cloud.
         a: PathBuf,
+        /// Another PLY cloud of as many points.
         b: PathBuf,
         /// Also solve the exact assignment on the CPU and print the gap.
         #[arg(long)]
         exact: bool,
+        /// The auction's final epsilon (1e-4): the cost is within n * eps of the optimum.
         #[arg(long)]
         eps: Option<f32>,
+        /// At most this many auction rounds per epsilon phase (1,000).
         #[arg(long)]
         max_rounds: Option<u32>,
     },
     /// Chamfer distance between two clouds.
-    Chamfer { a: PathBuf, b: PathBuf },
+    Chamfer {
+        /// A PLY cloud.
+        a: PathBuf,
+        /// Another PLY cloud.
+        b: PathBuf,
+    },
     /// Translate the test set and compare with the ground truth (gt_<B>_test, gt_<A>_test):
     /// Chamfer, EMD/n and, for 2D clouds, the paper's image MSE / IOU against the glyph
     /// images; writes eval.json, eval.md.
     Eval {
+        /// Run directory (with the autoencoder and the translators).
         #[arg(long)]
         run: PathBuf,
         /// Score another pair folder of the same two domains (default: the run's own data).
@@ -142,11 +159,15 @@ enum Cmd {
     /// Sample a mesh (OBJ, PLY, STL) uniformly by area into a point cloud, normalised to a
     /// unit bounding-box diagonal.
     Sample {
+        /// The mesh file.
         mesh: PathBuf,
+        /// Points to sample.
         #[arg(long, default_value_t = 2048)]
         points: usize,
+        /// The PLY file to write.
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the sampling: the same seed gives the same points.
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
@@ -157,49 +178,60 @@ enum DataCmd {
     /// Letter pairs from real fonts: content (G-R, A-H, M-N, any two letters) or style
     /// (Thin-Thick, Regular-Italic, Wide-Narrow).
     Fonts {
-        /// Debian font package list to download (e.g. shared/data/debian-latin-font-packages.txt).
+        /// Debian font package list to download (e.g. data/font-packages.txt).
         #[arg(long)]
         list: Option<PathBuf>,
         /// Font folders or files to scan as well (or instead).
         #[arg(long = "fonts")]
         font_dirs: Vec<PathBuf>,
+        /// Two letters (`G-R`) or a style pair (`Thin-Thick`, `Regular-Italic`, `Wide-Narrow`).
         #[arg(long, default_value = "G-R")]
         pair: String,
         /// Letters for style pairs (default A-Z).
         #[arg(long, default_value = "")]
         letters: String,
+        /// Points per shape.
         #[arg(long, default_value_t = 2048)]
         points: usize,
+        /// At most this many faces, spread over the split groups (style pairs: a side).
         #[arg(long)]
         max_fonts: Option<usize>,
+        /// Output root: the pair goes to `<out>/<A>-<B>`.
         #[arg(long, default_value = "data")]
         out: PathBuf,
-        /// Where downloads and extracted fonts are kept.
+        /// Where downloads and extracted fonts are kept (default: a folder in the temp dir).
         #[arg(long)]
         work_dir: Option<PathBuf>,
+        /// Seed of the face choice, the split and the sampling.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
     /// Chair-table and sofa-bed pairs from Debian's Sweet Home 3D furniture.
     Furniture {
+        /// Output root: the pairs go to `<out>/chair-table`, `<out>/sofa-bed`.
         #[arg(long, default_value = "data/furniture")]
         out: PathBuf,
+        /// Where downloads and extracted packages are kept (default: a folder in the temp dir).
         #[arg(long)]
         work_dir: Option<PathBuf>,
+        /// Points per shape.
         #[arg(long, default_value_t = 2048)]
         points: usize,
         /// Also write 16,384-point (or this many) dense sets for the upsampler.
         #[arg(long)]
         dense_points: Option<usize>,
+        /// Share of each class that goes to the test split (by a hash of the model id).
         #[arg(long, default_value_t = 0.2)]
         test_fraction: f32,
+        /// Seed of the sampling.
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
 }
 
+/// `train-ae`'s flags, also `train`'s: the data, the run and the autoencoder.
 #[derive(Args, Clone)]
-struct TrainArgs {
+struct AeArgs {
     /// Domain pair folder `<root>/<A>-<B>` with A_train, A_test, B_train, B_test.
     #[arg(long, default_value = "data/G-R")]
     data: PathBuf,
@@ -234,13 +266,6 @@ struct TrainArgs {
     /// Save a checkpoint every this many epochs.
     #[arg(long)]
     checkpoint_every: Option<usize>,
-    /// Translator epochs (`train` only).
-    #[arg(long)]
-    gan_epochs: Option<usize>,
-    /// Translator iterations per epoch (`train` only; default: the preset's, else the
-    /// paper's count from the data size).
-    #[arg(long)]
-    gan_iters_per_epoch: Option<usize>,
     /// Continue the run from its checkpoints (an unfinished or extended stage).
     #[arg(long)]
     resume: bool,
@@ -253,6 +278,20 @@ struct TrainArgs {
     /// Train on at most this many shapes of each domain.
     #[arg(long)]
     limit: Option<usize>,
+}
+
+/// `train`'s flags: the autoencoder's, and those of the translators it trains next.
+#[derive(Args, Clone)]
+struct TrainArgs {
+    #[command(flatten)]
+    ae: AeArgs,
+    /// Translator epochs (default: the preset's).
+    #[arg(long)]
+    gan_epochs: Option<usize>,
+    /// Translator iterations per epoch (default: the preset's, else the paper's count
+    /// from the data size).
+    #[arg(long)]
+    gan_iters_per_epoch: Option<usize>,
     /// Train the translators without the feature-preservation loss (an ablation).
     #[arg(long)]
     no_feature_loss: bool,
@@ -333,7 +372,7 @@ fn record_preset(run: &std::path::Path, preset: Preset) -> Result<()> {
     logan_gpu::run::write_json(&path, &j)
 }
 
-fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
+fn ae_configs(a: &AeArgs) -> Result<(AeConfig, AeTrainConfig)> {
     let mut model = a.preset.autoencoder(a.points);
     if let Some(div) = a.width_div {
         let decoder = model.decoder.clone();
@@ -357,7 +396,7 @@ fn ae_configs(a: &TrainArgs) -> Result<(AeConfig, AeTrainConfig)> {
     Ok((model, train))
 }
 
-fn ae_options(a: &TrainArgs) -> Result<stage_ae::AeOptions> {
+fn ae_options(a: &AeArgs) -> Result<stage_ae::AeOptions> {
     let (model, train) = ae_configs(a)?;
     Ok(stage_ae::AeOptions {
         data: a.data.clone(),
@@ -424,7 +463,7 @@ fn run(cli: Cli) -> Result<()> {
             let (_, _held) = stage_ae::train_ae_held(&ae_options(&a)?)?;
             record_preset(&a.out, a.preset)
         }
-        Cmd::Train(a) => {
+        Cmd::Train(TrainArgs { ae: a, gan_epochs, gan_iters_per_epoch, no_feature_loss, no_cycle_loss }) => {
             let opts = ae_options(&a)?;
             let train = opts.train.clone();
             let ae_done = a.out.join(logan_gpu::run::AE_CKPT).exists() && a.resume;
@@ -439,9 +478,9 @@ fn run(cli: Cli) -> Result<()> {
             eprintln!("stage 2/3: encoding every shape");
             stage_encode::encode(&a.out, &a.data, a.skip_bad, &stage_ae::emd_params(&train))?;
             eprintln!("stage 3/3: latent translators");
-            let sched = Schedule { epochs: a.gan_epochs, seed: a.sched.seed, ..Default::default() };
-            let mut cfg = gan_config(a.preset, &sched, a.no_feature_loss, a.no_cycle_loss);
-            cfg.iterations_per_epoch = a.gan_iters_per_epoch.or(cfg.iterations_per_epoch);
+            let sched = Schedule { epochs: gan_epochs, seed: a.sched.seed, ..Default::default() };
+            let mut cfg = gan_config(a.preset, &sched, no_feature_loss, no_cycle_loss);
+            cfg.iterations_per_epoch = gan_iters_per_epoch.or(cfg.iterations_per_epoch);
             stage_gan::train_translator(
                 &a.out,
                 &stage_gan::GanOptions { cfg, resume: a.resume, force: a.force || !a.resume },
@@ -533,5 +572,49 @@ fn main() {
     if let Err(e) = run(cli) {
         eprintln!("error: {e}");
         std::process::exit(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+        for a in cmd.get_arguments() {
+            if a.get_help().is_none() && a.get_long_help().is_none() {
+                missing.push(format!("{path}: {}", a.get_id()));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            walk(sub, &format!("{path} {}", sub.get_name()), missing);
+        }
+    }
+
+    /// Every flag and argument of every command has a help line.
+    #[test]
+    fn every_flag_says_what_it_is() {
+        let mut cli = Cli::command();
+        cli.build();
+        let mut missing = Vec::new();
+        walk(&cli, "logan-gpu", &mut missing);
+        assert!(missing.is_empty(), "without a help line: {missing:?}");
+    }
+
+    /// Each command shows only the flags it uses: the translators' are `train`'s alone.
+    #[test]
+    fn train_ae_shows_no_translator_flags() {
+        let cli = Cli::command();
+        let ids = |name: &str| -> Vec<String> {
+            let cmd = cli.find_subcommand(name).unwrap();
+            cmd.get_arguments().map(|a| a.get_id().to_string()).collect()
+        };
+        let (train, train_ae) = (ids("train"), ids("train-ae"));
+        for f in ["gan_epochs", "gan_iters_per_epoch", "no_feature_loss", "no_cycle_loss"] {
+            assert!(train.iter().any(|a| a == f), "train lacks --{f}");
+            assert!(!train_ae.iter().any(|a| a == f), "train-ae shows --{f}");
+        }
+        // Everything train-ae takes, train takes too.
+        assert!(train_ae.iter().all(|a| train.contains(a)), "{train_ae:?} vs {train:?}");
     }
 }
