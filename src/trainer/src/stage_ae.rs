@@ -27,6 +27,22 @@ pub struct AeOptions {
     pub limit: Option<usize>,
 }
 
+impl AeOptions {
+    /// A fresh run (no resume, no force) on every readable training shape.
+    pub fn new(data: impl Into<PathBuf>, out: impl Into<PathBuf>, model: AeConfig, train: AeTrainConfig) -> AeOptions {
+        AeOptions {
+            data: data.into(),
+            out: out.into(),
+            model,
+            train,
+            resume: false,
+            force: false,
+            skip_bad: false,
+            limit: None,
+        }
+    }
+}
+
 /// Both domains' training clouds, mixed, with the files they came from.
 pub struct TrainSet {
     pub clouds: Vec<Vec<[f32; 3]>>,

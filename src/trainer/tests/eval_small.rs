@@ -50,16 +50,7 @@ fn eval_reports_finite_metrics_and_exact_baseline() {
     let run = tmp.join("run");
     let train =
         AeTrainConfig { epochs: 2, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 2, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: layout.root.clone(),
-        out: run.clone(),
-        model: tiny_model(n),
-        train: train.clone(),
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(layout.root.clone(), run.clone(), tiny_model(n), train.clone());
     stage_ae::train_ae(&opts).unwrap();
     stage_encode::encode(&run, &layout.root, false, &stage_ae::emd_params(&train)).unwrap();
     let cfg = TranslatorConfig { epochs: 2, batch: 16, seed: 2, checkpoint_every: 2, ..TranslatorConfig::default() };

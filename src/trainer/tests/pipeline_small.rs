@@ -35,16 +35,7 @@ fn autoencoder_learns_and_translators_move_codes() {
     let run = tmp.join("run");
     let train =
         AeTrainConfig { epochs: 8, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 4, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: data.clone(),
-        out: run.clone(),
-        model: tiny_model(128),
-        train: train.clone(),
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(data.clone(), run.clone(), tiny_model(128), train.clone());
     let losses = stage_ae::train_ae(&opts).unwrap();
     let (first, last) = (losses[0], *losses.last().unwrap());
     // A clear margin, not a timing: the loss must fall by at least a quarter.

@@ -25,26 +25,18 @@ const EPOCHS: usize = 5;
 const CHILD_ENV: &str = "LOGAN_REL_CHILD";
 
 fn tiny_model() -> AeConfig {
-    let mut c = AeConfig::small(POINTS, 8);
-    for (s, np) in c.sa.iter_mut().zip([32, 16, 8, 4]) {
-        s.npoint = np;
-        s.nsample = 8;
-        s.radius *= 2.0;
-    }
-    c.decoder = vec![32, 32, 64];
-    c
+    common::reliability_model(POINTS)
 }
 
 fn opts(data: &Path, out: &Path, epochs: usize, resume: bool) -> stage_ae::AeOptions {
     stage_ae::AeOptions {
-        data: data.to_path_buf(),
-        out: out.to_path_buf(),
-        model: tiny_model(),
-        train: AeTrainConfig { epochs, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 1, ..AeTrainConfig::default() },
         resume,
-        force: false,
-        skip_bad: false,
-        limit: None,
+        ..stage_ae::AeOptions::new(
+            data.to_path_buf(),
+            out.to_path_buf(),
+            tiny_model(),
+            AeTrainConfig { epochs, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 1, ..AeTrainConfig::default() },
+        )
     }
 }
 
@@ -109,14 +101,19 @@ fn child_trains_when_asked() {
     stage_ae::train_ae(&opts(Path::new(data), Path::new(out), EPOCHS, true)).unwrap();
 }
 
-fn spawn_child(data: &Path, out: &Path) -> std::process::Child {
+/// This test binary again, running only the child test `test`, with `env` set to `value`.
+fn spawn_test(test: &str, env: &str, value: impl AsRef<std::ffi::OsStr>) -> std::process::Child {
     Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_trains_when_asked", "--test-threads=1", "--nocapture"])
-        .env(CHILD_ENV, format!("{}|{}", data.display(), out.display()))
+        .args(["--exact", test, "--test-threads=1", "--nocapture"])
+        .env(env, value)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap()
+}
+
+fn spawn_child(data: &Path, out: &Path) -> std::process::Child {
+    spawn_test("child_trains_when_asked", CHILD_ENV, format!("{}|{}", data.display(), out.display()))
 }
 
 #[test]
@@ -447,13 +444,7 @@ fn translator_and_upsampler_resume_bitwise_identical() {
 
     // Killed (SIGKILL) in a child once its checkpoint holds epoch 2, resumed here.
     let ck = killed.join(GAN_CKPT);
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_trains_translator_when_asked", "--test-threads=1", "--nocapture"])
-        .env(GAN_CHILD_ENV, killed)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_test("child_trains_translator_when_asked", GAN_CHILD_ENV, killed);
     let epoch_of = |p: &Path| Checkpoint::load(p).ok().and_then(|c| c.meta.get("epoch")?.parse::<usize>().ok());
     let deadline = Instant::now() + Duration::from_secs(300);
     while epoch_of(&ck).is_none_or(|e| e < 2) && Instant::now() < deadline {
@@ -529,13 +520,7 @@ fn one_writer_per_run_and_readers_keep_working() {
     stage_gan::train_translator(&run, &gan_opts(1, false)).unwrap();
 
     // Another process holds the run (a child of this test, until it is killed).
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_holds_run_when_asked", "--test-threads=1", "--nocapture"])
-        .env(LOCK_CHILD_ENV, &run)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_test("child_holds_run_when_asked", LOCK_CHILD_ENV, &run);
     let pid = child.id().to_string();
     let lock_file = run.join(logan_gpu::run::LOCK);
     let deadline = Instant::now() + Duration::from_secs(120);

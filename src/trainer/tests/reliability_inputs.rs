@@ -16,14 +16,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_logan-gpu");
 const POINTS: usize = 64;
 
 fn tiny_model(points: usize) -> AeConfig {
-    let mut c = AeConfig::small(points, 8);
-    for (s, np) in c.sa.iter_mut().zip([32, 16, 8, 4]) {
-        s.npoint = np;
-        s.nsample = 8;
-        s.radius *= 2.0;
-    }
-    c.decoder = vec![32, 32, 64];
-    c
+    common::reliability_model(points)
 }
 
 fn copy_dir(src: &Path, dst: &Path) {
@@ -217,16 +210,7 @@ fn every_command_refuses_every_bad_input() {
     // A tiny trained run (autoencoder, codes, translator) for encode and translate.
     let run_dir = tmp.join("run");
     let train = AeTrainConfig { epochs: 1, batch: 8, seed: 1, checkpoint_every: 1, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: good_data.clone(),
-        out: run_dir.clone(),
-        model: tiny_model(POINTS),
-        train: train.clone(),
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(good_data.clone(), run_dir.clone(), tiny_model(POINTS), train.clone());
     stage_ae::train_ae(&opts).unwrap();
     stage_encode::encode(&run_dir, &good_data, false, &stage_ae::emd_params(&train)).unwrap();
     let cfg = TranslatorConfig {

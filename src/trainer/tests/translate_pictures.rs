@@ -41,16 +41,7 @@ fn test_set_sheets_are_grids_with_ground_truth() {
     let run = tmp.join("run");
     let train =
         AeTrainConfig { epochs: 1, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 1, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: data.clone(),
-        out: run.clone(),
-        model: tiny_model(n),
-        train: train.clone(),
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(data.clone(), run.clone(), tiny_model(n), train.clone());
     stage_ae::train_ae(&opts).unwrap();
     let emd = stage_ae::emd_params(&train);
     stage_encode::encode(&run, &data, false, &emd).unwrap();

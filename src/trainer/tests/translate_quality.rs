@@ -19,16 +19,7 @@ fn translation_beats_identity_on_the_glyph_images() {
     let run = tmp.join("run");
     let train =
         AeTrainConfig { epochs: 10, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 10, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: data.clone(),
-        out: run.clone(),
-        model: tiny_model(n),
-        train: train.clone(),
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(data.clone(), run.clone(), tiny_model(n), train.clone());
     stage_ae::train_ae(&opts).unwrap();
     stage_encode::encode(&run, &data, false, &stage_ae::emd_params(&train)).unwrap();
     let cfg = TranslatorConfig {

@@ -51,16 +51,7 @@ fn upsampler_learns_bounded_displacements() {
     let run = tmp.join("run");
     let train =
         AeTrainConfig { epochs: 8, batch: 8, lr: 2e-3, seed: 5, checkpoint_every: 8, ..AeTrainConfig::default() };
-    let opts = stage_ae::AeOptions {
-        data: data.clone(),
-        out: run.clone(),
-        model: tiny_model(SPARSE),
-        train,
-        resume: false,
-        force: false,
-        skip_bad: false,
-        limit: None,
-    };
+    let opts = stage_ae::AeOptions::new(data.clone(), run.clone(), tiny_model(SPARSE), train);
     stage_ae::train_ae(&opts).unwrap();
 
     let cfg = UpsamplerConfig {

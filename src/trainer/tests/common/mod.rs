@@ -49,6 +49,11 @@ pub fn tiny_model(points: usize) -> AeConfig {
     c
 }
 
+/// [`tiny_model`] with a narrower decoder: the reliability tests, which train many runs.
+pub fn reliability_model(points: usize) -> AeConfig {
+    AeConfig { decoder: vec![32, 32, 64], ..tiny_model(points) }
+}
+
 pub fn centred_shape(kind: usize, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
     let s = rng.random_range(0.25f32..0.45);
     (0..n)
