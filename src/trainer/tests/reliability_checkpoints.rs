@@ -303,6 +303,21 @@ fn damaged_or_foreign_checkpoints_are_refused_and_runs_not_overwritten() {
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(!err.contains("panicked") && err.contains(AE_CKPT) && err.contains("checksum"), "{err}");
 
+    // A checkpoint of another kind, or none: typed errors, one line naming the file.
+    use logan_gpu::checkpoint::{Kind, LoadError};
+    match Checkpoint::load_kind(&run.join(AE_CKPT), Kind::Translator) {
+        Err(e @ LoadError::WrongKind { .. }) => {
+            let m = e.to_string();
+            assert!(m.contains(AE_CKPT) && m.contains("not a translator checkpoint"), "{m}");
+        }
+        other => panic!("an autoencoder checkpoint read as a translator's: {:?}", other.err()),
+    }
+    match Checkpoint::load_kind(&run.join(GAN_CKPT), Kind::Translator) {
+        Err(e @ LoadError::Missing { .. }) => assert!(e.to_string().contains("train-translator"), "{e}"),
+        other => panic!("a missing checkpoint: {:?}", other.err()),
+    }
+    assert!(Checkpoint::load_kind(&run.join(AE_CKPT), Kind::Autoencoder).is_ok());
+
     // Another configuration: refused, naming what differs.
     let mut o = opts(&data, &run, 1, true);
     o.model.decoder = vec![32, 32, 32];
