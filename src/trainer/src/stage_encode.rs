@@ -1,6 +1,6 @@
 //! `encode` and `reconstruct`: the frozen autoencoder applied to every shape.
 
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{Checkpoint, Kind};
 use crate::data::pairs::{load_clouds, Domain, PairLayout, Split};
 use crate::error::{Error, Result};
 use crate::model::autoencoder::Autoencoder;
@@ -63,44 +63,48 @@ pub fn encode(run_dir: &Path, data: &Path, skip_bad: bool, emd: &AuctionParams) 
     let (ae, _) = load_ae(run_dir, None)?;
     let layout = PairLayout::open(data)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-    let mut ck = Checkpoint::new();
-    ck.meta.insert("kind".into(), "logan-codes".into());
+    let mut ck = Checkpoint::of_kind(Kind::Codes);
     ck.meta.insert("a".into(), layout.a.clone());
     ck.meta.insert("b".into(), layout.b.clone());
     let mut metrics = serde_json::Map::new();
     let batch = 32;
+    // Every input is read (and checked) before the run is held and written.
+    let mut sets = Vec::new();
     for d in [Domain::A, Domain::B] {
         for split in [Split::Train, Split::Test] {
             let files = layout.files(d, split)?;
-            let (clouds, used, _) = load_clouds(&files, ae.cfg.points, skip_bad, &mut rng)?;
-            let codes = encode_clouds(&ae, &clouds, batch)?;
-            let name = set_name(layout.name(d), split);
-            let names: Vec<String> = used.iter().map(|p| file_stem(p)).collect();
-            ck.meta.insert(format!("files.{name}"), serde_json::to_string(&names).unwrap_or_default());
-            ck.tensors.insert(name.clone(), (vec![clouds.len(), ae.cfg.code_dim()], codes));
-            if split == Split::Test {
-                let mut emds = Vec::new();
-                let mut chamfers = Vec::new();
-                for chunk in clouds.chunks(batch) {
-                    let flat: Vec<f32> = chunk.iter().flat_map(|c| c.iter().flatten().copied()).collect();
-                    let x = Tensor::from_f32(&flat, &[chunk.len(), ae.cfg.points, 3])?;
-                    let (e, c) = ae.eval_errors(&x, emd)?;
-                    emds.extend(e);
-                    chamfers.extend(c);
-                }
-                let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
-                eprintln!(
-                    "{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes",
-                    mean(&emds),
-                    mean(&chamfers),
-                    emds.len()
-                );
-                metrics.insert(
-                    name,
-                    json!({"emd_per_point_mean": mean(&emds), "chamfer_mean": mean(&chamfers),
-                           "files": names, "emd_per_point": emds, "chamfer": chamfers}),
-                );
+            sets.push((d, split, load_clouds(&files, ae.cfg.points, skip_bad, &mut rng)?));
+        }
+    }
+    let _held = run::lock(run_dir)?;
+    for (d, split, (clouds, used, _)) in sets {
+        let codes = encode_clouds(&ae, &clouds, batch)?;
+        let name = set_name(layout.name(d), split);
+        let names: Vec<String> = used.iter().map(|p| file_stem(p)).collect();
+        ck.meta.insert(format!("files.{name}"), serde_json::to_string(&names).unwrap_or_default());
+        ck.tensors.insert(name.clone(), (vec![clouds.len(), ae.cfg.code_dim()], codes));
+        if split == Split::Test {
+            let mut emds = Vec::new();
+            let mut chamfers = Vec::new();
+            for chunk in clouds.chunks(batch) {
+                let flat: Vec<f32> = chunk.iter().flat_map(|c| c.iter().flatten().copied()).collect();
+                let x = Tensor::from_f32(&flat, &[chunk.len(), ae.cfg.points, 3])?;
+                let (e, c) = ae.eval_errors(&x, emd)?;
+                emds.extend(e);
+                chamfers.extend(c);
             }
+            let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+            eprintln!(
+                "{name}: reconstruction EMD/n {:.5}, Chamfer {:.6} over {} shapes",
+                mean(&emds),
+                mean(&chamfers),
+                emds.len()
+            );
+            metrics.insert(
+                name,
+                json!({"emd_per_point_mean": mean(&emds), "chamfer_mean": mean(&chamfers),
+                           "files": names, "emd_per_point": emds, "chamfer": chamfers}),
+            );
         }
     }
     ck.save(&run_dir.join(CODES))?;
@@ -123,19 +127,12 @@ pub fn file_stem(p: &Path) -> String {
 }
 
 pub fn load_codes(run_dir: &Path) -> Result<CodeSets> {
-    let path = run_dir.join(CODES);
-    if !path.exists() {
-        return Err(Error::new(format!("{}: no codes (run `logan-gpu encode` first)", path.display())));
-    }
-    let ck = Checkpoint::load(&path)?;
-    if ck.get("kind", &path)? != "logan-codes" {
-        return Err(Error::new(format!("{}: not a codes file", path.display())));
-    }
-    let (a, b) = (ck.get("a", &path)?.to_string(), ck.get("b", &path)?.to_string());
+    let ck = Checkpoint::load_kind(&run_dir.join(CODES), Kind::Codes)?;
+    let (a, b) = (ck.get("a")?.to_string(), ck.get("b")?.to_string());
     let mut sets = std::collections::BTreeMap::new();
     let mut dim = 0;
     for (name, (shape, data)) in &ck.tensors {
-        let files: Vec<String> = serde_json::from_str(ck.get(&format!("files.{name}"), &path)?).unwrap_or_default();
+        let files: Vec<String> = serde_json::from_str(ck.get(&format!("files.{name}"))?).unwrap_or_default();
         dim = shape[1];
         sets.insert(name.clone(), (data.clone(), files));
     }
