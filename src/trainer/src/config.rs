@@ -298,9 +298,10 @@ impl Preset {
     pub fn autoencoder(self, points: Option<usize>) -> AeConfig {
         match self {
             Preset::Paper => AeConfig { points: points.unwrap_or(2048), ..AeConfig::default() },
-            // Narrow encoder (its grouped MLPs are most of the step), the paper's decoder
-            // (its cost is small beside the encoder's, and it sets how sharp outputs are).
-            Preset::Small | Preset::Long => AeConfig::small(points.unwrap_or(256), 4).with_decoder_div(1),
+            // Half-width encoder, the paper's decoder: on lavapipe the step is bound by its
+            // dispatches more than by arithmetic, and at 8 epochs these widths took the
+            // reconstruction's IOU against its own glyph from 0.49 (quarter widths) to 0.57.
+            Preset::Small | Preset::Long => AeConfig::small(points.unwrap_or(256), 2).with_decoder_div(1),
         }
     }
 
@@ -308,8 +309,14 @@ impl Preset {
         let paper = AeTrainConfig::default();
         match self {
             Preset::Paper => paper,
-            Preset::Small => AeTrainConfig { epochs: 8, lr: 1e-3, checkpoint_every: 2, ..paper },
-            Preset::Long => AeTrainConfig { epochs: 60, lr: 1e-3, checkpoint_every: 5, ..paper },
+            // Batch 16: twice the updates an epoch for well under twice the time; a higher
+            // rate decayed by a cosine ends short runs nearer a minimum.
+            Preset::Small => {
+                AeTrainConfig { epochs: 8, batch: 16, lr: 2e-3, lr_final: Some(1e-4), checkpoint_every: 2, ..paper }
+            }
+            Preset::Long => {
+                AeTrainConfig { epochs: 60, batch: 16, lr: 2e-3, lr_final: Some(1e-4), checkpoint_every: 5, ..paper }
+            }
         }
     }
 
