@@ -1,12 +1,13 @@
 //! `bench`: timings of the engine's kernels on the process's device.
 //!
-//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]
+//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dispatch|dense|pointcloud|emd|ae|translator]
 //!
 //! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]); register it
 //! in [`MODULES`]. `--only` takes one name or a comma-separated list.
 
 mod ae;
 mod dense;
+mod dispatch;
 mod emd;
 mod pointcloud;
 mod row;
@@ -18,6 +19,7 @@ type RunFn = fn(bool) -> Vec<Row>;
 
 /// Bench modules in the order they run. Add `mod x;` above and `("x", x::run)` here.
 const MODULES: &[(&str, RunFn)] = &[
+    ("dispatch", dispatch::run),
     ("dense", dense::run),
     ("pointcloud", pointcloud::run),
     ("emd", emd::run),
@@ -31,7 +33,7 @@ struct Args {
     only: Option<Vec<String>>,
 }
 
-const USAGE: &str = "usage: bench [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]";
+const USAGE: &str = "usage: bench [--json] [--quick] [--only dispatch|dense|pointcloud|emd|ae|translator]";
 
 fn parse_args() -> Result<Args, String> {
     let mut args = Args { json: false, quick: false, only: None };

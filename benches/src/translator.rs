@@ -50,6 +50,18 @@ impl Bench {
     }
 }
 
+/// The kernels that recorded most dispatches between two snapshots, on stderr.
+pub fn print_kernels(what: &str, before: &[(&'static str, u64)], after: &[(&'static str, u64)]) {
+    let mut diff: Vec<(&str, u64)> = after
+        .iter()
+        .map(|(k, n)| (*k, n - before.iter().find(|(b, _)| b == k).map_or(0, |(_, m)| *m)))
+        .filter(|(_, n)| *n > 0)
+        .collect();
+    diff.sort_by_key(|d| std::cmp::Reverse(d.1));
+    let top: Vec<String> = diff.iter().take(12).map(|(k, n)| format!("{n} {k}")).collect();
+    eprintln!("{what}: dispatches by kernel: {}", top.join(", "));
+}
+
 fn run_inner(quick: bool) -> Result<Row> {
     let g = gpu()?;
     let mut cfg = TranslatorConfig::default();
@@ -64,9 +76,11 @@ fn run_inner(quick: bool) -> Result<Row> {
     g.sync()?;
     g.reset_peak();
     let s0 = g.stats();
+    let k0 = g.dispatches_by_kernel();
     b.iteration(2)?;
     g.sync()?;
     let s1 = g.stats();
+    print_kernels("translator iteration", &k0, &g.dispatches_by_kernel());
     let reps = if quick { 2 } else { 5 };
     let mut times = Vec::new();
     for r in 0..reps {

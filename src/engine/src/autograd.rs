@@ -1,8 +1,12 @@
 //! Reverse-mode differentiation over the tape that tensors carry.
 //!
-//! `grad(loss, wrt, create_graph)` walks the recorded ops once, in reverse topological
-//! order, handing each op the gradient of its output and adding what it returns into
-//! its inputs' gradients. Gradients are dropped as soon as their op has consumed them.
+//! `grad(loss, wrt, create_graph)` first marks the tensors that lie on a path from a
+//! tensor of `wrt` to `loss` (candle's marking), then walks the recorded ops once, in
+//! reverse topological order, handing each marked op the gradient of its output and which
+//! inputs are marked, and adding what it returns into those inputs' gradients. Ops off
+//! every such path are never differentiated: the gradient penalty's gradient with respect
+//! to the critic's input computes no weight gradients. Gradients are dropped as soon as
+//! their op has consumed them.
 //! With `create_graph`, the backward ops are themselves recorded, so the returned
 //! gradients can be differentiated again.
 
@@ -28,6 +32,19 @@ pub fn grad_with_seed(out: &Tensor, seed: &Tensor, wrt: &[&Tensor], create_graph
     let run = || -> Result<Vec<Tensor>> {
         let order = topo_order(out);
         let wanted: HashSet<u64> = wrt.iter().map(|t| t.id()).collect();
+        // Inputs come before their users in `order`, so one forward sweep marks every
+        // tensor from which a wanted one can be reached. The unfused path (kept for
+        // comparison) marks every tracked tensor, as the engine did before.
+        let prune = crate::device::fused();
+        let mut marked: HashSet<u64> = HashSet::new();
+        for t in &order {
+            let on_path = !prune
+                || wanted.contains(&t.id())
+                || t.node().is_some_and(|n| n.inputs.iter().any(|i| marked.contains(&i.id())));
+            if on_path {
+                marked.insert(t.id());
+            }
+        }
         let mut grads: HashMap<u64, Tensor> = HashMap::new();
         let mut found: HashMap<u64, Tensor> = HashMap::new();
         grads.insert(out.id(), seed.clone());
@@ -37,12 +54,19 @@ pub fn grad_with_seed(out: &Tensor, seed: &Tensor, wrt: &[&Tensor], create_graph
                 found.insert(t.id(), g.clone());
             }
             let Some(node) = t.node() else { continue };
-            let input_grads = (node.backward)(t, &g)?;
-            for (input, ig) in node.inputs.iter().zip(input_grads) {
-                let Some(ig) = ig else { continue };
-                if !input.requires_grad() {
-                    continue;
-                }
+            let needs: Vec<bool> = node.inputs.iter().map(|i| i.requires_grad() && marked.contains(&i.id())).collect();
+            if !needs.contains(&true) {
+                continue;
+            }
+            let input_grads = (node.backward)(t, &g, &needs)?;
+            if input_grads.len() != node.inputs.len() {
+                return Err(EngineError::Shape {
+                    op: format!("backward of {}", node.op),
+                    msg: format!("{} gradients for {} inputs", input_grads.len(), node.inputs.len()),
+                });
+            }
+            for ((input, ig), need) in node.inputs.iter().zip(input_grads).zip(needs) {
+                let Some(ig) = ig.filter(|_| need) else { continue };
                 if ig.shape() != input.shape() {
                     return Err(EngineError::Shape {
                         op: format!("backward of {}", node.op),

@@ -6,7 +6,31 @@
 
 use crate::error::{EngineError, Result};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
+
+/// 0: not yet read from the environment; 1: unfused; 2: fused.
+static FUSED: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the engine takes its fused paths: gradients only where asked for, fused
+/// layers and elementwise chains, one Adam dispatch per optimiser, cached bind groups
+/// and parameter uniforms. On unless `LOGAN_UNFUSED=1`; the unfused path is the engine
+/// as it was before them, kept so that benchmarks can compare both in one process.
+pub fn fused() -> bool {
+    match FUSED.load(Ordering::Relaxed) {
+        0 => {
+            let on = std::env::var("LOGAN_UNFUSED").map_or(true, |v| v.is_empty() || v == "0");
+            FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+            on
+        }
+        v => v == 2,
+    }
+}
+
+/// Chooses the fused or the unfused path from now on (see [`fused`]).
+pub fn set_fused(on: bool) {
+    FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+}
 
 /// How to pick the adapter.
 #[derive(Debug, Clone, Default)]
@@ -22,6 +46,10 @@ pub struct Kernel {
     pub source: &'static str,
     pub entry: &'static str,
 }
+
+/// An empty kernel (`shaders/noop.wgsl`): the fixed cost of a dispatch, for benchmarks.
+#[doc(hidden)]
+pub const NOOP: Kernel = crate::kernel!("noop.wgsl", "noop");
 
 /// Declares a kernel from a file in `shaders/`.
 #[macro_export]
@@ -116,6 +144,7 @@ pub struct Gpu {
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     stats: Mutex<Stats>,
+    by_kernel: Mutex<HashMap<&'static str, u64>>,
 }
 
 static GPU: OnceLock<std::result::Result<Gpu, EngineError>> = OnceLock::new();
@@ -241,11 +270,19 @@ impl Gpu {
             errors,
             lost,
             stats: Mutex::new(Stats::default()),
+            by_kernel: Mutex::new(HashMap::new()),
         })
     }
 
     pub fn stats(&self) -> Stats {
         *self.stats.lock().unwrap()
+    }
+
+    /// Dispatches recorded so far per kernel (`file::entry`), most first.
+    pub fn dispatches_by_kernel(&self) -> Vec<(&'static str, u64)> {
+        let mut v: Vec<_> = self.by_kernel.lock().unwrap().iter().map(|(k, n)| (*k, *n)).collect();
+        v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+        v
     }
 
     pub fn reset_peak(&self) {
@@ -437,6 +474,7 @@ impl Gpu {
         pending.passes += 1;
         pending.last_op = k.name;
         self.stats.lock().unwrap().dispatches += 1;
+        *self.by_kernel.lock().unwrap().entry(k.name).or_default() += 1;
         Ok(())
     }
 

@@ -15,6 +15,6 @@ pub mod optim;
 pub mod tensor;
 
 pub use autograd::grad;
-pub use device::{gpu, init, DeviceOptions};
+pub use device::{fused, gpu, init, set_fused, DeviceOptions};
 pub use error::{EngineError, Result};
 pub use tensor::{no_grad, DType, Tensor};

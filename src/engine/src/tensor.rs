@@ -30,9 +30,15 @@ impl Drop for Storage {
     }
 }
 
-/// The backward rule of an op: given the op's output and the gradient of the loss with
-/// respect to it, the gradients with respect to each input (`None`: not differentiable).
-pub type BackwardFn = Box<dyn Fn(&Tensor, &Tensor) -> Result<Vec<Option<Tensor>>>>;
+/// The backward rule of an op: given the op's output, the gradient of the loss with
+/// respect to it and which inputs need a gradient (`needs[i]`: input `i` lies on a path
+/// to a tensor [`crate::grad`] was asked for), one entry per input: its gradient, or
+/// `None` where it is not needed or not differentiable.
+pub type BackwardFn = Box<dyn Fn(&Tensor, &Tensor, &[bool]) -> Result<Vec<Option<Tensor>>>>;
+
+/// A backward rule that always computes every input's gradient (cheap ones, or ops with
+/// one input); [`Tensor::record`] drops those not needed.
+pub type SimpleBackwardFn = Box<dyn Fn(&Tensor, &Tensor) -> Result<Vec<Option<Tensor>>>>;
 
 pub struct Node {
     pub op: &'static str,
@@ -185,7 +191,12 @@ impl Tensor {
     }
 
     /// Wraps an op's freshly written output, recording the op when any input is tracked.
-    pub fn record(self, op: &'static str, inputs: Vec<Tensor>, backward: BackwardFn) -> Tensor {
+    pub fn record(self, op: &'static str, inputs: Vec<Tensor>, backward: SimpleBackwardFn) -> Tensor {
+        self.record_needs(op, inputs, Box::new(move |y, g, _| backward(y, g)))
+    }
+
+    /// [`Tensor::record`] for a rule that computes only the gradients asked for.
+    pub fn record_needs(self, op: &'static str, inputs: Vec<Tensor>, backward: BackwardFn) -> Tensor {
         if !grad_enabled() || !inputs.iter().any(|t| t.requires_grad()) {
             return self;
         }

@@ -69,14 +69,14 @@ pub fn concat_cols(xs: &[&Tensor]) -> Result<Tensor> {
         off += w;
     }
     let inputs: Vec<Tensor> = xs.iter().map(|t| (*t).clone()).collect();
-    Ok(out.record(
+    Ok(out.record_needs(
         "concat_cols",
         inputs,
-        Box::new(move |_, g| {
+        Box::new(move |_, g, needs| {
             let mut off = 0;
             let mut gs = Vec::new();
-            for w in &widths {
-                gs.push(Some(slice_cols(g, off, *w)?));
+            for (w, need) in widths.iter().zip(needs) {
+                gs.push(need.then(|| slice_cols(g, off, *w)).transpose()?);
                 off += w;
             }
             Ok(gs)

@@ -11,7 +11,8 @@ use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
 use crate::tensor::{DType, Tensor};
 
 const UNARY: Kernel = kernel!("elementwise.wgsl", "unary");
-const BINARY: Kernel = kernel!("elementwise.wgsl", "binary");
+#[doc(hidden)]
+pub const BINARY: Kernel = kernel!("elementwise.wgsl", "binary");
 const DROPOUT: Kernel = kernel!("elementwise.wgsl", "dropout");
 const FILL: Kernel = kernel!("elementwise.wgsl", "fill");
 
@@ -240,26 +241,32 @@ fn binary_op(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, name: &'static str) 
     let out = binary_with(x, y, op, bc, cols)?;
     let (xs, ys) = (x.clone(), y.clone());
     let y_shape = y.shape().to_vec();
-    Ok(out.record(
+    Ok(out.record_needs(
         name,
         vec![x.clone(), y.clone()],
-        Box::new(move |_, g| {
+        Box::new(move |_, g, needs| {
             let (gx, gy) = match op {
-                Binary::Add => (Some(g.clone()), Some(unbroadcast(g, bc, &y_shape)?)),
-                Binary::Sub => (Some(g.clone()), Some(scale(&unbroadcast(g, bc, &y_shape)?, -1.0)?)),
+                Binary::Add => (Some(g.clone()), needs[1].then(|| unbroadcast(g, bc, &y_shape)).transpose()?),
+                Binary::Sub => {
+                    (Some(g.clone()), needs[1].then(|| scale(&unbroadcast(g, bc, &y_shape)?, -1.0)).transpose()?)
+                }
                 Binary::Mul => (
-                    xs.requires_grad().then(|| binary_op(g, &ys, Binary::Mul, bc, "mul")).transpose()?,
-                    ys.requires_grad().then(|| unbroadcast(&mul(g, &xs)?, bc, &y_shape)).transpose()?,
+                    needs[0].then(|| binary_op(g, &ys, Binary::Mul, bc, "mul")).transpose()?,
+                    needs[1].then(|| unbroadcast(&mul(g, &xs)?, bc, &y_shape)).transpose()?,
                 ),
                 Binary::Div => {
                     // d(x/y)/dx = 1/y; d(x/y)/dy = -x/y^2
                     let gx = binary_op(g, &ys, Binary::Div, bc, "div")?;
-                    let gy = unbroadcast(
-                        &scale(&mul(&gx, &binary_op(&xs, &ys, Binary::Div, bc, "div")?)?, -1.0)?,
-                        bc,
-                        &y_shape,
-                    )?;
-                    (Some(gx), Some(gy))
+                    let gy = needs[1]
+                        .then(|| {
+                            unbroadcast(
+                                &scale(&mul(&gx, &binary_op(&xs, &ys, Binary::Div, bc, "div")?)?, -1.0)?,
+                                bc,
+                                &y_shape,
+                            )
+                        })
+                        .transpose()?;
+                    (needs[0].then_some(gx), gy)
                 }
             };
             Ok(vec![gx, gy])

@@ -269,19 +269,19 @@ fn dispatch_tiled(g: &Gpu, p: &Product, t: Tile) -> Result<()> {
 pub fn matmul(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<Tensor> {
     let out = matmul_raw(a, b, None, ta, tb, false)?;
     let (a_, b_) = (a.clone(), b.clone());
-    Ok(out.record(
+    Ok(out.record_needs(
         "matmul",
         vec![a.clone(), b.clone()],
-        Box::new(move |_, g| {
+        Box::new(move |_, g, needs| {
             // C = A B: dA = G B^T, dB = A^T G; with transposes the roles swap.
-            let ga = if !a_.requires_grad() {
+            let ga = if !needs[0] {
                 None
             } else if ta {
                 Some(matmul(&b_, g, tb, true)?)
             } else {
                 Some(matmul(g, &b_, false, !tb)?)
             };
-            let gb = if !b_.requires_grad() {
+            let gb = if !needs[1] {
                 None
             } else if tb {
                 Some(matmul(g, &a_, true, ta)?)
@@ -297,17 +297,17 @@ pub fn matmul(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<Tensor> {
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> {
     let out = matmul_raw(x, w, Some(b), false, false, relu)?;
     let (x_, w_) = (x.clone(), w.clone());
-    Ok(out.record(
+    Ok(out.record_needs(
         "linear",
         vec![x.clone(), w.clone(), b.clone()],
-        Box::new(move |y, g| {
+        Box::new(move |y, g, needs| {
             // Through the ReLU the gradient passes where the output is positive; the mask
             // is constant, so this rule is itself differentiable in g, x and w.
             let g = if relu { mul(g, &unary_raw(y, Unary::Step, 0.0, 0.0)?)? } else { g.clone() };
-            let gx = if x_.requires_grad() { Some(matmul(&g, &w_, false, true)?) } else { None };
-            let gw = matmul(&x_, &g, true, false)?;
-            let gb = sum_rows(&g)?;
-            Ok(vec![gx, Some(gw), Some(gb)])
+            let gx = needs[0].then(|| matmul(&g, &w_, false, true)).transpose()?;
+            let gw = needs[1].then(|| matmul(&x_, &g, true, false)).transpose()?;
+            let gb = needs[2].then(|| sum_rows(&g)).transpose()?;
+            Ok(vec![gx, gw, gb])
         }),
     ))
 }
