@@ -4,7 +4,9 @@
 //!
 //! - engine: `Gpu::dispatch` N times in a row, timed on the host (parameter upload,
 //!   bind group, validation and encoding), then the submit and the wait (device
-//!   execution); per dispatch.
+//!   execution); per dispatch. Fused path: the parameter slot and the bind group are
+//!   found in the engine's caches (a training step repeats its dispatches); unfused
+//!   path: both made for every dispatch.
 //! - raw wgpu, each stage timed alone over N dispatches: bind-group creation; encoding
 //!   (set_pipeline, set_bind_group, dispatch_workgroups in one pass); ending the pass and
 //!   finishing the encoder (where wgpu validates the pass and records its commands);
@@ -155,15 +157,22 @@ fn case_rows(g: &Gpu, label: &str, c: &Case, n: usize, reps: usize) -> Result<Ve
     // Warm-up: pipelines, pool, first binds.
     engine(g, c, 16)?;
     raw(g, c, 16)?;
-    let (mut eh, mut ed) = (Vec::new(), Vec::new());
+    let (mut eh, mut ed, mut uh, mut ud) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut splits = Vec::new();
     for _ in 0..reps {
         let (h, d) = engine(g, c, n)?;
         eh.push(h);
         ed.push(d);
+        logan_engine::set_fused(false);
+        let r = engine(g, c, n);
+        logan_engine::set_fused(true);
+        let (h, d) = r?;
+        uh.push(h);
+        ud.push(d);
         splits.push(raw(g, c, n)?);
     }
     let (h, d) = (median(eh), median(ed));
+    let (hu, du) = (median(uh), median(ud));
     let s = Split {
         bind: median(splits.iter().map(|s| s.bind).collect()),
         encode: median(splits.iter().map(|s| s.encode).collect()),
@@ -172,10 +181,16 @@ fn case_rows(g: &Gpu, label: &str, c: &Case, n: usize, reps: usize) -> Result<Ve
     };
     let raw_total = s.bind + s.encode + s.finish + s.device;
     Ok(vec![
-        Row::new(format!("{label}: engine dispatch"), (h + d) * 1e3, None).note(format!(
-            "per dispatch of {n} in one pass: host {} (params, bind group, encoding), device {} (submit + run)",
+        Row::new(format!("{label}: engine dispatch, cached"), (h + d) * 1e3, None).note(format!(
+            "per dispatch of {n} in one pass: host {} (cached params and bind group, encoding), device {} \
+             (submit + run)",
             us(h),
             us(d)
+        )),
+        Row::new(format!("{label}: engine dispatch, unfused"), (hu + du) * 1e3, None).note(format!(
+            "per dispatch: host {} (params written, bind group made, encoding), device {}",
+            us(hu),
+            us(du)
         )),
         Row::new(format!("{label}: raw wgpu, split"), raw_total * 1e3, None).note(format!(
             "bind group {}, encode {}, end pass + finish {}, submit + run {}",

@@ -3,7 +3,8 @@
 //! and one update of both translators (adversarial, feature-preservation and cycle
 //! terms), at batch 128 and code width 256 (`TranslatorConfig::default()`), on random
 //! codes. Wall time per iteration (synced at its end), dispatches per iteration, and the
-//! projection of 600 epochs on 5,000 shapes a domain.
+//! projection of 600 epochs on 5,000 shapes a domain, for the fused path and the unfused
+//! one (`set_fused(false)`) on twin models, iterations alternating in one process.
 
 use crate::row::Row;
 use logan_engine::optim::{Adam, AdamConfig};
@@ -62,8 +63,58 @@ pub fn print_kernels(what: &str, before: &[(&'static str, u64)], after: &[(&'sta
     eprintln!("{what}: dispatches by kernel: {}", top.join(", "));
 }
 
-fn run_inner(quick: bool) -> Result<Row> {
+/// One path's measurements: dispatches and submits of one iteration, peak memory, times.
+struct Measured {
+    dispatches: u64,
+    submits: u64,
+    bind_groups: u64,
+    peak: u64,
+    times: Vec<f64>,
+}
+
+impl Measured {
+    fn best(&self) -> f64 {
+        self.times.iter().cloned().fold(f64::INFINITY, f64::min)
+    }
+    fn median(&self) -> f64 {
+        let mut t = self.times.clone();
+        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        t[t.len() / 2]
+    }
+}
+
+/// Warms a path up and counts one iteration's dispatches.
+fn count(b: &mut Bench, fused: bool, seed: u32) -> Result<Measured> {
     let g = gpu()?;
+    logan_engine::set_fused(fused);
+    b.iteration(seed)?;
+    g.sync()?;
+    g.reset_peak();
+    let (s0, k0) = (g.stats(), g.dispatches_by_kernel());
+    b.iteration(seed + 1)?;
+    g.sync()?;
+    let s1 = g.stats();
+    print_kernels(if fused { "translator, fused" } else { "translator, unfused" }, &k0, &g.dispatches_by_kernel());
+    Ok(Measured {
+        dispatches: s1.dispatches - s0.dispatches,
+        submits: s1.submits - s0.submits,
+        bind_groups: s1.bind_groups - s0.bind_groups,
+        peak: s1.bytes_peak,
+        times: Vec::new(),
+    })
+}
+
+fn timed(b: &mut Bench, fused: bool, seed: u32) -> Result<f64> {
+    let g = gpu()?;
+    logan_engine::set_fused(fused);
+    g.sync()?;
+    let t = Instant::now();
+    b.iteration(seed)?;
+    g.sync()?;
+    Ok(t.elapsed().as_secs_f64())
+}
+
+fn run_inner(quick: bool) -> Result<Vec<Row>> {
     let mut cfg = TranslatorConfig::default();
     if quick {
         cfg.batch = 16;
@@ -71,55 +122,55 @@ fn run_inner(quick: bool) -> Result<Row> {
         cfg.translator_hidden = vec![64; 4];
         cfg.critic_hidden = vec![64; 3];
     }
-    let mut b = Bench::new(cfg.clone(), if quick { 256 } else { PROJ_SHAPES })?;
-    b.iteration(1)?;
-    g.sync()?;
-    g.reset_peak();
-    let s0 = g.stats();
-    let k0 = g.dispatches_by_kernel();
-    b.iteration(2)?;
-    g.sync()?;
-    let s1 = g.stats();
-    print_kernels("translator iteration", &k0, &g.dispatches_by_kernel());
+    let codes = if quick { 256 } else { PROJ_SHAPES };
+    // The two paths train twin models from the same seed, iterations alternating, so
+    // that both see the same machine load.
+    let mut fused_b = Bench::new(cfg.clone(), codes)?;
+    let mut unfused_b = Bench::new(cfg.clone(), codes)?;
+    let mut fused = count(&mut fused_b, true, 1)?;
+    let mut unfused = count(&mut unfused_b, false, 1)?;
     let reps = if quick { 2 } else { 5 };
-    let mut times = Vec::new();
     for r in 0..reps {
-        let t = Instant::now();
-        b.iteration(3 + r as u32)?;
-        g.sync()?;
-        times.push(t.elapsed().as_secs_f64());
+        let seed = 3 + r as u32;
+        unfused.times.push(timed(&mut unfused_b, false, seed)?);
+        fused.times.push(timed(&mut fused_b, true, seed)?);
     }
-    times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let (best, median) = (times[0], times[times.len() / 2]);
+    logan_engine::set_fused(true);
     let iters = cfg.iterations_per_epoch(PROJ_SHAPES, PROJ_SHAPES);
-    let proj = best * (iters * cfg.epochs) as f64;
+    let name =
+        format!("iteration B={} d={} ({} critic steps + 1 translator step)", cfg.batch, cfg.code_dim, cfg.critic_steps);
+    let row = |label: &str, m: &Measured, extra: String| {
+        let proj = m.best() * (iters * cfg.epochs) as f64;
+        Row::new(format!("{name}, {label}"), m.best() * 1e3, None).note(format!(
+            "best of {reps} (median {:.1} ms); {} dispatches/iter ({} submits, {} bind groups made), peak {:.1} MiB; \
+             {} ep x {iters} iter (floor(floor({PROJ_SHAPES}/{})/2)) -> {:.2} h{extra}",
+            m.median() * 1e3,
+            m.dispatches,
+            m.submits,
+            m.bind_groups,
+            m.peak as f64 / (1024.0 * 1024.0),
+            cfg.epochs,
+            cfg.batch,
+            proj / 3600.0
+        ))
+    };
+    let speedup = unfused.best() / fused.best();
     eprintln!(
-        "translator: {:.1} ms/iteration; {} epochs x {iters} iterations on {PROJ_SHAPES} shapes -> {:.2} h",
-        best * 1e3,
-        cfg.epochs,
-        proj / 3600.0
+        "translator: fused {:.1} ms/iteration, unfused {:.1} ms ({speedup:.2}x), dispatches {} vs {}",
+        fused.best() * 1e3,
+        unfused.best() * 1e3,
+        fused.dispatches,
+        unfused.dispatches
     );
-    Ok(Row::new(
-        format!("iteration B={} d={} ({} critic steps + 1 translator step)", cfg.batch, cfg.code_dim, cfg.critic_steps),
-        best * 1e3,
-        None,
-    )
-    .note(format!(
-        "best of {reps} (median {:.1} ms); {} dispatches/iter ({} submits), peak {:.1} MiB; {} ep x {iters} iter \
-         (floor(floor({PROJ_SHAPES}/{})/2)) -> {:.2} h",
-        median * 1e3,
-        s1.dispatches - s0.dispatches,
-        s1.submits - s0.submits,
-        s1.bytes_peak as f64 / (1024.0 * 1024.0),
-        cfg.epochs,
-        cfg.batch,
-        proj / 3600.0
-    )))
+    Ok(vec![
+        row("fused", &fused, format!("; {speedup:.2}x the unfused path in the same run")),
+        row("unfused", &unfused, String::new()),
+    ])
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
     match run_inner(quick) {
-        Ok(r) => vec![r],
+        Ok(r) => r,
         Err(e) => {
             let _ = gpu().map(|g| g.sync());
             vec![Row::new("iteration", f64::NAN, None).note(format!("failed: {e}"))]

@@ -94,7 +94,35 @@ struct Pending {
     passes: usize,
     param_slot: u64,
     last_op: &'static str,
+    reuse: Reuse,
 }
+
+/// What the fused path keeps between dispatches: a training step records the same
+/// dispatches with the same parameters on the same pooled buffers every time, so their
+/// parameter uniforms and bind groups are made once and found again (ratchet's pools).
+#[derive(Default)]
+struct Reuse {
+    /// Parameter words -> (page, offset) of a uniform slot holding them, written once.
+    slots: HashMap<Vec<u32>, (usize, u64)>,
+    pages: Vec<wgpu::Buffer>,
+    next_slot: u64,
+    binds: HashMap<BindKey, wgpu::BindGroup>,
+}
+
+/// A bind group's identity: the pipeline, the parameter slot, and (binding, buffer).
+#[derive(PartialEq, Eq, Hash)]
+struct BindKey {
+    pipeline: usize,
+    slot: (usize, u64),
+    buffers: Vec<(u32, wgpu::Buffer)>,
+}
+
+/// Parameter slots per uniform page, and pages before the slots are recycled (dropout
+/// seeds and Adam's bias corrections change every step, so new contents keep coming).
+const SLOTS_PER_PAGE: u64 = 4096;
+const MAX_PAGES: usize = 4;
+/// Cached bind groups before the cache starts over (each holds its buffers alive).
+const MAX_BINDS: usize = 65536;
 
 impl Pending {
     /// The encoder with no pass open, for copies and clears.
@@ -127,6 +155,8 @@ pub struct Stats {
     pub bytes_peak: u64,
     pub dispatches: u64,
     pub submits: u64,
+    /// Bind groups created (on the fused path, cache misses only).
+    pub bind_groups: u64,
 }
 
 pub struct Gpu {
@@ -137,7 +167,11 @@ pub struct Gpu {
     pub features: wgpu::Features,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     modules: Mutex<HashMap<String, Arc<wgpu::ShaderModule>>>,
-    pool: Mutex<HashMap<(u64, bool), Vec<wgpu::Buffer>>>,
+    /// Free buffers by (size, readback). Ordered sets, and `alloc` takes the first: the
+    /// buffers a step gets then depend only on which are free, not on the order earlier
+    /// steps released them, so a repeated step binds the same buffers and finds its
+    /// cached bind groups.
+    pool: Mutex<HashMap<(u64, bool), std::collections::BTreeSet<wgpu::Buffer>>>,
     pending: Mutex<Pending>,
     params: wgpu::Buffer,
     uniform_staging: Option<wgpu::Buffer>,
@@ -264,7 +298,14 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             modules: Mutex::new(HashMap::new()),
             pool: Mutex::new(HashMap::new()),
-            pending: Mutex::new(Pending { pass: None, encoder: None, passes: 0, param_slot: 0, last_op: "" }),
+            pending: Mutex::new(Pending {
+                pass: None,
+                encoder: None,
+                passes: 0,
+                param_slot: 0,
+                last_op: "",
+                reuse: Reuse::default(),
+            }),
             params,
             uniform_staging,
             errors,
@@ -322,7 +363,7 @@ impl Gpu {
         if !readback && bytes > self.max_binding() {
             return Err(EngineError::TooLarge { tensor: name.into(), bytes, limit: self.max_binding() });
         }
-        if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop()) {
+        if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop_first()) {
             self.account(size as i64, false);
             return Ok(b);
         }
@@ -362,7 +403,7 @@ impl Gpu {
     pub(crate) fn release(&self, buf: wgpu::Buffer, readback: bool) {
         let size = buf.size();
         self.account(-(size as i64), false);
-        self.pool.lock().unwrap().entry((size, readback)).or_default().push(buf);
+        self.pool.lock().unwrap().entry((size, readback)).or_default().insert(buf);
     }
 
     fn pipeline(&self, k: &Kernel, constants: &[(&str, f64)]) -> Arc<wgpu::ComputePipeline> {
@@ -442,28 +483,16 @@ impl Gpu {
         if pending.param_slot >= PARAM_RING_SLOTS || pending.passes >= MAX_PENDING_PASSES {
             self.submit_locked(&mut pending);
         }
-        let offset = pending.param_slot * PARAM_SLOT;
-        pending.param_slot += 1;
-        let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
-        bytes[..params.len()].copy_from_slice(params);
-        self.queue.write_buffer(&self.params, offset, bytemuck::cast_slice(&bytes));
-        let layout = pipeline.get_bind_group_layout(0);
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                buffer: &self.params,
-                offset,
-                size: wgpu::BufferSize::new(PARAM_SLOT),
-            }),
-        }];
-        for (binding, b) in buffers {
-            entries.push(wgpu::BindGroupEntry { binding: *binding, resource: b.as_entire_binding() });
-        }
-        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(k.name),
-            layout: &layout,
-            entries: &entries,
-        });
+        let bind = if fused() {
+            self.cached_bind_group(&mut pending, k, &pipeline, params, buffers)
+        } else {
+            let offset = pending.param_slot * PARAM_SLOT;
+            pending.param_slot += 1;
+            let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
+            bytes[..params.len()].copy_from_slice(params);
+            self.queue.write_buffer(&self.params, offset, bytemuck::cast_slice(&bytes));
+            self.create_bind_group(k, &pipeline, (&self.params, offset), buffers)
+        };
         if let Some((src, dst, bytes)) = copy {
             pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
         }
@@ -476,6 +505,89 @@ impl Gpu {
         self.stats.lock().unwrap().dispatches += 1;
         *self.by_kernel.lock().unwrap().entry(k.name).or_default() += 1;
         Ok(())
+    }
+
+    fn create_bind_group(
+        &self,
+        k: &Kernel,
+        pipeline: &wgpu::ComputePipeline,
+        (params, offset): (&wgpu::Buffer, u64),
+        buffers: &[(u32, &wgpu::Buffer)],
+    ) -> wgpu::BindGroup {
+        let layout = pipeline.get_bind_group_layout(0);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: params,
+                offset,
+                size: wgpu::BufferSize::new(PARAM_SLOT),
+            }),
+        }];
+        for (binding, b) in buffers {
+            entries.push(wgpu::BindGroupEntry { binding: *binding, resource: b.as_entire_binding() });
+        }
+        self.stats.lock().unwrap().bind_groups += 1;
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(k.name),
+            layout: &layout,
+            entries: &entries,
+        })
+    }
+
+    /// The bind group of a dispatch on the fused path: its parameters in a uniform slot
+    /// found by content (written once), the group found by (pipeline, slot, buffers).
+    fn cached_bind_group(
+        &self,
+        pending: &mut Pending,
+        k: &Kernel,
+        pipeline: &Arc<wgpu::ComputePipeline>,
+        params: &[u32],
+        buffers: &[(u32, &wgpu::Buffer)],
+    ) -> wgpu::BindGroup {
+        let slot = match pending.reuse.slots.get(params) {
+            Some(s) => *s,
+            None => {
+                if pending.reuse.next_slot >= SLOTS_PER_PAGE * MAX_PAGES as u64 {
+                    // Slots are about to be rewritten: what was recorded reading them
+                    // goes first (a write lands before the next submit's commands).
+                    self.submit_locked(pending);
+                    pending.reuse.slots.clear();
+                    pending.reuse.next_slot = 0;
+                }
+                let (page, offset) = (
+                    (pending.reuse.next_slot / SLOTS_PER_PAGE) as usize,
+                    pending.reuse.next_slot % SLOTS_PER_PAGE * PARAM_SLOT,
+                );
+                pending.reuse.next_slot += 1;
+                if page == pending.reuse.pages.len() {
+                    pending.reuse.pages.push(self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("param-slots"),
+                        size: PARAM_SLOT * SLOTS_PER_PAGE,
+                        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    }));
+                }
+                let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
+                bytes[..params.len()].copy_from_slice(params);
+                self.queue.write_buffer(&pending.reuse.pages[page], offset, bytemuck::cast_slice(&bytes));
+                pending.reuse.slots.insert(params.to_vec(), (page, offset));
+                (page, offset)
+            }
+        };
+        let key = BindKey {
+            pipeline: Arc::as_ptr(pipeline) as usize,
+            slot,
+            buffers: buffers.iter().map(|(b, buf)| (*b, (*buf).clone())).collect(),
+        };
+        if let Some(b) = pending.reuse.binds.get(&key) {
+            return b.clone();
+        }
+        if pending.reuse.binds.len() >= MAX_BINDS {
+            pending.reuse.binds.clear();
+        }
+        let bind = self.create_bind_group(k, pipeline, (&pending.reuse.pages[slot.0], slot.1), buffers);
+        pending.reuse.binds.insert(key, bind.clone());
+        bind
     }
 
     /// Records a zero fill of a buffer.
