@@ -77,9 +77,7 @@ impl Model {
     /// One step exactly as `stage_ae::train_autoencoder` records it.
     fn step(&mut self, x: &Tensor) -> Result<()> {
         let out = self.ae.loss(x, &self.emd)?;
-        let refs: Vec<&Tensor> = self.params.iter().collect();
-        let grads = grad(&out.loss, &refs, false)?;
-        self.adam.step(&grads)
+        self.adam.minimise(&out.loss)
     }
 
     /// The same step with a sync after each phase; seconds per phase (see [`PHASES`]).

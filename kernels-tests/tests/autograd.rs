@@ -1,14 +1,20 @@
 //! `grad` computes only what is asked for: ops off every path from a wanted tensor to the
 //! loss are not differentiated, and a rule's unneeded outputs are not computed (counted
-//! in dispatches, which is why the counting checks share one test: the device's
-//! counters are global and tests of one binary run in parallel). The gradients asked for
-//! are bitwise the same as those of a walk that differentiates everything (the unfused
-//! path, `set_fused(false)`). And a backward rule that returns the wrong number of
-//! gradients is an error naming the op.
+//! in dispatches). The gradients asked for are bitwise the same as those of a walk that
+//! differentiates everything (the unfused path, `set_fused(false)`). And a backward rule that returns the wrong number of
+//! gradients is an error naming the op. The tests take turns (`serial`): the device's
+//! dispatch counter is global.
 
 use kernels_tests::*;
 use logan_engine::nn::BatchNorm;
 use logan_engine::{gpu, grad, ops, set_fused, Tensor};
+
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    device();
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Dispatches recorded by `f`.
 fn dispatches<R>(f: impl FnOnce() -> R) -> (R, u64) {
@@ -23,7 +29,7 @@ fn values(ts: &[Tensor]) -> Vec<Vec<f32>> {
 
 #[test]
 fn grad_differentiates_only_what_reaches_the_wanted_tensors() {
-    device();
+    let _s = serial();
     // A critic-like graph: linear -> batch norm -> relu -> linear -> sum.
     let (b, i, h) = (6, 4, 8);
     let x = Tensor::param(&randn(b * i, 1), &[b, i]).unwrap();
@@ -92,8 +98,31 @@ fn grad_differentiates_only_what_reaches_the_wanted_tensors() {
 }
 
 #[test]
+fn grad_parts_lists_one_contribution_per_use() {
+    let _s = serial();
+    // w is used three times (two products and a sum), b once, c never.
+    let x = Tensor::from_f32(&randn(12, 10), &[3, 4]).unwrap();
+    let w = Tensor::param(&randn(8, 11), &[4, 2]).unwrap();
+    let b = Tensor::param(&randn(2, 12), &[2]).unwrap();
+    let c = Tensor::param(&[1.0], &[1]).unwrap();
+    let h = ops::linear(&x, &w, &b, false).unwrap();
+    let loss = ops::add(&ops::sum_all(&ops::matmul(&h, &w, false, true).unwrap()).unwrap(), &ops::sum_all(&w).unwrap())
+        .unwrap();
+    let parts = logan_engine::autograd::grad_parts(&loss, &[&w, &b, &c]).unwrap();
+    assert_eq!(parts.iter().map(|p| p.len()).collect::<Vec<_>>(), vec![3, 1, 0]);
+    let summed = grad(&loss, &[&w, &b], false).unwrap();
+    // In order, the f32 sum of the parts is grad's (it adds them as they arrive).
+    let mut acc = parts[0][0].to_vec_f32().unwrap();
+    for p in &parts[0][1..] {
+        acc.iter_mut().zip(p.to_vec_f32().unwrap()).for_each(|(a, v)| *a += v);
+    }
+    assert_eq!(acc, summed[0].to_vec_f32().unwrap(), "w: parts summed in order");
+    assert_eq!(parts[1][0].to_vec_f32().unwrap(), summed[1].to_vec_f32().unwrap(), "b");
+}
+
+#[test]
 fn a_rule_returning_the_wrong_number_of_gradients_is_an_error() {
-    device();
+    let _s = serial();
     let x = Tensor::param(&[1.0, 2.0], &[2]).unwrap();
     let y = ops::scale(&x, 2.0).unwrap().detach().record("short_rule", vec![x.clone()], Box::new(|_, _| Ok(vec![])));
     let loss = ops::sum_all(&y).unwrap();

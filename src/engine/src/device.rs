@@ -596,10 +596,22 @@ impl Gpu {
         pending.encoder(&self.device).clear_buffer(buf, 0, None);
     }
 
-    /// Records a buffer-to-buffer copy.
-    pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
+    /// Records a copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`.
+    pub(crate) fn copy_at(&self, src: &wgpu::Buffer, src_offset: u64, dst: &wgpu::Buffer, dst_offset: u64, bytes: u64) {
+        if bytes == 0 {
+            return;
+        }
         let mut pending = self.pending.lock().unwrap();
-        pending.encoder(&self.device).copy_buffer_to_buffer(src, 0, dst, 0, bytes);
+        pending.encoder(&self.device).copy_buffer_to_buffer(src, src_offset, dst, dst_offset, bytes);
+    }
+
+    /// Records a zero fill of `bytes` of a buffer from `offset`.
+    pub(crate) fn clear_range(&self, buf: &wgpu::Buffer, offset: u64, bytes: u64) {
+        if bytes == 0 {
+            return;
+        }
+        let mut pending = self.pending.lock().unwrap();
+        pending.encoder(&self.device).clear_buffer(buf, offset, Some(bytes));
     }
 
     fn submit_locked(&self, pending: &mut Pending) {
@@ -627,21 +639,26 @@ impl Gpu {
 
     /// Writes host data into a buffer, ordered after all work recorded so far.
     pub(crate) fn upload(&self, buf: &wgpu::Buffer, data: &[u8]) {
+        self.upload_at(buf, 0, data);
+    }
+
+    /// [`Gpu::upload`] from byte `offset` of the buffer.
+    pub(crate) fn upload_at(&self, buf: &wgpu::Buffer, offset: u64, data: &[u8]) {
         // write_buffer lands before the *next* submit's commands, so recorded work that
         // still reads this (pooled) buffer's old contents must be submitted first.
         self.flush();
         if !data.is_empty() {
-            self.queue.write_buffer(buf, 0, data);
+            self.queue.write_buffer(buf, offset, data);
         }
     }
 
-    /// Copies a buffer's first `bytes` back to the host (submits and waits).
-    pub(crate) fn download(&self, buf: &wgpu::Buffer, bytes: u64, name: &str) -> Result<Vec<u8>> {
+    /// Copies `bytes` of a buffer from byte `offset` back to the host (submits and waits).
+    pub(crate) fn download_at(&self, buf: &wgpu::Buffer, offset: u64, bytes: u64, name: &str) -> Result<Vec<u8>> {
         if bytes == 0 {
             return Ok(Vec::new());
         }
         let staging = self.alloc(bytes, name, true)?;
-        self.copy(buf, &staging, bytes.div_ceil(4) * 4);
+        self.copy_at(buf, offset, &staging, 0, bytes.div_ceil(4) * 4);
         self.flush();
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, 0..bytes.div_ceil(4) * 4, move |r| {

@@ -154,6 +154,12 @@ pub fn copy_into(src: &Tensor, dst: &Tensor) -> Result<()> {
     if src.numel() != dst.numel() {
         return crate::error::shape_err("copy_into", format!("{:?} into {:?}", src.shape(), dst.shape()));
     }
-    crate::device::gpu()?.copy(src.buffer(), dst.buffer(), src.numel() as u64 * 4);
+    crate::device::gpu()?.copy_at(
+        src.storage_buffer(),
+        src.byte_offset(),
+        dst.storage_buffer(),
+        dst.byte_offset(),
+        src.numel() as u64 * 4,
+    );
     Ok(())
 }

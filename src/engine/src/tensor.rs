@@ -53,6 +53,9 @@ pub struct Inner {
     storage: Rc<Storage>,
     node: Option<Node>,
     param: bool,
+    /// Byte offset into the storage of a view ([`Tensor::view`]); `None` for a tensor
+    /// that owns its buffer from byte 0.
+    view: Option<u64>,
 }
 
 /// A handle to a device tensor; cloning is cheap and shares the buffer.
@@ -93,7 +96,39 @@ impl Tensor {
     }
 
     fn wrap(shape: Vec<usize>, dtype: DType, storage: Rc<Storage>, node: Option<Node>, param: bool) -> Tensor {
-        Tensor(Rc::new(Inner { id: NEXT_ID.fetch_add(1, Ordering::Relaxed), shape, dtype, storage, node, param }))
+        Tensor::wrap_view(shape, dtype, storage, node, param, None)
+    }
+
+    fn wrap_view(
+        shape: Vec<usize>,
+        dtype: DType,
+        storage: Rc<Storage>,
+        node: Option<Node>,
+        param: bool,
+        view: Option<u64>,
+    ) -> Tensor {
+        Tensor(Rc::new(Inner { id: NEXT_ID.fetch_add(1, Ordering::Relaxed), shape, dtype, storage, node, param, view }))
+    }
+
+    /// `shape` over `self`'s buffer from element `offset`: a window into an arena (Adam's
+    /// moments), read and written from the host and by copies only. Kernels bind whole
+    /// buffers, so [`Tensor::buffer`] refuses a view.
+    pub(crate) fn view(&self, offset: usize, shape: &[usize]) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        if self.0.view.is_some() || offset + n > self.numel() {
+            return Err(EngineError::Shape {
+                op: "view".into(),
+                msg: format!("{shape:?} at {offset} of {:?}", self.shape()),
+            });
+        }
+        Ok(Tensor::wrap_view(
+            shape.to_vec(),
+            self.0.dtype,
+            self.0.storage.clone(),
+            None,
+            false,
+            Some(offset as u64 * 4),
+        ))
     }
 
     pub fn zeros(shape: &[usize]) -> Result<Tensor> {
@@ -124,24 +159,24 @@ impl Tensor {
 
     /// A trainable leaf over the same data (the point at which a gradient is wanted).
     pub fn leaf(&self) -> Tensor {
-        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, true)
+        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, true, self.0.view)
     }
 
     /// Overwrites the contents in place (checkpoint loading, data batches).
     pub fn write_f32(&self, data: &[f32]) -> Result<()> {
         check_len("write_f32", data.len(), &self.0.shape)?;
-        gpu()?.upload(self.buffer(), bytemuck::cast_slice(data));
+        gpu()?.upload_at(self.storage_buffer(), self.byte_offset(), bytemuck::cast_slice(data));
         Ok(())
     }
 
     pub fn to_vec_f32(&self) -> Result<Vec<f32>> {
-        let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
+        let bytes = gpu()?.download_at(self.storage_buffer(), self.byte_offset(), self.numel() as u64 * 4, "tensor")?;
         // Not cast_slice: a Vec<u8> is only 1-aligned (an empty one always misaligned).
         Ok(bytes.chunks_exact(4).map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
     pub fn to_vec_u32(&self) -> Result<Vec<u32>> {
-        let bytes = gpu()?.download(self.buffer(), self.numel() as u64 * 4, "tensor")?;
+        let bytes = gpu()?.download_at(self.storage_buffer(), self.byte_offset(), self.numel() as u64 * 4, "tensor")?;
         Ok(bytes.chunks_exact(4).map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 
@@ -171,8 +206,17 @@ impl Tensor {
     pub fn dtype(&self) -> DType {
         self.0.dtype
     }
+    /// The buffer a kernel binds. Not for views (an internal misuse, so a panic).
     pub fn buffer(&self) -> &wgpu::Buffer {
+        assert!(self.0.view.is_none(), "a view ({:?}) bound by a kernel: views are for copies only", self.shape());
+        self.storage_buffer()
+    }
+    /// The buffer holding the data, from [`Tensor::byte_offset`].
+    pub(crate) fn storage_buffer(&self) -> &wgpu::Buffer {
         self.0.storage.buf.as_ref().expect("storage present until drop")
+    }
+    pub(crate) fn byte_offset(&self) -> u64 {
+        self.0.view.unwrap_or(0)
     }
     pub fn node(&self) -> Option<&Node> {
         self.0.node.as_ref()
@@ -187,7 +231,7 @@ impl Tensor {
 
     /// The same data, cut off from the tape.
     pub fn detach(&self) -> Tensor {
-        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, false)
+        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, false, self.0.view)
     }
 
     /// Wraps an op's freshly written output, recording the op when any input is tracked.
@@ -201,7 +245,7 @@ impl Tensor {
             return self;
         }
         let node = Node { op, inputs, backward };
-        Tensor::wrap(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), Some(node), false)
+        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), Some(node), false, self.0.view)
     }
 
     /// The same data viewed with another shape of equal size.
@@ -214,7 +258,7 @@ impl Tensor {
             });
         }
         let old = self.shape().to_vec();
-        let view = Tensor::wrap(shape.to_vec(), self.0.dtype, self.0.storage.clone(), None, false);
+        let view = Tensor::wrap_view(shape.to_vec(), self.0.dtype, self.0.storage.clone(), None, false, self.0.view);
         Ok(view.record("reshape", vec![self.clone()], Box::new(move |_, g| Ok(vec![Some(g.reshape(&old)?)]))))
     }
 }

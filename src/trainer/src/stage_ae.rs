@@ -8,7 +8,7 @@ use crate::model::autoencoder::Autoencoder;
 use crate::run::{self, JsonLog, AE_CKPT};
 use logan_engine::ops::emd::AuctionParams;
 use logan_engine::optim::{Adam, AdamConfig};
-use logan_engine::{grad, Tensor};
+use logan_engine::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde_json::json;
@@ -175,7 +175,6 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
     let batch = opts.train.batch.min(set.clouds.len());
     let steps = set.clouds.len() / batch;
     let emd = emd_params(&opts.train);
-    let params: Vec<Tensor> = ae.params().into_iter().map(|p| p.tensor).collect();
     let n = opts.model.points;
     eprintln!(
         "training autoencoder on {} shapes ({} points), batch {batch}, {steps} steps/epoch, epochs {start}..{} on {}",
@@ -212,9 +211,7 @@ pub fn train_ae(opts: &AeOptions) -> Result<Vec<f32>> {
                 let data = rx.recv().map_err(|_| Error::new("data loader stopped"))?;
                 let x = Tensor::from_f32(&data, &[batch, n, 3])?;
                 let out = ae.loss(&x, &emd)?;
-                let refs: Vec<&Tensor> = params.iter().collect();
-                let grads = grad(&out.loss, &refs, false)?;
-                adam.step(&grads)?;
+                adam.minimise(&out.loss)?;
                 let l = out.loss.detach();
                 total = Some(match total.take() {
                     Some(t) => logan_engine::ops::add(&t, &l)?,

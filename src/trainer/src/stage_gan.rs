@@ -9,7 +9,7 @@ use crate::run::{self, JsonLog, GAN_CKPT};
 use crate::stage_encode::load_codes;
 use logan_engine::nn::Param;
 use logan_engine::optim::{Adam, AdamConfig};
-use logan_engine::{grad, ops, Tensor};
+use logan_engine::{ops, Tensor};
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 use std::path::Path;
@@ -117,10 +117,6 @@ pub struct IterationLosses {
     pub translator: Tensor,
 }
 
-fn tensors(adam: &Adam) -> Vec<&Tensor> {
-    adam.params.iter().map(|p| &p.tensor).collect()
-}
-
 /// One training iteration: `critic_steps` updates of both critics on fresh batches, then
 /// one update of both translators (adversarial + feature preservation + cycle).
 #[allow(clippy::too_many_arguments)]
@@ -145,8 +141,8 @@ pub fn iteration(
         let alpha_a: Vec<f32> = (0..batch).map(|_| rng.random::<f32>()).collect();
         let (lb, wb) = critic_loss(&gan.f_b, &rb, &fake_b, &alpha_b, cfg.lambda2, s + 2)?;
         let (la, wa) = critic_loss(&gan.f_a, &ra, &fake_a, &alpha_a, cfg.lambda2, s + 5)?;
-        opt.fb.step(&grad(&lb, &tensors(&opt.fb), false)?)?;
-        opt.fa.step(&grad(&la, &tensors(&opt.fa), false)?)?;
+        opt.fb.minimise(&lb)?;
+        opt.fa.minimise(&la)?;
         last = Some((la, lb, wa, wb));
     }
     let (ra, rb) = (sample(xa, d, batch, rng)?, sample(xb, d, batch, rng)?);
@@ -170,7 +166,7 @@ pub fn iteration(
         let cy = ops::add(&cycle(&gan.t_ab, &gan.t_ba, &ra, s + 6)?, &cycle(&gan.t_ba, &gan.t_ab, &rb, s + 8)?)?;
         total = ops::add(&total, &ops::scale(&cy, cfg.beta)?)?;
     }
-    opt.t.step(&grad(&total, &tensors(&opt.t), false)?)?;
+    opt.t.minimise(&total)?;
     let (critic, wasserstein) = match last {
         Some((la, lb, wa, wb)) => (ops::add(&la, &lb)?, ops::add(&wa, &wb)?),
         None => (Tensor::zeros(&[1])?, Tensor::zeros(&[1])?),

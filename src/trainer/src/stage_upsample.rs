@@ -24,7 +24,7 @@ use crate::stage_encode::encode_clouds;
 use logan_engine::ops::emd::{self, AuctionParams};
 use logan_engine::ops::{self, group};
 use logan_engine::optim::{Adam, AdamConfig};
-use logan_engine::{grad, Tensor};
+use logan_engine::Tensor;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde_json::json;
@@ -199,7 +199,6 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
     let steps = shapes / batch;
     let emd = emd_params(cfg);
     let mut adam = Adam::new(up.params(), AdamConfig { lr: cfg.lr, ..AdamConfig::default() })?;
-    let params: Vec<Tensor> = up.params().into_iter().map(|p| p.tensor).collect();
     let log = JsonLog::open(run_dir.join("upsampler_log.jsonl"), None)?;
     eprintln!(
         "training upsampler on {shapes} shapes ({n} -> {nd} points, m = {}, EMD on {k} points), batch {batch}, {steps} steps/epoch, {} epochs on {}{}",
@@ -232,9 +231,7 @@ pub fn train_upsampler(run_dir: &Path, opts: &UpsampleOptions) -> Result<Vec<f32
             let gt = Tensor::from_f32(&gt, &[batch, k, 3])?;
             let cost = emd::emd(&pred, &gt, &emd)?.cost;
             let loss = ops::scale(&ops::sum_all(&cost)?, 1.0 / (batch * k) as f32)?;
-            let refs: Vec<&Tensor> = params.iter().collect();
-            let grads = grad(&loss, &refs, false)?;
-            adam.step(&grads)?;
+            adam.minimise(&loss)?;
             let l = loss.detach();
             total = Some(match total.take() {
                 Some(t) => ops::add(&t, &l)?,
