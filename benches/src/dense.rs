@@ -26,7 +26,7 @@ pub struct Timing {
 }
 
 /// Whole-process CPU time in ns (all threads), from /proc; None where unavailable.
-fn process_cpu_ns() -> Option<u64> {
+pub fn process_cpu_ns() -> Option<u64> {
     let mut total = 0u64;
     for e in std::fs::read_dir("/proc/self/task").ok()? {
         let s = std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok()?;
@@ -36,7 +36,7 @@ fn process_cpu_ns() -> Option<u64> {
 }
 
 /// Threads llvmpipe runs kernels on (its default: one per CPU).
-fn device_threads() -> f64 {
+pub fn device_threads() -> f64 {
     std::env::var("LP_NUM_THREADS")
         .ok()
         .and_then(|s| s.parse::<f64>().ok())

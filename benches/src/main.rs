@@ -1,6 +1,6 @@
 //! `bench`: timings of the engine's kernels on the process's device.
 //!
-//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dispatch|dense|pointcloud|emd|ae|translator]
+//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dispatch|dense|pointcloud|emd|layer|ae|translator]
 //!
 //! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]); register it
 //! in [`MODULES`]. `--only` takes one name or a comma-separated list.
@@ -9,6 +9,7 @@ mod ae;
 mod dense;
 mod dispatch;
 mod emd;
+mod layer;
 mod pointcloud;
 mod row;
 mod translator;
@@ -23,6 +24,7 @@ const MODULES: &[(&str, RunFn)] = &[
     ("dense", dense::run),
     ("pointcloud", pointcloud::run),
     ("emd", emd::run),
+    ("layer", layer::run),
     ("ae", ae::run),
     ("translator", translator::run),
 ];
@@ -33,7 +35,7 @@ struct Args {
     only: Option<Vec<String>>,
 }
 
-const USAGE: &str = "usage: bench [--json] [--quick] [--only dispatch|dense|pointcloud|emd|ae|translator]";
+const USAGE: &str = "usage: bench [--json] [--quick] [--only dispatch|dense|pointcloud|emd|layer|ae|translator]";
 
 fn parse_args() -> Result<Args, String> {
     let mut args = Args { json: false, quick: false, only: None };

@@ -70,11 +70,16 @@ struct Measured {
     bind_groups: u64,
     peak: u64,
     times: Vec<f64>,
+    /// Process CPU time per device thread (CPU adapters): the time with the machine to itself.
+    device: Vec<f64>,
 }
 
 impl Measured {
     fn best(&self) -> f64 {
         self.times.iter().cloned().fold(f64::INFINITY, f64::min)
+    }
+    fn best_device(&self) -> Option<f64> {
+        self.device.iter().cloned().reduce(f64::min)
     }
     fn median(&self) -> f64 {
         let mut t = self.times.clone();
@@ -101,17 +106,25 @@ fn count(b: &mut Bench, fused: bool, seed: u32) -> Result<Measured> {
         bind_groups: s1.bind_groups - s0.bind_groups,
         peak: s1.bytes_peak,
         times: Vec::new(),
+        device: Vec::new(),
     })
 }
 
-fn timed(b: &mut Bench, fused: bool, seed: u32) -> Result<f64> {
+fn timed(b: &mut Bench, m: &mut Measured, fused: bool, seed: u32) -> Result<()> {
     let g = gpu()?;
     logan_engine::set_fused(fused);
     g.sync()?;
+    let c0 = crate::dense::process_cpu_ns();
     let t = Instant::now();
     b.iteration(seed)?;
     g.sync()?;
-    Ok(t.elapsed().as_secs_f64())
+    m.times.push(t.elapsed().as_secs_f64());
+    if let (Some(c0), Some(c1), true) =
+        (c0, crate::dense::process_cpu_ns(), g.info.device_type == wgpu::DeviceType::Cpu)
+    {
+        m.device.push((c1 - c0) as f64 * 1e-9 / crate::dense::device_threads());
+    }
+    Ok(())
 }
 
 fn run_inner(quick: bool) -> Result<Vec<Row>> {
@@ -132,8 +145,8 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
     let reps = if quick { 2 } else { 5 };
     for r in 0..reps {
         let seed = 3 + r as u32;
-        unfused.times.push(timed(&mut unfused_b, false, seed)?);
-        fused.times.push(timed(&mut fused_b, true, seed)?);
+        timed(&mut unfused_b, &mut unfused, false, seed)?;
+        timed(&mut fused_b, &mut fused, true, seed)?;
     }
     logan_engine::set_fused(true);
     let iters = cfg.iterations_per_epoch(PROJ_SHAPES, PROJ_SHAPES);
@@ -142,9 +155,10 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
     let row = |label: &str, m: &Measured, extra: String| {
         let proj = m.best() * (iters * cfg.epochs) as f64;
         Row::new(format!("{name}, {label}"), m.best() * 1e3, None).note(format!(
-            "best of {reps} (median {:.1} ms); {} dispatches/iter ({} submits, {} bind groups made), peak {:.1} MiB; \
+            "best of {reps} (median {:.1} ms{}); {} dispatches/iter ({} submits, {} bind groups made), peak {:.1} MiB; \
              {} ep x {iters} iter (floor(floor({PROJ_SHAPES}/{})/2)) -> {:.2} h{extra}",
             m.median() * 1e3,
+            m.best_device().map_or(String::new(), |d| format!(", device time {:.1} ms", d * 1e3)),
             m.dispatches,
             m.submits,
             m.bind_groups,
@@ -155,6 +169,10 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         ))
     };
     let speedup = unfused.best() / fused.best();
+    let device_speedup = match (unfused.best_device(), fused.best_device()) {
+        (Some(u), Some(f)) => format!(", {:.2}x in device time", u / f),
+        _ => String::new(),
+    };
     eprintln!(
         "translator: fused {:.1} ms/iteration, unfused {:.1} ms ({speedup:.2}x), dispatches {} vs {}",
         fused.best() * 1e3,
@@ -163,7 +181,7 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         unfused.dispatches
     );
     Ok(vec![
-        row("fused", &fused, format!("; {speedup:.2}x the unfused path in the same run")),
+        row("fused", &fused, format!("; {speedup:.2}x the unfused path in the same run{device_speedup}")),
         row("unfused", &unfused, String::new()),
     ])
 }

@@ -39,6 +39,8 @@ const COMPOSED: &[&[&str]] = &[
     &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_none.wgsl"],
     &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_subgroup.wgsl"],
     &["matmul_sg.wgsl", "part_share8_subgroup.wgsl"],
+    &["bn_layer.wgsl", "part_share8_none.wgsl"],
+    &["bn_layer.wgsl", "part_share8_subgroup.wgsl"],
 ];
 
 fn is_part(file: &str) -> bool {
@@ -75,10 +77,12 @@ fn every_part_is_appended_somewhere() {
 /// Files the engine's kernels are built from; the directory must hold at least these.
 const KNOWN: &[&str] = &[
     "adam.wgsl",
+    "bn_layer.wgsl",
     "columns.wgsl",
     "elementwise.wgsl",
     "matmul.wgsl",
     "matmul_sg.wgsl",
+    "noop.wgsl",
     "part_share8_none.wgsl",
     "part_share8_subgroup.wgsl",
     "part_sqdist.wgsl",
@@ -166,6 +170,18 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
                         }
                     }
                 }
+            }
+        }
+        "bn_layer.wgsl" => {
+            // SHARE only matters with the subgroup part (SHARE_AVAILABLE); WG 8 is the
+            // subgroup width there, 64 elsewhere.
+            for bits in 0..16u32 {
+                sets.push(vec![
+                    ("WG", if bits & 1 == 0 { 8.0 } else { 64.0 }),
+                    ("SHARE", ((bits >> 1) & 1) as f64),
+                    ("BATCH", ((bits >> 2) & 1) as f64),
+                    ("DROPOUT", ((bits >> 3) & 1) as f64),
+                ]);
             }
         }
         "matmul.wgsl" => {

@@ -1,7 +1,11 @@
-//! Layers with parameters: the fully connected layer and batch norm, Xavier init.
+//! Layers with parameters: the fully connected layer and batch norm, Xavier init, and
+//! the two together with a ReLU and dropout ([`fc_bn_relu`], fused where it fits).
 
 use crate::error::Result;
-use crate::ops::elementwise::{add, add_row, affine, mul, mul_row, relu, rsqrt, sub, sub_row, unary_raw, Unary};
+use crate::ops::bn_layer::{self, BnLayerCfg, BnStats};
+use crate::ops::elementwise::{
+    add, add_row, affine, dropout, mul, mul_row, relu, rsqrt, sub, sub_row, unary_raw, Unary,
+};
 use crate::ops::matmul::linear;
 use crate::ops::reduce::mean_rows;
 use crate::tensor::{no_grad, Tensor};
@@ -146,6 +150,52 @@ impl BatchNorm {
             Param { name: format!("{}.running_var", self.name), tensor: self.running_var.clone() },
             Param { name: format!("{}.batches_seen", self.name), tensor: self.batches_seen.clone() },
         ]
+    }
+}
+
+/// How a batch-norm layer normalises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BnMode {
+    /// The batch's own statistics (training); `update` also moves the running averages.
+    Batch { update: bool },
+    /// The stored (running or population) statistics: rows are independent (inference).
+    Running,
+}
+
+/// Linear -> batch norm -> ReLU (-> dropout, (probability, seed), with batch statistics
+/// only): the hidden layer of heads, translators and critics. One fused dispatch
+/// (`ops::bn_layer`) where the layer fits it and the fused path is on (plus one for the
+/// running averages when `update`), else the unfused ops.
+pub fn fc_bn_relu(fc: &Linear, bn: &BatchNorm, x: &Tensor, mode: BnMode, drop: Option<(f32, u32)>) -> Result<Tensor> {
+    let drop = drop.filter(|(p, _)| *p > 0.0);
+    let training = matches!(mode, BnMode::Batch { .. });
+    if crate::device::fused() && bn_layer::fits(x, &fc.w)? {
+        let cfg = BnLayerCfg { eps: bn.eps, dropout: drop };
+        let from =
+            if training { BnStats::Batch } else { BnStats::Stored { mean: &bn.running_mean, var: &bn.running_var } };
+        let out = bn_layer::fc_bn_relu(x, &fc.w, &fc.b, &bn.gamma, &bn.beta, from, cfg)?;
+        if mode == (BnMode::Batch { update: true }) {
+            no_grad(|| {
+                bn_layer::update_running(
+                    &out.stats,
+                    x.dim(0),
+                    &bn.running_mean,
+                    &bn.running_var,
+                    &bn.batches_seen,
+                    bn.momentum,
+                )
+            })?;
+        }
+        return Ok(out.y);
+    }
+    let z = fc.forward(x, false)?;
+    let h = relu(&match mode {
+        BnMode::Batch { update } => bn.forward_train(&z, update)?,
+        BnMode::Running => bn.forward(&z, false)?,
+    })?;
+    match drop {
+        Some((p, seed)) if training => dropout(&h, p, seed),
+        _ => Ok(h),
     }
 }
 

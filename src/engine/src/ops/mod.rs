@@ -1,6 +1,7 @@
 //! Every op of the engine: forward dispatch, backward rule and CPU reference, one file
 //! per kernel family beside its shader in `shaders/`.
 
+pub mod bn_layer;
 pub mod columns;
 pub mod elementwise;
 pub mod emd;

@@ -11,16 +11,11 @@ pub mod translator;
 pub mod upsampler;
 
 use logan_engine::nn::{BatchNorm, Linear, Param};
-use logan_engine::{ops, Result, Tensor};
+use logan_engine::{Result, Tensor};
 
-/// How a batch-norm layer normalises.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Norm {
-    /// The batch's own statistics (training); `update` also moves the running averages.
-    Batch { update: bool },
-    /// The stored (running or population) statistics: rows are independent (inference).
-    Running,
-}
+/// How a batch-norm layer normalises (training by the batch's statistics, with or
+/// without moving the running averages, or inference by the stored ones).
+pub use logan_engine::nn::BnMode as Norm;
 
 /// Linear -> batch norm -> ReLU (-> dropout), the hidden layer of heads, translators
 /// and critics.
@@ -46,16 +41,7 @@ impl BnLayer {
     /// [`Self::forward`] with the normalisation chosen explicitly; dropout applies only to
     /// batch-normalised (training) calls.
     pub fn forward_with(&self, x: &Tensor, norm: Norm, dropout: Option<(f32, u32)>) -> Result<Tensor> {
-        let z = self.fc.forward(x, false)?;
-        let (h, training) = match norm {
-            Norm::Batch { update } => (self.bn.forward_train(&z, update)?, true),
-            Norm::Running => (self.bn.forward(&z, false)?, false),
-        };
-        let h = ops::relu(&h)?;
-        match dropout {
-            Some((p, seed)) if training && p > 0.0 => ops::dropout(&h, p, seed),
-            _ => Ok(h),
-        }
+        logan_engine::nn::fc_bn_relu(&self.fc, &self.bn, x, norm, dropout)
     }
 
     pub fn params(&self) -> Vec<Param> {

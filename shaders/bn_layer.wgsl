@@ -1,0 +1,378 @@
+// The hidden layer of the translators, critics and branch heads, fused (ops:
+// src/engine/src/ops/bn_layer.rs): y = dropout(relu(gamma * n + beta)), n = (z - mean)
+// * inverseSqrt(var + eps), z = x W + b, with the batch's own statistics (BATCH) or
+// stored ones, and its first and second backward.
+//
+// Parallel plan: an invocation owns one vec4 group of output columns for every row, a
+// workgroup WG of them side by side, so the statistics of its columns (sums over all
+// rows) are its own: no atomics, no barriers, a fixed summation order. On llvmpipe WG is
+// one 8-wide subgroup and the rows of x are shared as in matmul_sg.wgsl: each lane loads
+// a different row, subgroup broadcasts hand every lane all eight (share8, from the part
+// appended; SHARE). Elsewhere every lane loads the rows itself (the same addresses
+// across lanes: broadcast loads on GPUs).
+//
+// forward:   z = x W + b (16 rows at a time, 4 k a step), written to zout; the column
+//            sums; then (BATCH) the variance about the mean in a second pass over z;
+//            then y. With BATCH the statistics (mean, biased variance) are written to
+//            stats; otherwise they are read from it.
+// backward:  from dy: gh = dy * dropout mask * relu mask; the sums of gh and gh n;
+//            dz = inv gamma (gh - mean(gh) - n mean(gh n)) (stored statistics: inv gamma
+//            gh); and dgamma, dbeta, db = sum dz.
+// backward2: the adjoint of backward's dz (gg) to dy, z and gamma (beta only moves the
+//            relu mask: no gradient); see ops/bn_layer.rs for the algebra. BATCH only.
+// running:   the running averages moved toward the batch statistics (one workgroup).
+
+struct Params {
+    rows: u32,
+    k: u32,     // inputs (forward)
+    n: u32,     // outputs
+    seed: u32,  // dropout
+    p_drop: f32,
+    eps: f32,
+    cap: f32,      // running: 1 / momentum
+    unbiased: f32, // running: rows / (rows - 1)
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+// forward
+@group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> w4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> y4: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read_write> zout4: array<vec4<f32>>;
+// every pass
+@group(0) @binding(4) var<storage, read> gamma4: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> beta4: array<vec4<f32>>;
+// [mean | var], n values each.
+@group(0) @binding(6) var<storage, read_write> stats4: array<vec4<f32>>;
+// backward, backward2
+@group(0) @binding(9) var<storage, read> dy4: array<vec4<f32>>;
+@group(0) @binding(10) var<storage, read> z4: array<vec4<f32>>;
+@group(0) @binding(11) var<storage, read_write> dz4: array<vec4<f32>>;
+// [dgamma | dbeta | db]
+@group(0) @binding(12) var<storage, read_write> dsum4: array<vec4<f32>>;
+@group(0) @binding(13) var<storage, read> gg4: array<vec4<f32>>;
+// [d dy (rows x n) | d z (rows x n) | d gamma (n)]
+@group(0) @binding(14) var<storage, read_write> out2: array<vec4<f32>>;
+// running
+@group(0) @binding(15) var<storage, read_write> run_mean: array<f32>;
+@group(0) @binding(16) var<storage, read_write> run_var: array<f32>;
+@group(0) @binding(17) var<storage, read_write> seen: array<f32>;
+
+override WG: u32 = 8u;
+// Share loads of x through subgroup broadcasts (needs WG = 8 = the subgroup size).
+override SHARE: bool = false;
+// Normalise by the batch's statistics (else by those in stats).
+override BATCH: bool = true;
+override DROPOUT: bool = false;
+
+// share8 (every lane's value, from registers) and SHARE_AVAILABLE: from the part
+// appended by the host.
+
+// Stateless hash (PCG-style), the same as elementwise.wgsl's dropout: a mask is a pure
+// function of (seed, element index).
+fn hash(v: u32) -> u32 {
+    var s = v * 747796405u + 2891336453u;
+    let w = ((s >> ((s >> 28u) + 4u)) ^ s) * 277803737u;
+    return (w >> 22u) ^ w;
+}
+
+// Dropout's factor for the 4 elements from flat index i: 1 / (1 - p) kept, 0 dropped.
+fn keep4(i: u32, hs: u32) -> vec4<f32> {
+    if !DROPOUT {
+        return vec4<f32>(1.0);
+    }
+    var k: vec4<f32>;
+    let s = 1.0 / (1.0 - p.p_drop);
+    k.x = select(0.0, 1.0, f32(hash(i ^ hs) >> 8u) / 16777216.0 >= p.p_drop);
+    k.y = select(0.0, 1.0, f32(hash((i + 1u) ^ hs) >> 8u) / 16777216.0 >= p.p_drop);
+    k.z = select(0.0, 1.0, f32(hash((i + 2u) ^ hs) >> 8u) / 16777216.0 >= p.p_drop);
+    k.w = select(0.0, 1.0, f32(hash((i + 3u) ^ hs) >> 8u) / 16777216.0 >= p.p_drop);
+    return k * s;
+}
+
+// The dropout of relu(a): y = relu(a) / (1 - p) where kept (elementwise.wgsl divides).
+fn dropped(h: vec4<f32>, keep: vec4<f32>) -> vec4<f32> {
+    if !DROPOUT {
+        return h;
+    }
+    return select(vec4<f32>(0.0), h / (1.0 - p.p_drop), keep > vec4<f32>(0.0));
+}
+
+// ---------------------------------------------------------------------------------
+// forward
+
+// Rows r0 .. r0 + 8 of x at k = 4 kq .. 4 kq + 4 (rows past the end repeat the last).
+fn load_rows(kq: u32, r0: u32, lane: u32) -> array<vec4<f32>, 8> {
+    let k4 = p.k / 4u;
+    let last = p.rows - 1u;
+    if SHARE_AVAILABLE && SHARE {
+        return share8(x4[min(r0 + lane, last) * k4 + kq]);
+    }
+    var w: array<vec4<f32>, 8>;
+    w[0] = x4[min(r0, last) * k4 + kq];
+    w[1] = x4[min(r0 + 1u, last) * k4 + kq];
+    w[2] = x4[min(r0 + 2u, last) * k4 + kq];
+    w[3] = x4[min(r0 + 3u, last) * k4 + kq];
+    w[4] = x4[min(r0 + 4u, last) * k4 + kq];
+    w[5] = x4[min(r0 + 5u, last) * k4 + kq];
+    w[6] = x4[min(r0 + 6u, last) * k4 + kq];
+    w[7] = x4[min(r0 + 7u, last) * k4 + kq];
+    return w;
+}
+
+fn fma_row(acc: vec4<f32>, x: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) -> vec4<f32> {
+    var s = fma(vec4<f32>(x.x), b0, acc);
+    s = fma(vec4<f32>(x.y), b1, s);
+    s = fma(vec4<f32>(x.z), b2, s);
+    return fma(vec4<f32>(x.w), b3, s);
+}
+
+// Written out so that acc is only indexed by constants (llvmpipe keeps it in registers).
+fn fma8(acc: array<vec4<f32>, 8>, x: array<vec4<f32>, 8>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) -> array<vec4<f32>, 8> {
+    var s = acc;
+    s[0] = fma_row(s[0], x[0], b0, b1, b2, b3);
+    s[1] = fma_row(s[1], x[1], b0, b1, b2, b3);
+    s[2] = fma_row(s[2], x[2], b0, b1, b2, b3);
+    s[3] = fma_row(s[3], x[3], b0, b1, b2, b3);
+    s[4] = fma_row(s[4], x[4], b0, b1, b2, b3);
+    s[5] = fma_row(s[5], x[5], b0, b1, b2, b3);
+    s[6] = fma_row(s[6], x[6], b0, b1, b2, b3);
+    s[7] = fma_row(s[7], x[7], b0, b1, b2, b3);
+    return s;
+}
+
+// Stores z for rows r0 .. r0 + 8 (those that exist) and returns their sum.
+fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) -> vec4<f32> {
+    let n4 = p.n / 4u;
+    var sum = vec4<f32>(0.0);
+    for (var j = 0u; j < 8u; j++) {
+        let r = r0 + j;
+        var v: vec4<f32>;
+        switch j {
+            case 0u: { v = acc[0]; }
+            case 1u: { v = acc[1]; }
+            case 2u: { v = acc[2]; }
+            case 3u: { v = acc[3]; }
+            case 4u: { v = acc[4]; }
+            case 5u: { v = acc[5]; }
+            case 6u: { v = acc[6]; }
+            default: { v = acc[7]; }
+        }
+        v += b;
+        if r < p.rows {
+            if live {
+                zout4[r * n4 + cq] = v;
+            }
+            sum += v;
+        }
+    }
+    return sum;
+}
+
+@compute @workgroup_size(WG)
+fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let lane = lid.x;
+    let n4 = p.n / 4u;
+    let cq_raw = wid.x * WG + lane;
+    // Lanes past the last column group compute a copy of it (subgroup broadcasts need
+    // every lane in the same loops) and store nothing.
+    let live = cq_raw < n4;
+    let cq = min(cq_raw, n4 - 1u);
+    let b = bias4[cq];
+    let k4 = p.k / 4u;
+    var sum = vec4<f32>(0.0);
+    for (var r0 = 0u; r0 < p.rows; r0 += 16u) {
+        var acc0: array<vec4<f32>, 8>;
+        var acc1: array<vec4<f32>, 8>;
+        for (var kq = 0u; kq < k4; kq++) {
+            let wb = 4u * kq * n4 + cq;
+            let b0 = w4[wb];
+            let b1 = w4[wb + n4];
+            let b2 = w4[wb + 2u * n4];
+            let b3 = w4[wb + 3u * n4];
+            acc0 = fma8(acc0, load_rows(kq, r0, lane), b0, b1, b2, b3);
+            acc1 = fma8(acc1, load_rows(kq, r0 + 8u, lane), b0, b1, b2, b3);
+        }
+        sum += store8(acc0, r0, cq, live, b);
+        sum += store8(acc1, r0 + 8u, cq, live, b);
+    }
+    if !live {
+        return;
+    }
+    var mean: vec4<f32>;
+    var variance: vec4<f32>;
+    let inv_rows = 1.0 / f32(p.rows);
+    if BATCH {
+        mean = sum * inv_rows;
+        var sq = vec4<f32>(0.0);
+        for (var r = 0u; r < p.rows; r++) {
+            let d = zout4[r * n4 + cq] - mean;
+            sq += d * d;
+        }
+        variance = sq * inv_rows;
+        stats4[cq] = mean;
+        stats4[n4 + cq] = variance;
+    } else {
+        mean = stats4[cq];
+        variance = stats4[n4 + cq];
+    }
+    let inv = inverseSqrt(variance + p.eps);
+    let g = gamma4[cq];
+    let be = beta4[cq];
+    let hs = hash(p.seed);
+    for (var r = 0u; r < p.rows; r++) {
+        let o = r * n4 + cq;
+        let n = (zout4[o] - mean) * inv;
+        let h = max(n * g + be, vec4<f32>(0.0));
+        y4[o] = dropped(h, keep4(o * 4u, hs));
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// backward
+
+struct Column {
+    mean: vec4<f32>,
+    inv: vec4<f32>,
+    gamma: vec4<f32>,
+    beta: vec4<f32>,
+}
+
+fn column(cq: u32) -> Column {
+    let n4 = p.n / 4u;
+    var c: Column;
+    c.mean = stats4[cq];
+    c.inv = inverseSqrt(stats4[n4 + cq] + p.eps);
+    c.gamma = gamma4[cq];
+    c.beta = beta4[cq];
+    return c;
+}
+
+// dy * dropout factor * relu mask at flat vec4 index o, with n there.
+fn grad_h(o: u32, n: vec4<f32>, c: Column, hs: u32) -> vec4<f32> {
+    let a = n * c.gamma + c.beta;
+    let mask = select(vec4<f32>(0.0), vec4<f32>(1.0), a > vec4<f32>(0.0));
+    return dy4[o] * keep4(o * 4u, hs) * mask;
+}
+
+@compute @workgroup_size(WG)
+fn backward(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n4 = p.n / 4u;
+    let cq = gid.x;
+    if cq >= n4 {
+        return;
+    }
+    let c = column(cq);
+    let hs = hash(p.seed);
+    let inv_rows = 1.0 / f32(p.rows);
+    var s_gh = vec4<f32>(0.0);
+    var s_ghn = vec4<f32>(0.0);
+    for (var r = 0u; r < p.rows; r++) {
+        let o = r * n4 + cq;
+        let n = (z4[o] - c.mean) * c.inv;
+        let gh = grad_h(o, n, c, hs);
+        s_gh += gh;
+        s_ghn += gh * n;
+    }
+    let m_gh = s_gh * inv_rows;
+    let m_ghn = s_ghn * inv_rows;
+    var s_dz = vec4<f32>(0.0);
+    for (var r = 0u; r < p.rows; r++) {
+        let o = r * n4 + cq;
+        let n = (z4[o] - c.mean) * c.inv;
+        let gh = grad_h(o, n, c, hs);
+        var dz: vec4<f32>;
+        if BATCH {
+            dz = c.inv * c.gamma * (gh - m_gh - n * m_ghn);
+        } else {
+            dz = c.inv * c.gamma * gh;
+        }
+        dz4[o] = dz;
+        s_dz += dz;
+    }
+    dsum4[cq] = s_ghn;
+    dsum4[n4 + cq] = s_gh;
+    dsum4[2u * n4 + cq] = s_dz;
+}
+
+@compute @workgroup_size(WG)
+fn backward2(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n4 = p.n / 4u;
+    let cq = gid.x;
+    if cq >= n4 {
+        return;
+    }
+    let c = column(cq);
+    let hs = hash(p.seed);
+    let rows = f32(p.rows);
+    // Pass 1: S1 = sum gh, S2 = sum gh n, T = sum gg n, SG = sum gg, Q = sum gg gh.
+    var s1 = vec4<f32>(0.0);
+    var s2 = vec4<f32>(0.0);
+    var t = vec4<f32>(0.0);
+    var sg = vec4<f32>(0.0);
+    var q = vec4<f32>(0.0);
+    for (var r = 0u; r < p.rows; r++) {
+        let o = r * n4 + cq;
+        let n = (z4[o] - c.mean) * c.inv;
+        let gh = grad_h(o, n, c, hs);
+        let gg = gg4[o];
+        s1 += gh;
+        s2 += gh * n;
+        t += gg * n;
+        sg += gg;
+        q += gg * gh;
+    }
+    // sum gg u, u = gh - S1 / R - n S2 / R (dz = inv gamma u).
+    let sgu = q - s1 * sg / rows - s2 * t / rows;
+    let dgamma = c.inv * sgu;
+    let dinv = c.gamma * sgu;
+    // n-hat = -gamma inv (gh T + S2 gg) / R; its sum and its sum against n, in closed form.
+    let gi = c.gamma * c.inv;
+    let s_nhat = -gi * (t * s1 + s2 * sg) / rows;
+    let s_nhat_n = -2.0 * gi * s2 * t / rows;
+    let rn4 = p.rows * n4;
+    for (var r = 0u; r < p.rows; r++) {
+        let o = r * n4 + cq;
+        let n = (z4[o] - c.mean) * c.inv;
+        let a = n * c.gamma + c.beta;
+        let mask = select(vec4<f32>(0.0), vec4<f32>(1.0), a > vec4<f32>(0.0));
+        let keep = keep4(o * 4u, hs);
+        let gh = dy4[o] * keep * mask;
+        let gg = gg4[o];
+        // d dy = D M inv gamma P(gg), P(v) = v - mean(v) - n mean(v n).
+        out2[o] = keep * mask * gi * (gg - sg / rows - n * t / rows);
+        let nhat = -gi * (gh * t + s2 * gg) / rows;
+        // d z: the batch-norm backward of n-hat, plus inv's own use (d inv / d z = -inv^2 n / R).
+        out2[rn4 + o] = c.inv * (nhat - s_nhat / rows - n * s_nhat_n / rows) - dinv * c.inv * c.inv * n / rows;
+    }
+    out2[2u * rn4 + cq] = dgamma;
+}
+
+// ---------------------------------------------------------------------------------
+// running averages: m = 1 / min(seen + 1, 1 / momentum); running += (batch - running) m,
+// the variance unbiased. One workgroup, so that `seen` moves once, after every column
+// has read it.
+
+@compute @workgroup_size(64)
+fn running(@builtin(local_invocation_id) lid: vec3<u32>) {
+    let s1 = seen[0] + 1.0;
+    let capped = p.cap - max(p.cap - s1, 0.0);
+    let m = 1.0 / capped;
+    let n4 = p.n / 4u;
+    // A uniform trip count, so the barrier below is in uniform control flow.
+    for (var i = 0u; i < (p.n + 63u) / 64u; i++) {
+        let c = i * 64u + lid.x;
+        if c < p.n {
+            let cq = c / 4u;
+            let mean = stats4[cq][c % 4u];
+            let variance = stats4[n4 + cq][c % 4u];
+            run_mean[c] = run_mean[c] + (mean - run_mean[c]) * m;
+            run_var[c] = run_var[c] + (p.unbiased * variance - run_var[c]) * m;
+        }
+    }
+    storageBarrier();
+    if lid.x == 0u {
+        seen[0] = s1;
+    }
+}
