@@ -16,9 +16,15 @@
 //!
 //! The ReLU inputs (batch-norm outputs) are asserted to be at least 0.1 from 0 at the
 //! chosen seed (it is 0.15), so neither the FD steps nor f32 rounding cross the kink.
+//!
+//! The same check through the critic as the trainer builds it (`nn::fc_bn_relu`: the
+//! fused layer, whose taped backward has a fused second-order rule, with dropout), at
+//! small widths elementwise and at the paper's widths (batch 128, 256 -> 256 -> 1) along
+//! random directions and at single weights.
 
 use kernels_tests::*;
-use logan_engine::nn::BatchNorm;
+use logan_engine::nn::{fc_bn_relu, BatchNorm, BnMode, Linear};
+use logan_engine::ops::elementwise::dropout_keep_cpu;
 use logan_engine::{grad, ops, Tensor};
 
 const B: usize = 6; // batch
@@ -45,67 +51,102 @@ fn to64(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&e| e as f64).collect()
 }
 
+/// A critic's shape for the f64 reference: batch, input and hidden width, dropout
+/// (probability, seed) after the ReLU.
+#[derive(Clone, Copy)]
+struct Net {
+    b: usize,
+    i: usize,
+    h: usize,
+    dropout: Option<(f32, u32)>,
+}
+
+/// The small critic of the first test.
+const SMALL: Net = Net { b: B, i: I, h: H, dropout: None };
+
+impl Net {
+    /// Dropout's factor for hidden element e (1 / (1 - p) kept, 0 dropped).
+    fn keep(&self, e: usize) -> f64 {
+        match self.dropout {
+            Some((p, seed)) if dropout_keep_cpu(seed, e as u32, p) => 1.0 / (1.0 - p as f64),
+            Some(_) => 0.0,
+            None => 1.0,
+        }
+    }
+
+    /// z = x W1 + b1 [B, H].
+    fn z(&self, p: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
+        let (b, i, h) = (self.b, self.i, self.h);
+        let mut z = vec![0.0; b * h];
+        for s in 0..b {
+            for j in 0..h {
+                z[s * h + j] = p[1][j] + (0..i).map(|k| x[s * i + k] * p[0][k * h + j]).sum::<f64>();
+            }
+        }
+        z
+    }
+
+    /// Per hidden column: (mean, 1 / sqrt(var + eps)) of z.
+    fn stats(&self, z: &[f64]) -> Vec<(f64, f64)> {
+        let (b, h) = (self.b, self.h);
+        (0..h)
+            .map(|j| {
+                let mean = (0..b).map(|s| z[s * h + j]).sum::<f64>() / b as f64;
+                let var = (0..b).map(|s| (z[s * h + j] - mean).powi(2)).sum::<f64>() / b as f64;
+                (mean, 1.0 / (var + EPS).sqrt())
+            })
+            .collect()
+    }
+}
+
 /// The critic in f64: returns (outputs [B], batch-norm outputs = ReLU inputs [B, H]).
-fn critic64(p: &[Vec<f64>], x: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    let (w1, b1, gamma, beta, w2, b2) = (&p[0], &p[1], &p[2], &p[3], &p[4], &p[5]);
-    let mut z = vec![0.0; B * H];
-    for s in 0..B {
-        for j in 0..H {
-            z[s * H + j] = b1[j] + (0..I).map(|k| x[s * I + k] * w1[k * H + j]).sum::<f64>();
-        }
-    }
-    let mut y = vec![0.0; B * H];
-    for j in 0..H {
-        let mean = (0..B).map(|s| z[s * H + j]).sum::<f64>() / B as f64;
-        let var = (0..B).map(|s| (z[s * H + j] - mean).powi(2)).sum::<f64>() / B as f64;
-        let inv = 1.0 / (var + EPS).sqrt();
-        for s in 0..B {
-            y[s * H + j] = (z[s * H + j] - mean) * inv * gamma[j] + beta[j];
-        }
-    }
-    let out = (0..B).map(|s| b2[0] + (0..H).map(|j| y[s * H + j].max(0.0) * w2[j]).sum::<f64>()).collect();
+fn critic64(net: &Net, p: &[Vec<f64>], x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let (b, h) = (net.b, net.h);
+    let (gamma, beta, w2, b2) = (&p[2], &p[3], &p[4], &p[5]);
+    let z = net.z(p, x);
+    let st = net.stats(&z);
+    let y: Vec<f64> = (0..b * h).map(|e| (z[e] - st[e % h].0) * st[e % h].1 * gamma[e % h] + beta[e % h]).collect();
+    let out = (0..b)
+        .map(|s| b2[0] + (0..h).map(|j| y[s * h + j].max(0.0) * net.keep(s * h + j) * w2[j]).sum::<f64>())
+        .collect();
     (out, y)
 }
 
 /// d sum(F(x)) / d x [B, I] in f64 by manual backprop through the critic.
-fn grad_x64(p: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
-    let (w1, b1, gamma, w2) = (&p[0], &p[1], &p[2], &p[4]);
-    // Forward again, keeping the normalised values and 1/sqrt(var + eps).
-    let mut z = vec![0.0; B * H];
-    for s in 0..B {
-        for j in 0..H {
-            z[s * H + j] = b1[j] + (0..I).map(|k| x[s * I + k] * w1[k * H + j]).sum::<f64>();
-        }
-    }
-    let (_, y) = critic64(p, x);
-    let mut dz = vec![0.0; B * H];
-    for j in 0..H {
-        let mean = (0..B).map(|s| z[s * H + j]).sum::<f64>() / B as f64;
-        let var = (0..B).map(|s| (z[s * H + j] - mean).powi(2)).sum::<f64>() / B as f64;
-        let inv = 1.0 / (var + EPS).sqrt();
-        let xn: Vec<f64> = (0..B).map(|s| (z[s * H + j] - mean) * inv).collect();
-        // d sum(F) / d out_s = 1; through FC2 and the ReLU, then gamma.
-        let dxn: Vec<f64> = (0..B).map(|s| if y[s * H + j] > 0.0 { w2[j] * gamma[j] } else { 0.0 }).collect();
+fn grad_x64(net: &Net, p: &[Vec<f64>], x: &[f64]) -> Vec<f64> {
+    let (b, i, h) = (net.b, net.i, net.h);
+    let (w1, gamma, w2) = (&p[0], &p[2], &p[4]);
+    let z = net.z(p, x);
+    let st = net.stats(&z);
+    let (_, y) = critic64(net, p, x);
+    let mut dz = vec![0.0; b * h];
+    for j in 0..h {
+        let (mean, inv) = st[j];
+        let xn: Vec<f64> = (0..b).map(|s| (z[s * h + j] - mean) * inv).collect();
+        // d sum(F) / d out_s = 1; through FC2, dropout and the ReLU, then gamma.
+        let dxn: Vec<f64> =
+            (0..b).map(|s| if y[s * h + j] > 0.0 { w2[j] * net.keep(s * h + j) * gamma[j] } else { 0.0 }).collect();
         let sum_d: f64 = dxn.iter().sum();
         let sum_dx: f64 = dxn.iter().zip(&xn).map(|(d, v)| d * v).sum();
-        for s in 0..B {
+        for s in 0..b {
             // The batch-norm backward (batch statistics): inv / N (N d - sum d - xn sum(d xn)).
-            dz[s * H + j] = inv / B as f64 * (B as f64 * dxn[s] - sum_d - xn[s] * sum_dx);
+            dz[s * h + j] = inv / b as f64 * (b as f64 * dxn[s] - sum_d - xn[s] * sum_dx);
         }
     }
-    let mut dx = vec![0.0; B * I];
-    for s in 0..B {
-        for k in 0..I {
-            dx[s * I + k] = (0..H).map(|j| dz[s * H + j] * w1[k * H + j]).sum();
+    let mut dx = vec![0.0; b * i];
+    for s in 0..b {
+        for k in 0..i {
+            dx[s * i + k] = (0..h).map(|j| dz[s * h + j] * w1[k * h + j]).sum();
         }
     }
     dx
 }
 
 /// The penalty in f64.
-fn penalty64(p: &[Vec<f64>], x: &[f64]) -> f64 {
-    let g = grad_x64(p, x);
-    (0..B).map(|s| ((0..I).map(|k| g[s * I + k].powi(2)).sum::<f64>().sqrt() - 1.0).powi(2)).sum::<f64>() / B as f64
+fn penalty64(net: &Net, p: &[Vec<f64>], x: &[f64]) -> f64 {
+    let (b, i) = (net.b, net.i);
+    let g = grad_x64(net, p, x);
+    (0..b).map(|s| ((0..i).map(|k| g[s * i + k].powi(2)).sum::<f64>().sqrt() - 1.0).powi(2)).sum::<f64>() / b as f64
 }
 
 /// Gradients with respect to (every parameter, x).
@@ -140,8 +181,8 @@ fn fd(f: &Scalar, p: &[Vec<f64>], x: &[f64], h: f64) -> Grads {
 fn cpu_reference_backprop_matches_finite_differences() {
     let (x, p) = init();
     let (x, p): (Vec<f64>, Vec<Vec<f64>>) = (to64(&x), p.iter().map(|v| to64(v)).collect());
-    let manual = grad_x64(&p, &x);
-    let (_, numeric) = fd(&|p, x| critic64(p, x).0.iter().sum(), &p, &x, 1e-6);
+    let manual = grad_x64(&SMALL, &p, &x);
+    let (_, numeric) = fd(&|p, x| critic64(&SMALL, p, x).0.iter().sum(), &p, &x, 1e-6);
     for (i, (m, n)) in manual.iter().zip(&numeric).enumerate() {
         // Tolerance: 1e-7 absolute (f64 central differences with h = 1e-6).
         assert!((m - n).abs() < 1e-7, "d sum(F) / d x[{i}]: manual {m}, FD {n}");
@@ -155,7 +196,7 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     let (x64, p64): (Vec<f64>, Vec<Vec<f64>>) = (to64(&xd), pd.iter().map(|v| to64(v)).collect());
 
     // FD needs the ReLU inputs away from its kink at this seed.
-    let (_, y) = critic64(&p64, &x64);
+    let (_, y) = critic64(&SMALL, &p64, &x64);
     let margin = y.iter().fold(f64::INFINITY, |m, v| m.min(v.abs()));
     assert!(margin > 1e-1, "a ReLU input is {margin} from 0 at seed {SEED}: pick another seed");
     let active = y.iter().filter(|&&v| v > 0.0).count();
@@ -183,11 +224,11 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
 
     // The forward pieces first: outputs, d sum(F) / d xhat, the penalty.
     // Tolerance: abs 1e-5 + rel 1e-4.
-    let (out64, _) = critic64(&p64, &x64);
+    let (out64, _) = critic64(&SMALL, &p64, &x64);
     assert_close_f64("critic outputs", &out.to_vec_f32().unwrap(), &out64, 1e-5, 1e-4);
-    let g64 = grad_x64(&p64, &x64);
+    let g64 = grad_x64(&SMALL, &p64, &x64);
     assert_close_f64("d sum(F) / d xhat", &g.to_vec_f32().unwrap(), &g64, 1e-5, 1e-4);
-    let pen64 = penalty64(&p64, &x64);
+    let pen64 = penalty64(&SMALL, &p64, &x64);
     assert_close_f64("penalty", &[p.item().unwrap()], &[pen64], 1e-5, 1e-4);
     assert!(pen64 > 1e-2, "a penalty this small ({pen64}) would make the check weak");
 
@@ -195,7 +236,7 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     // Tolerance: abs 5e-6 + rel 5e-4 (two f32 backward passes through batch norm; FD
     // truncation with h = 1e-5 is ~1e-10). Measured on lavapipe: max abs error 5e-7,
     // so about 10x headroom.
-    let (num_p, num_x) = fd(&penalty64, &p64, &x64, 1e-5);
+    let (num_p, num_x) = fd(&|p, x| penalty64(&SMALL, p, x), &p64, &x64, 1e-5);
     let mut report = Vec::new();
     for (k, name) in NAMES.iter().enumerate() {
         let got = grads[k].to_vec_f32().unwrap();
@@ -219,4 +260,121 @@ fn gradient_penalty_weight_gradients_match_finite_differences() {
     for k in [1, 3, 5] {
         assert!(num_p[k].iter().all(|v| v.abs() < 1e-6), "{}: FD gradient should vanish", NAMES[k]);
     }
+}
+
+/// The penalty on the GPU through the critic the trainer builds: `nn::fc_bn_relu` (the
+/// fused layer, batch statistics, dropout) and a linear output. Returns the penalty and
+/// its gradients with respect to (w1, b1, gamma, beta, w2, b2).
+fn penalty_fused(net: &Net, pd: &[Vec<f32>], xd: &[f32]) -> (f32, Vec<Vec<f32>>) {
+    let (i, h) = (net.i, net.h);
+    let shapes: [Vec<usize>; 6] = [vec![i, h], vec![h], vec![h], vec![h], vec![h, 1], vec![1]];
+    let params: Vec<Tensor> = pd.iter().zip(&shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
+    let fc = Linear { w: params[0].clone(), b: params[1].clone(), name: "critic.fc".into() };
+    let mut bn = BatchNorm::new("critic.bn", h).unwrap();
+    bn.gamma = params[2].clone();
+    bn.beta = params[3].clone();
+    let x = Tensor::from_f32(xd, &[net.b, i]).unwrap().leaf();
+    assert!(logan_engine::ops::bn_layer::fits(&x, &fc.w).unwrap(), "the fused layer should take this critic");
+    let a1 = fc_bn_relu(&fc, &bn, &x, BnMode::Batch { update: false }, net.dropout).unwrap();
+    let f = ops::sum_all(&ops::linear(&a1, &params[4], &params[5], false).unwrap()).unwrap();
+    let g = grad(&f, &[&x], true).unwrap().remove(0);
+    let p =
+        ops::mean_all(&ops::square(&ops::affine(&ops::row_norm(&g).unwrap(), 1.0, -1.0).unwrap()).unwrap()).unwrap();
+    let wrt: Vec<&Tensor> = params.iter().collect();
+    let grads = grad(&p, &wrt, false).unwrap();
+    (p.item().unwrap(), grads.iter().map(|t| t.to_vec_f32().unwrap()).collect())
+}
+
+/// Parameters and inputs at `seed` whose ReLU inputs are all at least `margin` from 0.
+fn kinkless(net: &Net, seed: u64, margin: f64) -> (Vec<f32>, Vec<Vec<f32>>) {
+    let (b, i, h) = (net.b, net.i, net.h);
+    for s in 0..100 {
+        let sd = seed + 10 * s;
+        let xhat = randn(b * i, sd);
+        let scale = (3.0 / i as f32).sqrt();
+        let w1: Vec<f32> = randn(i * h, sd + 1).iter().map(|v| scale * v).collect();
+        let b1: Vec<f32> = randn(h, sd + 2).iter().map(|v| 0.2 * v).collect();
+        let gamma: Vec<f32> = randn(h, sd + 3).iter().map(|v| 1.0 + 0.4 * v).collect();
+        let beta: Vec<f32> = randn(h, sd + 4).iter().map(|v| 0.5 * v).collect();
+        let w2: Vec<f32> = randn(h, sd + 5).iter().map(|v| 2.0 * v / (h as f32).sqrt()).collect();
+        let b2 = randn(1, sd + 6);
+        let p = vec![w1, b1, gamma, beta, w2, b2];
+        let p64: Vec<Vec<f64>> = p.iter().map(|v| to64(v)).collect();
+        let (_, y) = critic64(net, &p64, &to64(&xhat));
+        if y.iter().all(|v| v.abs() >= margin) {
+            return (xhat, p);
+        }
+    }
+    panic!("no seed from {seed} keeps every ReLU input {margin} from 0");
+}
+
+#[test]
+fn penalty_through_the_fused_layer_matches_finite_differences() {
+    device();
+    // Widths the fused kernels take (multiples of 4), with dropout as in training.
+    let net = Net { b: 6, i: 4, h: 8, dropout: Some((0.25, 9)) };
+    let (xd, pd) = kinkless(&net, 4100, 0.05);
+    let (x64, p64): (Vec<f64>, Vec<Vec<f64>>) = (to64(&xd), pd.iter().map(|v| to64(v)).collect());
+    let (pen, grads) = penalty_fused(&net, &pd, &xd);
+    let pen64 = penalty64(&net, &p64, &x64);
+    // Tolerance: abs 1e-5 + rel 1e-4, as for the unfused critic above.
+    assert_close_f64("penalty (fused layer)", &[pen], &[pen64], 1e-5, 1e-4);
+    assert!(pen64 > 1e-2, "a penalty this small ({pen64}) would make the check weak");
+    let (num_p, _) = fd(&move |p, x| penalty64(&net, p, x), &p64, &x64, 1e-5);
+    for (k, name) in NAMES.iter().enumerate() {
+        // Tolerance: abs 5e-6 + rel 5e-4, as above.
+        assert_close_f64(&format!("fused: dP/d {name}"), &grads[k], &num_p[k], 5e-6, 5e-4);
+    }
+    for k in [0, 2, 4] {
+        assert!(num_p[k].iter().any(|v| v.abs() > 1e-3), "{}: FD gradient is all ~0", NAMES[k]);
+    }
+}
+
+#[test]
+fn penalty_at_paper_widths_matches_finite_differences() {
+    // One hidden layer of the paper's critic: batch 128, 256 -> 256 -> 1, dropout 0.1,
+    // through the fused layer. Checked along a random direction per parameter tensor
+    // (d/dh P(theta + h v) against the gradient's contraction with v) and at a few
+    // single weights, by central differences of the f64 penalty (h = 1e-7: every ReLU
+    // input moves by well under the margin asserted).
+    device();
+    let net = Net { b: 128, i: 256, h: 256, dropout: Some((0.1, 21)) };
+    let (xd, pd) = kinkless(&net, 5200, 1e-4);
+    let (x64, p64): (Vec<f64>, Vec<Vec<f64>>) = (to64(&xd), pd.iter().map(|v| to64(v)).collect());
+    let (pen, grads) = penalty_fused(&net, &pd, &xd);
+    let pen64 = penalty64(&net, &p64, &x64);
+    assert_close_f64("penalty (paper widths)", &[pen], &[pen64], 1e-5, 1e-3);
+    assert!(pen64 > 1e-3, "a penalty this small ({pen64}) would make the check weak");
+    let h = 1e-7;
+    let at = |k: usize, dir: &[f64], sign: f64| -> f64 {
+        let mut p = p64.clone();
+        p[k].iter_mut().zip(dir).for_each(|(v, d)| *v += sign * h * d);
+        penalty64(&net, &p, &x64)
+    };
+    let mut report = Vec::new();
+    for (k, name) in NAMES.iter().enumerate() {
+        let dir: Vec<f64> = randn(p64[k].len(), 6000 + k as u64).iter().map(|&v| v.signum() as f64).collect();
+        let num = (at(k, &dir, 1.0) - at(k, &dir, -1.0)) / (2.0 * h);
+        let got: f64 = grads[k].iter().zip(&dir).map(|(g, d)| *g as f64 * d).sum();
+        let scale: f64 = grads[k].iter().map(|g| (*g as f64).abs()).sum();
+        // Tolerance: 2e-3 of the sum of |gradient| (f32 sums over 128 rows and 256
+        // features, twice through batch norm) + 1e-6.
+        let tol = 2e-3 * scale + 1e-6;
+        report.push(format!("{name}: FD {num:.6e}, GPU {got:.6e}"));
+        assert!(
+            (got - num).abs() <= tol,
+            "dP/d {name} along a random direction: GPU {got}, FD {num} (tolerance {tol})"
+        );
+    }
+    // Single weights of w1, gamma and w2.
+    for (k, idx) in [(0, 3usize), (0, 40_000), (2, 7), (2, 200), (4, 11)] {
+        let mut dir = vec![0.0; p64[k].len()];
+        dir[idx] = 1.0;
+        let num = (at(k, &dir, 1.0) - at(k, &dir, -1.0)) / (2.0 * h);
+        let got = grads[k][idx] as f64;
+        // Tolerance: abs 1e-6 + rel 2e-3.
+        assert!((got - num).abs() <= 1e-6 + 2e-3 * num.abs(), "dP/d {}[{idx}]: GPU {got}, FD {num}", NAMES[k]);
+        report.push(format!("{}[{idx}]: FD {num:.6e}, GPU {got:.6e}", NAMES[k]));
+    }
+    eprintln!("paper-width penalty P = {pen64:.6}:\n  {}", report.join("\n  "));
 }
