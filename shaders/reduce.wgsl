@@ -6,6 +6,7 @@ struct Params {
     k: u32,
     i: u32,
     chunk: u32, // sum_mid: how many k each invocation adds (partial sums over chunks)
+    scale: f32, // sum_mid, expand_mid: a factor on every result (1 for plain sums; 1 / K for means)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -33,17 +34,17 @@ fn sum_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     for (var k = k0; k < k1; k++) {
         s += x[(a * p.k + k) * p.i + i];
     }
-    out[t] = s;
+    out[t] = s * p.scale;
 }
 
-// out[a, k, i] = x[a, i]
+// out[a, k, i] = x[a, i] * scale
 @compute @workgroup_size(256)
 fn expand_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let t = index(gid, nwg);
     if t >= p.a * p.k * p.i { return; }
     let i = t % p.i;
     let a = t / (p.i * p.k);
-    out[t] = x[a * p.i + i];
+    out[t] = x[a * p.i + i] * p.scale;
 }
 
 // out_idx[a, i] = the first k with the largest x[a, k, i].

@@ -1,8 +1,8 @@
 //! What the fused path reuses between dispatches: parameter uniforms (one slot per
 //! distinct content, recycled after a submit when the pages fill) and bind groups (one
 //! per pipeline, slot and buffers). A repeated training step creates no bind group after
-//! its first runs, and gives the same values as the unfused path, which makes them anew
-//! every time. One test: the device's counters are global and tests run in parallel.
+//! its first runs and gives the same values each time (and, to rounding, those of the
+//! unfused path, which makes them anew every time). One test: the device's counters are global and tests run in parallel.
 
 use kernels_tests::*;
 use logan_engine::nn::BatchNorm;
@@ -37,8 +37,12 @@ fn repeated_steps_reuse_bind_groups_and_slots_are_recycled_safely() {
     let before = g.stats();
     let again = step(&x, &w, &b, &bn);
     let after = g.stats();
-    assert_eq!(first, want, "cached and uncached bind groups give the same values");
-    assert_eq!(again, want, "a repeated step");
+    // The fused path sums short axes in one pass, so it agrees with the unfused one to
+    // rounding (abs 1e-5 + rel 1e-5), and with itself exactly.
+    for (f, u) in first.iter().zip(&want) {
+        assert_close("fused (cached bind groups) against unfused", f, u, 1e-5, 1e-5);
+    }
+    assert_eq!(again, first, "a repeated step, its bind groups found in the cache");
     let (made, dispatched) = (after.bind_groups - before.bind_groups, after.dispatches - before.dispatches);
     assert!(dispatched > 10, "the step should record some dispatches ({dispatched})");
     assert_eq!(made, 0, "a repeated step made {made} bind groups for {dispatched} dispatches");

@@ -78,6 +78,7 @@ fn every_part_is_appended_somewhere() {
 const KNOWN: &[&str] = &[
     "adam.wgsl",
     "bn_layer.wgsl",
+    "chains.wgsl",
     "columns.wgsl",
     "elementwise.wgsl",
     "matmul.wgsl",
@@ -170,6 +171,11 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
                         }
                     }
                 }
+            }
+        }
+        "chains.wgsl" => {
+            for with_b in [0.0, 1.0] {
+                sets.push(vec![("WITH_B", with_b)]);
             }
         }
         "bn_layer.wgsl" => {

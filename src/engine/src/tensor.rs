@@ -76,6 +76,15 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
     r
 }
 
+/// Runs `f` recording ops on the tape even inside [`no_grad`] (a fused op's backward
+/// recomputing its unfused composition to differentiate it).
+pub(crate) fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
+    let prev = GRAD_ENABLED.with(|g| g.replace(true));
+    let r = f();
+    GRAD_ENABLED.with(|g| g.set(prev));
+    r
+}
+
 pub fn grad_enabled() -> bool {
     GRAD_ENABLED.with(|g| g.get())
 }

@@ -6,9 +6,30 @@ use crate::ops::elementwise::{abs, mul, mul_col, safe_recip, sub, unary_raw, Una
 use crate::ops::reduce::{mean_all, sum_cols};
 use crate::tensor::Tensor;
 
-/// mean |a - b| over all elements.
+/// mean |a - b| over all elements (fused on the fused path: `ops::chains`).
 pub fn l1_loss(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if crate::device::fused() {
+        return crate::ops::chains::l1_loss(a, b);
+    }
     mean_all(&abs(&sub(a, b)?)?)
+}
+
+/// mean over the rows of `x` of (||x_r|| - 1)^2, the WGAN-GP penalty of an input
+/// gradient (fused on the fused path: `ops::chains`).
+pub fn norm_penalty(x: &Tensor) -> Result<Tensor> {
+    if crate::device::fused() {
+        return crate::ops::chains::norm_penalty(x);
+    }
+    crate::ops::chains::norm_penalty_composed(x)
+}
+
+/// a + alpha_r (b - a) for the rows r of `[rows, cols]` a, b (one kernel on the fused
+/// path: `ops::chains`).
+pub fn lerp_rows(a: &Tensor, b: &Tensor, alpha: &Tensor) -> Result<Tensor> {
+    if crate::device::fused() {
+        return crate::ops::chains::lerp_rows(a, b, alpha);
+    }
+    crate::ops::chains::lerp_rows_composed(a, b, alpha)
 }
 
 /// Euclidean norm of each row of `[rows, cols]`: `[rows]`. Its gradient x / ||x|| is

@@ -19,6 +19,10 @@ const SCATTER_MID: Kernel = kernel!("reduce.wgsl", "scatter_mid");
 const WIDE: usize = 16384;
 const CHUNK: usize = 64;
 const MAX_LOOP: usize = 16384;
+/// On the fused path an axis this short is summed in one pass whatever the output count
+/// (a loop of 1,024 loads costs less than a second dispatch); the unfused path chunks
+/// every axis longer than `CHUNK`, as before.
+const SERIAL: usize = 1024;
 
 fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     if x.numel() != a * k * i || x.dtype() != DType::F32 {
@@ -27,49 +31,67 @@ fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     Ok(())
 }
 
-fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
+fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
     check("sum", x, a, k, i)?;
     if k == 0 {
         return Tensor::zeros(&[a, i]);
     }
     // Long axes are always chunked: llvmpipe stops an invocation's loops after 65,535
     // trips in all, silently, so no invocation may loop that long.
-    let chunk = if a * i < WIDE && k > CHUNK { CHUNK } else { k.min(MAX_LOOP) };
+    let serial = if crate::device::fused() { SERIAL } else { CHUNK };
+    let chunk = if a * i < WIDE && k > serial { CHUNK } else { k.min(MAX_LOOP) };
     let chunks = k.div_ceil(chunk);
     let out = Tensor::empty(&[a, chunks, i], DType::F32, "sum")?;
+    // The factor goes on the last pass only.
+    let pass_scale = if chunks == 1 { scale } else { 1.0 };
     gpu()?.dispatch(
         &SUM_MID,
         &[],
-        &[a as u32, k as u32, i as u32, chunk as u32],
+        &[a as u32, k as u32, i as u32, chunk as u32, pass_scale.to_bits()],
         &[(1, x.buffer()), (3, out.buffer())],
         grid((a * chunks * i) as u64, 256),
     )?;
     if chunks == 1 {
         out.reshape(&[a, i])
     } else {
-        sum_mid_raw(&out, a, chunks, i)
+        sum_mid_raw(&out, a, chunks, i, scale)
     }
+}
+
+/// `scale` times the sum over the middle axis, not recorded on the tape.
+pub(crate) fn sum_scaled_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
+    sum_mid_raw(x, a, k, i, scale)
 }
 
 /// Sum over the middle axis of `x` viewed as `[a, k, i]`, giving `[a, i]`.
 pub fn sum_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
-    let out = sum_mid_raw(x, a, k, i)?;
+    sum_mid_scaled(x, a, k, i, 1.0)
+}
+
+/// `scale` times [`sum_mid`], in the same dispatches (a mean with scale = 1 / k).
+pub fn sum_mid_scaled(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
+    let out = sum_mid_raw(x, a, k, i, scale)?;
     let shape = x.shape().to_vec();
     Ok(out.record(
         "sum",
         vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(expand_mid(g, a, k, i)?.reshape(&shape)?)])),
+        Box::new(move |_, g| Ok(vec![Some(expand_mid_scaled(g, a, k, i, scale)?.reshape(&shape)?)])),
     ))
 }
 
 /// Broadcast `x` (`[a, i]`) along a new middle axis of length `k`: `[a, k, i]`.
 pub fn expand_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
+    expand_mid_scaled(x, a, k, i, 1.0)
+}
+
+/// `scale` times [`expand_mid`], in its one dispatch.
+pub fn expand_mid_scaled(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
     check("expand", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "expand")?;
     gpu()?.dispatch(
         &EXPAND_MID,
         &[],
-        &[a as u32, k as u32, i as u32, 0],
+        &[a as u32, k as u32, i as u32, 0, scale.to_bits()],
         &[(1, x.buffer()), (3, out.buffer())],
         grid((a * k * i) as u64, 256),
     )?;
@@ -77,7 +99,7 @@ pub fn expand_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     Ok(out.record(
         "expand",
         vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(sum_mid(g, a, k, i)?.reshape(&shape)?)])),
+        Box::new(move |_, g| Ok(vec![Some(sum_mid_scaled(g, a, k, i, scale)?.reshape(&shape)?)])),
     ))
 }
 
@@ -98,13 +120,24 @@ pub fn sum_all(x: &Tensor) -> Result<Tensor> {
     sum_mid(x, 1, x.numel(), 1)?.reshape(&[1])
 }
 
+/// The mean of all elements: `[1]` (on the fused path the factor rides on the sum's
+/// last pass, and on the broadcast of its backward).
 pub fn mean_all(x: &Tensor) -> Result<Tensor> {
-    scale(&sum_all(x)?, 1.0 / x.numel().max(1) as f32)
+    let inv = 1.0 / x.numel().max(1) as f32;
+    if crate::device::fused() {
+        return sum_mid_scaled(x, 1, x.numel(), 1, inv)?.reshape(&[1]);
+    }
+    scale(&sum_all(x)?, inv)
 }
 
+/// The mean of each column of `[rows, cols]`: `[cols]`.
 pub fn mean_rows(x: &Tensor) -> Result<Tensor> {
-    let (r, _) = dims2("mean_rows", x)?;
-    scale(&sum_rows(x)?, 1.0 / r.max(1) as f32)
+    let (r, c) = dims2("mean_rows", x)?;
+    let inv = 1.0 / r.max(1) as f32;
+    if crate::device::fused() {
+        return sum_mid_scaled(x, 1, r, c, inv)?.reshape(&[c]);
+    }
+    scale(&sum_rows(x)?, inv)
 }
 
 /// Broadcast a row `[cols]` to `[rows, cols]`.

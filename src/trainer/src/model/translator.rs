@@ -10,7 +10,7 @@
 use super::{BnLayer, Norm};
 use crate::config::TranslatorConfig;
 use logan_engine::nn::{Linear, Param};
-use logan_engine::ops::{self, row_norm};
+use logan_engine::ops;
 use logan_engine::{Result, Tensor};
 
 /// An MLP of BN + ReLU (+ dropout) hidden layers and a linear output.
@@ -123,14 +123,13 @@ pub fn gradient_penalty(critic: &Critic, xhat: &Tensor, seed: u32) -> Result<Ten
     let out = critic.forward(&x, true, seed)?;
     let total = ops::sum_all(&out)?;
     let g = logan_engine::autograd::grad(&total, &[&x], true)?.remove(0);
-    let norms = row_norm(&g)?;
-    ops::mean_all(&ops::square(&ops::affine(&norms, 1.0, -1.0)?)?)
+    ops::norm_penalty(&g)
 }
 
 /// xhat = y + a (fake - y) with one a ~ U(0, 1) per row.
 pub fn interpolate(real: &Tensor, fake: &Tensor, a: &[f32]) -> Result<Tensor> {
     let at = Tensor::from_f32(a, &[a.len()])?;
-    ops::add(real, &ops::mul_col(&ops::sub(fake, real)?, &at)?)
+    ops::lerp_rows(real, fake, &at)
 }
 
 /// Critic loss for one direction: E[F(fake)] - E[F(real)] + lambda_2 GP, and the
