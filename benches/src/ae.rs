@@ -184,15 +184,37 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     let dispatches = s1.dispatches - s0.dispatches;
     let submits = s1.submits - s0.submits;
 
+    // The unfused path (`set_fused(false)`) on a twin model: its dispatches, and steps
+    // alternating with the fused ones so both see the same machine load.
+    let mut twin = Model::new(&case.cfg)?;
+    logan_engine::set_fused(false);
+    let unfused = (|| -> Result<u64> {
+        twin.step(&batches[0])?;
+        g.sync()?;
+        let u0 = g.stats().dispatches;
+        twin.step(&batches[1])?;
+        g.sync()?;
+        Ok(g.stats().dispatches - u0)
+    })();
+    logan_engine::set_fused(true);
+    let unfused_dispatches = unfused?;
+
     // Whole steps, recorded back to back and synced at the end of each; the best.
     let reps = if quick { 2 } else { 3 };
-    let mut best = f64::INFINITY;
+    let (mut best, mut best_unfused) = (f64::INFINITY, f64::INFINITY);
     for r in 0..reps {
+        logan_engine::set_fused(false);
+        let t = Instant::now();
+        let u = twin.step(&batches[r % 2]).and_then(|_| g.sync());
+        best_unfused = best_unfused.min(t.elapsed().as_secs_f64());
+        logan_engine::set_fused(true);
+        u?;
         let t = Instant::now();
         m.step(&batches[r % 2])?;
         g.sync()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
+    drop(twin);
 
     // Phases, sync-separated; the best of `reps` per phase.
     let mut phases = vec![f64::INFINITY; PHASES.len()];
@@ -214,7 +236,12 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     );
     let c = &case.cfg;
     let sa: Vec<String> = c.sa.iter().map(|s| format!("{}/{}", s.npoint, s.nsample)).collect();
-    let mut rows = vec![Row::new(format!("step {}", case.label), best * 1e3, None).note(format!(
+    let mut rows = vec![Row::new(format!("step {}", case.label), best * 1e3, None).note(
+        format!(
+            "{:.2}x the unfused path in the same run ({:.1} ms, {unfused_dispatches} dispatches); ",
+            best_unfused / best,
+            best_unfused * 1e3
+        ) + &format!(
         "n={n}, SA npoint/k {}, mlp1 {:?}, dec {:?}; {dispatches} dispatches/step ({submits} submits), peak {:.1} MiB \
          (after reset_peak, live {:.1} MiB before); {shapes_s:.1} shapes/s; {PROJ_EPOCHS} ep x {PROJ_SHAPES} shapes \
          ({} steps of B={}) -> {}",
@@ -226,7 +253,8 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         steps_per_epoch * PROJ_EPOCHS,
         case.b,
         fmt_dur(proj)
-    ))];
+    ),
+    )];
     for (name, v) in PHASES.iter().zip(&phases) {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",
