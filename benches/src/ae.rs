@@ -214,8 +214,6 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         g.sync()?;
         best = best.min(t.elapsed().as_secs_f64());
     }
-    drop(twin);
-
     // Phases, sync-separated; the best of `reps` per phase.
     let mut phases = vec![f64::INFINITY; PHASES.len()];
     for r in 0..reps.min(2) {
@@ -223,6 +221,23 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         phases.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
     }
     let phase_sum: f64 = phases.iter().sum();
+    // The same for the unfused twin: the step's time outside the EMD (which both paths
+    // run alike) is what the fused layers and Adam change.
+    let mut phases_unfused = vec![f64::INFINITY; PHASES.len()];
+    logan_engine::set_fused(false);
+    let r = (|| -> Result<()> {
+        for r in 0..reps.min(2) {
+            let t = twin.phased_step(&batches[r % 2])?;
+            phases_unfused.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
+        }
+        Ok(())
+    })();
+    logan_engine::set_fused(true);
+    r?;
+    drop(twin);
+    let outside_emd =
+        |p: &[f64]| -> f64 { PHASES.iter().zip(p).filter(|(n, _)| **n != "EMD+loss").map(|(_, v)| v).sum() };
+    let (rest, rest_unfused) = (outside_emd(&phases), outside_emd(&phases_unfused));
 
     let steps_per_epoch = PROJ_SHAPES / case.b;
     let proj = best * (steps_per_epoch * PROJ_EPOCHS) as f64;
@@ -255,6 +270,11 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         fmt_dur(proj)
     ),
     )];
+    rows.push(Row::new(format!("  {} outside the EMD", case.label), rest * 1e3, None).note(format!(
+        "the phases but EMD+loss: {:.2}x the unfused path ({:.1} ms) in the same run",
+        rest_unfused / rest,
+        rest_unfused * 1e3
+    )));
     for (name, v) in PHASES.iter().zip(&phases) {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",

@@ -45,11 +45,24 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
     for fused in [true, false] {
         set_fused(fused);
         let label = if fused { "fused" } else { "unfused" };
+        let count = |f: &dyn Fn()| -> Result<u64> {
+            let g = logan_engine::gpu()?;
+            let d0 = g.stats().dispatches;
+            f();
+            Ok(g.stats().dispatches - d0)
+        };
         let fwd = time_ms(reps, || no_grad(layer).expect("layer"));
-        rows.push(row(&format!("{shape}: layer forward, {label}"), fwd, product));
+        let n_fwd = count(&|| drop(no_grad(layer)))?;
+        rows.push(
+            row(&format!("{shape}: layer forward, {label}"), fwd, product).note_suffix(&format!("{n_fwd} dispatches")),
+        );
         let y = layer()?;
         let bwd = time_ms(reps, || grad_with_seed(&y, &dy, &wrt, false).expect("backward"));
-        rows.push(row(&format!("{shape}: layer backward (dx, dW, db, dgamma, dbeta), {label}"), bwd, 2.0 * product));
+        let n_bwd = count(&|| drop(grad_with_seed(&y, &dy, &wrt, false)))?;
+        rows.push(
+            row(&format!("{shape}: layer backward (dx, dW, db, dgamma, dbeta), {label}"), bwd, 2.0 * product)
+                .note_suffix(&format!("{n_bwd} dispatches")),
+        );
     }
     set_fused(true);
     Ok(rows)

@@ -27,6 +27,14 @@ impl Row {
         self
     }
 
+    pub fn note_suffix(mut self, suffix: &str) -> Row {
+        if !self.note.is_empty() {
+            self.note.push_str("; ");
+        }
+        self.note.push_str(suffix);
+        self
+    }
+
     pub fn note_prefix(mut self, prefix: &str) -> Row {
         self.note.insert_str(0, prefix);
         self

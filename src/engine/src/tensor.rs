@@ -70,7 +70,11 @@ thread_local! {
 
 /// Runs `f` without recording any op on the tape.
 pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
-    let prev = GRAD_ENABLED.with(|g| g.replace(false));
+    with_grad(false, f)
+}
+
+fn with_grad<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    let prev = GRAD_ENABLED.with(|g| g.replace(on));
     let r = f();
     GRAD_ENABLED.with(|g| g.set(prev));
     r
@@ -79,10 +83,7 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
 /// Runs `f` recording ops on the tape even inside [`no_grad`] (a fused op's backward
 /// recomputing its unfused composition to differentiate it).
 pub(crate) fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
-    let prev = GRAD_ENABLED.with(|g| g.replace(true));
-    let r = f();
-    GRAD_ENABLED.with(|g| g.set(prev));
-    r
+    with_grad(true, f)
 }
 
 pub fn grad_enabled() -> bool {

@@ -230,24 +230,35 @@ fn backward_kernel(s: &Saved, gamma: &Tensor, beta: &Tensor, dy: &Tensor) -> Res
     let (rows, n) = (s.z.dim(0), s.z.dim(1));
     let dz = Tensor::empty(&[rows, n], DType::F32, "fc_bn_relu.dz")?;
     let dsum = Tensor::empty(&[3, n], DType::F32, "fc_bn_relu.dsum")?;
+    column_pass(&BACKWARD, s, s.batch, gamma, beta, dy, &[(11, dz.buffer()), (12, dsum.buffer())])?;
+    Ok((dz, dsum))
+}
+
+/// One of the passes after the forward (backward, backward2): an invocation a vec4 of
+/// columns, over every row of dy and the saved z and statistics, with `outputs` bound.
+#[allow(clippy::too_many_arguments)]
+fn column_pass(
+    k: &Kernel,
+    s: &Saved,
+    batch: bool,
+    gamma: &Tensor,
+    beta: &Tensor,
+    dy: &Tensor,
+    outputs: &[(u32, &wgpu::Buffer)],
+) -> Result<()> {
+    let (rows, n) = (s.z.dim(0), s.z.dim(1));
     let g = gpu()?;
     let (wg, _) = geometry(g);
+    let mut buffers =
+        vec![(4, gamma.buffer()), (5, beta.buffer()), (6, s.stats.buffer()), (9, dy.buffer()), (10, s.z.buffer())];
+    buffers.extend_from_slice(outputs);
     g.dispatch(
-        &BACKWARD,
-        &constants(wg, false, s.batch, &s.cfg),
+        k,
+        &constants(wg, false, batch, &s.cfg),
         &params(rows, 0, n, &s.cfg, 0.0, 0.0),
-        &[
-            (4, gamma.buffer()),
-            (5, beta.buffer()),
-            (6, s.stats.buffer()),
-            (9, dy.buffer()),
-            (10, s.z.buffer()),
-            (11, dz.buffer()),
-            (12, dsum.buffer()),
-        ],
+        &buffers,
         [(n / 4).div_ceil(wg as usize) as u32, 1, 1],
-    )?;
-    Ok((dz, dsum))
+    )
 }
 
 /// The backward recorded on the tape (`create_graph`): z as a taped linear of (x, W, b);
@@ -325,23 +336,8 @@ fn backward2_kernel(
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let (rows, n) = (s.z.dim(0), s.z.dim(1));
     let out = Tensor::empty(&[2 * rows * n + n], DType::F32, "bn_relu_backward2")?;
+    column_pass(&BACKWARD2, s, true, gamma, beta, dy, &[(13, gg.buffer()), (14, out.buffer())])?;
     let g = gpu()?;
-    let (wg, _) = geometry(g);
-    g.dispatch(
-        &BACKWARD2,
-        &constants(wg, false, true, &s.cfg),
-        &params(rows, 0, n, &s.cfg, 0.0, 0.0),
-        &[
-            (4, gamma.buffer()),
-            (5, beta.buffer()),
-            (6, s.stats.buffer()),
-            (9, dy.buffer()),
-            (10, s.z.buffer()),
-            (13, gg.buffer()),
-            (14, out.buffer()),
-        ],
-        [(n / 4).div_ceil(wg as usize) as u32, 1, 1],
-    )?;
     let piece = |shape: &[usize], at: usize| -> Result<Tensor> {
         let t = Tensor::empty(shape, DType::F32, "bn_relu_backward2")?;
         g.copy_at(out.buffer(), (at * 4) as u64, t.buffer(), 0, (t.numel() * 4) as u64);
