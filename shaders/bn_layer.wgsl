@@ -11,7 +11,7 @@
 // appended; SHARE). Elsewhere every lane loads the rows itself (the same addresses
 // across lanes: broadcast loads on GPUs).
 //
-// forward:   z = x W + b (16 rows at a time, 4 k a step), written to zout; the column
+// forward:   z = x W + b (8 RB rows at a time, 4 k a step), written to zout; the column
 //            sums; then (BATCH) the variance about the mean in a second pass over z;
 //            then y. With BATCH the statistics (mean, biased variance) are written to
 //            stats; otherwise they are read from it.
@@ -64,6 +64,8 @@ override WG: u32 = 8u;
 override SHARE: bool = false;
 // Normalise by the batch's statistics (else by those in stats).
 override BATCH: bool = true;
+// Blocks of 8 rows the forward's product holds at once: 2 or 4 (fewer loads of W).
+override RB: u32 = 2u;
 override DROPOUT: bool = false;
 
 // share8 (every lane's value, from registers) and SHARE_AVAILABLE: from the part
@@ -182,9 +184,11 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
     let b = bias4[cq];
     let k4 = p.k / 4u;
     var sum = vec4<f32>(0.0);
-    for (var r0 = 0u; r0 < p.rows; r0 += 16u) {
+    for (var r0 = 0u; r0 < p.rows; r0 += 8u * RB) {
         var acc0: array<vec4<f32>, 8>;
         var acc1: array<vec4<f32>, 8>;
+        var acc2: array<vec4<f32>, 8>;
+        var acc3: array<vec4<f32>, 8>;
         for (var kq = 0u; kq < k4; kq++) {
             let wb = 4u * kq * n4 + cq;
             let b0 = w4[wb];
@@ -193,9 +197,17 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
             let b3 = w4[wb + 3u * n4];
             acc0 = fma8(acc0, load_rows(kq, r0, lane), b0, b1, b2, b3);
             acc1 = fma8(acc1, load_rows(kq, r0 + 8u, lane), b0, b1, b2, b3);
+            if RB > 2u {
+                acc2 = fma8(acc2, load_rows(kq, r0 + 16u, lane), b0, b1, b2, b3);
+                acc3 = fma8(acc3, load_rows(kq, r0 + 24u, lane), b0, b1, b2, b3);
+            }
         }
         sum += store8(acc0, r0, cq, live, b);
         sum += store8(acc1, r0 + 8u, cq, live, b);
+        if RB > 2u {
+            sum += store8(acc2, r0 + 16u, cq, live, b);
+            sum += store8(acc3, r0 + 24u, cq, live, b);
+        }
     }
     if !live {
         return;

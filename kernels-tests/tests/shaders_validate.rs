@@ -181,12 +181,13 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
         "bn_layer.wgsl" => {
             // SHARE only matters with the subgroup part (SHARE_AVAILABLE); WG 8 is the
             // subgroup width there, 64 elsewhere.
-            for bits in 0..16u32 {
+            for bits in 0..32u32 {
                 sets.push(vec![
                     ("WG", if bits & 1 == 0 { 8.0 } else { 64.0 }),
                     ("SHARE", ((bits >> 1) & 1) as f64),
                     ("BATCH", ((bits >> 2) & 1) as f64),
                     ("DROPOUT", ((bits >> 3) & 1) as f64),
+                    ("RB", (2 + 2 * ((bits >> 4) & 1)) as f64),
                 ]);
             }
         }

@@ -81,15 +81,16 @@ fn geometry(g: &Gpu) -> (u32, bool) {
 }
 
 /// Whether the fused kernels take this layer on this device: aligned widths, a batch,
-/// eight storage bindings, and loops within llvmpipe's trip limit (the forward loops
-/// rows k / 64 + rows / 16 + 2 rows times an invocation).
+/// eight storage bindings, and loops within llvmpipe's trip limit (an invocation of the
+/// forward loops rows k / 64 times over k, rows / 16 over row blocks, rows storing z and
+/// twice rows over z; the backward passes twice rows).
 pub fn fits(x: &Tensor, w: &Tensor) -> Result<bool> {
     let g = gpu()?;
     if x.dims() != 2 || w.dims() != 2 || x.dim(1) != w.dim(0) || x.dtype() != DType::F32 {
         return Ok(false);
     }
     let (rows, k, n) = (x.dim(0), w.dim(0), w.dim(1));
-    let trips = (rows * k / 64 + rows / 16 + 2 * rows + 64) as u64;
+    let trips = (rows * k / 64 + rows / 16 + 3 * rows + 64) as u64;
     let within = crate::ops::fps::loop_trip_limit()?.is_none_or(|l| trips < l);
     Ok(rows > 0
         && k > 0
@@ -107,9 +108,19 @@ fn params(rows: usize, k: usize, n: usize, cfg: &BnLayerCfg, cap: f32, unbiased:
     [rows as u32, k as u32, n as u32, seed, p.to_bits(), cfg.eps.to_bits(), cap.to_bits(), unbiased.to_bits()]
 }
 
-fn constants(wg: u32, share: bool, batch: bool, cfg: &BnLayerCfg) -> [(&'static str, f64); 4] {
+/// Overrides of a pass over `rows` rows. The forward's product holds 32 rows at a time
+/// where there are that many (about 15% faster than 16 at 128 x 256 -> 256 on
+/// llvmpipe: fewer loads of W per FMA).
+fn constants(wg: u32, share: bool, batch: bool, cfg: &BnLayerCfg, rows: usize) -> [(&'static str, f64); 5] {
     let drop = batch && cfg.dropout.is_some_and(|(p, _)| p > 0.0);
-    [("WG", wg as f64), ("SHARE", share as u32 as f64), ("BATCH", batch as u32 as f64), ("DROPOUT", drop as u32 as f64)]
+    let rb = if rows >= 32 { 4.0 } else { 2.0 };
+    [
+        ("WG", wg as f64),
+        ("SHARE", share as u32 as f64),
+        ("BATCH", batch as u32 as f64),
+        ("DROPOUT", drop as u32 as f64),
+        ("RB", rb),
+    ]
 }
 
 /// The layer forward, one dispatch (the caller checks [`fits`]). Recorded on the tape as
@@ -158,7 +169,7 @@ pub fn fc_bn_relu(
     let kernel = if share { &FORWARD_SHARE } else { &FORWARD };
     g.dispatch(
         kernel,
-        &constants(wg, share, batch, &cfg),
+        &constants(wg, share, batch, &cfg, rows),
         &params(rows, k, n, &cfg, 0.0, 0.0),
         &[
             (1, x.buffer()),
@@ -254,7 +265,7 @@ fn column_pass(
     buffers.extend_from_slice(outputs);
     g.dispatch(
         k,
-        &constants(wg, false, batch, &s.cfg),
+        &constants(wg, false, batch, &s.cfg, rows),
         &params(rows, 0, n, &s.cfg, 0.0, 0.0),
         &buffers,
         [(n / 4).div_ceil(wg as usize) as u32, 1, 1],
