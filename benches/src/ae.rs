@@ -82,9 +82,7 @@ impl Model {
     /// One step exactly as `stage_ae::train_autoencoder` records it.
     fn step(&mut self, x: &Tensor) -> Result<()> {
         let out = self.ae.loss(x, &self.emd)?;
-        let refs: Vec<&Tensor> = self.params.iter().collect();
-        let grads = grad(&out.loss, &refs, false)?;
-        self.adam.step(&grads)
+        self.adam.minimise(&out.loss)
     }
 
     /// The same step with a sync after each phase; seconds per phase (see [`PHASES`]).
@@ -195,6 +193,25 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     let submits = s1.submits - s0.submits;
     let slow = best > SLOW_STEP_S;
 
+    // The unfused path (`set_fused(false)`) on a twin model: its dispatches, and steps
+    // alternating with the fused ones so both see the same machine load. A slow case
+    // (the paper's step on lavapipe) keeps its one fused timing and has no twin.
+    let mut twin = if slow { None } else { Some(Model::new(&case.cfg)?) };
+    let mut unfused_dispatches = 0;
+    if let Some(twin) = twin.as_mut() {
+        logan_engine::set_fused(false);
+        let unfused = (|| -> Result<u64> {
+            twin.step(&batches[0])?;
+            g.sync()?;
+            let u0 = g.stats().dispatches;
+            twin.step(&batches[1])?;
+            g.sync()?;
+            Ok(g.stats().dispatches - u0)
+        })();
+        logan_engine::set_fused(true);
+        unfused_dispatches = unfused?;
+    }
+
     // Whole steps, recorded back to back and synced at the end of each; the best.
     let reps = if slow {
         0
@@ -203,13 +220,22 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     } else {
         3
     };
-    for r in 0..reps {
-        let t = Instant::now();
-        m.step(&batches[r % 2])?;
-        g.sync()?;
-        best = best.min(t.elapsed().as_secs_f64());
+    let mut best_unfused = f64::INFINITY;
+    if let Some(twin) = twin.as_mut() {
+        best = f64::INFINITY;
+        for r in 0..reps {
+            logan_engine::set_fused(false);
+            let t = Instant::now();
+            let u = twin.step(&batches[r % 2]).and_then(|_| g.sync());
+            best_unfused = best_unfused.min(t.elapsed().as_secs_f64());
+            logan_engine::set_fused(true);
+            u?;
+            let t = Instant::now();
+            m.step(&batches[r % 2])?;
+            g.sync()?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
     }
-
     // Phases, sync-separated; the best of `reps` per phase.
     let mut phases = vec![f64::INFINITY; PHASES.len()];
     for r in 0..reps.min(2) {
@@ -217,6 +243,25 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         phases.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
     }
     let phase_sum: f64 = phases.iter().sum();
+    // The same for the unfused twin: the step's time outside the EMD (which both paths
+    // run alike) is what the fused layers and Adam change.
+    let mut phases_unfused = vec![f64::INFINITY; PHASES.len()];
+    if let Some(twin) = twin.as_mut() {
+        logan_engine::set_fused(false);
+        let r = (|| -> Result<()> {
+            for r in 0..reps.min(2) {
+                let t = twin.phased_step(&batches[r % 2])?;
+                phases_unfused.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
+            }
+            Ok(())
+        })();
+        logan_engine::set_fused(true);
+        r?;
+    }
+    drop(twin);
+    let outside_emd =
+        |p: &[f64]| -> f64 { PHASES.iter().zip(p).filter(|(n, _)| **n != "EMD+loss").map(|(_, v)| v).sum() };
+    let (rest, rest_unfused) = (outside_emd(&phases), outside_emd(&phases_unfused));
 
     let steps_per_epoch = PROJ_SHAPES / case.b;
     let proj = best * (steps_per_epoch * PROJ_EPOCHS) as f64;
@@ -230,7 +275,16 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     );
     let c = &case.cfg;
     let sa: Vec<String> = c.sa.iter().map(|s| format!("{}/{}", s.npoint, s.nsample)).collect();
-    let step = Row::new(format!("step {}", case.label), best * 1e3, None).note(format!(
+    let versus = if slow {
+        String::new()
+    } else {
+        format!(
+            "{:.2}x the unfused path in the same run ({:.1} ms, {unfused_dispatches} dispatches); ",
+            best_unfused / best,
+            best_unfused * 1e3
+        )
+    };
+    let step = Row::new(format!("step {}", case.label), best * 1e3, None).note(versus + &format!(
         "n={n}, SA npoint/k {}, mlp1 {:?}, dec {:?}; {dispatches} dispatches/step ({submits} submits), peak {:.1} MiB \
          live (after reset_peak, live {:.1} MiB before), {:.1} MiB held by the buffer pool ({:.1} MiB of it new in this \
          case); {shapes_s:.2} shapes/s; \
@@ -252,6 +306,11 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     if slow {
         return Ok(rows);
     }
+    rows.push(Row::new(format!("  {} outside the EMD", case.label), rest * 1e3, None).note(format!(
+        "the phases but EMD+loss: {:.2}x the unfused path ({:.1} ms) in the same run",
+        rest_unfused / rest,
+        rest_unfused * 1e3
+    )));
     for (name, v) in PHASES.iter().zip(&phases) {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",

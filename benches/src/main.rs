@@ -1,6 +1,6 @@
 //! `bench`: timings of the engine's kernels on the process's device.
 //!
-//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dense|pointcloud|emd|ae|translator]
+//! cargo run --release -p logan-benches -- [--json] [--quick] [--only dispatch|dense|pointcloud|emd|layer|ae|translator]
 //!
 //! Each module exposes `pub fn run(quick: bool) -> Vec<Row>` ([`row::Row`]), one of
 //! its rows marked as the headline; register it in [`MODULES`]. `--only` takes one name
@@ -9,7 +9,9 @@
 
 mod ae;
 mod dense;
+mod dispatch;
 mod emd;
+mod layer;
 mod pointcloud;
 mod row;
 mod summary;
@@ -21,9 +23,11 @@ type RunFn = fn(bool) -> Vec<Row>;
 
 /// Bench modules in the order they run. Add `mod x;` above and `("x", x::run)` here.
 const MODULES: &[(&str, RunFn)] = &[
+    ("dispatch", dispatch::run),
     ("dense", dense::run),
     ("pointcloud", pointcloud::run),
     ("emd", emd::run),
+    ("layer", layer::run),
     ("ae", ae::run),
     ("translator", translator::run),
 ];
@@ -36,8 +40,8 @@ struct Args {
     summary: Option<std::path::PathBuf>,
 }
 
-const USAGE: &str =
-    "usage: bench [--json] [--quick] [--only dense|pointcloud|emd|ae|translator] | bench --list | bench --summary DIR";
+const USAGE: &str = "usage: bench [--json] [--quick] [--only dispatch|dense|pointcloud|emd|layer|ae|translator] \
+                     | bench --list | bench --summary DIR";
 
 fn parse_args() -> Result<Args, String> {
     let mut args = Args { json: false, quick: false, only: None, list: false, summary: None };

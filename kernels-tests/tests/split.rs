@@ -18,13 +18,16 @@
 
 use kernels_tests::*;
 use logan_engine::device::{with_split_limits, SplitLimits};
+use logan_engine::nn::{self, BatchNorm, BnMode, Linear, Param};
+use logan_engine::ops::bn_layer::CpuLayer;
 use logan_engine::ops::elementwise::{binary_raw, unary_raw, Bcast, Binary, Unary};
 use logan_engine::ops::group::{
     gather_points, gather_points_cpu, group, group_cpu, scatter_add, scatter_add_cpu, GatherIndex,
 };
 use logan_engine::ops::matmul::{linear, matmul_cpu, matmul_planned};
 use logan_engine::ops::reduce::{argmax_mid, expand_mid, max_mid_cpu, sum_mid, sum_mid_cpu};
-use logan_engine::ops::{self};
+use logan_engine::ops::{self, chains};
+use logan_engine::optim::{adam_cpu, Adam, AdamConfig};
 use logan_engine::{gpu, grad, EngineError, Result, Tensor};
 use rand::Rng;
 use std::sync::{Mutex, MutexGuard};
@@ -133,12 +136,20 @@ fn reductions_split_bitwise() {
     let _s = serial();
     // [a, k, i] with a > 1 (pieces of slabs), a = 1 (pieces of the long axis's chunks of
     // 64) and slabs larger than a binding (each in chunks): bitwise the one-dispatch sums.
-    for &(a, k, i) in &[(12, 30, 7), (1, 3000, 3), (1, 700, 4), (3, 500, 1)] {
+    for &(a, k, i) in &[(12, 30, 7), (1, 3000, 3), (1, 1500, 4), (3, 1500, 1)] {
         let x = randn(a * k * i, 20 + k as u64);
         let f = || sum_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
         let (whole, split) = both(&format!("sum [{a},{k},{i}]"), TINY, &f);
         bitwise(&format!("sum [{a},{k},{i}]"), &whole, &split);
         // Tolerance: f32 sums against f64, 1e-6 per added value.
+        assert_close("sum vs cpu", &split, &sum_mid_cpu(&x, a, k, i), 1e-6 * k as f32, 1e-5);
+    }
+    // Axes of up to 1,024 that the fused path sums in one pass per output: split, a slab
+    // that passes the binding is summed in chunks, another order; against the CPU only.
+    for &(a, k, i) in &[(1, 700, 4), (3, 500, 1)] {
+        let x = randn(a * k * i, 20 + k as u64);
+        let f = || sum_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
+        let (_, split) = both(&format!("sum [{a},{k},{i}]"), TINY, &f);
         assert_close("sum vs cpu", &split, &sum_mid_cpu(&x, a, k, i), 1e-6 * k as f32, 1e-5);
     }
     // Rows so wide that a chunk of 64 passes the binding: smaller chunks, so another
@@ -465,5 +476,173 @@ fn paper_width_layer_gradients_match_cpu() {
         let want = dw[q * o + j];
         assert!((fd - want).abs() <= 1e-6 * (1.0 + fd.abs()), "dW[{q},{j}]: reference {want} vs differences {fd}");
         checked += 1;
+    }
+}
+
+#[test]
+fn fused_layer_past_a_binding_runs_the_split_unfused_ops() {
+    let _s = serial();
+    // 64 x 16 -> 16: x is 4 KiB, past TINY's 1 KiB binding, so the fused layer (one
+    // dispatch whole) leaves the work to the unfused ops, which split. The split result
+    // is bitwise that composition, and both paths match the f64 reference.
+    let (r, k, n) = (64, 16, 16);
+    let mut init = rng(200);
+    let fc = Linear::new("fc", k, n, &mut init).unwrap();
+    let bn = BatchNorm::new("bn", n).unwrap();
+    bn.beta.write_f32(&randn(n, 201).iter().map(|v| 0.3 * v).collect::<Vec<_>>()).unwrap();
+    let x = randn(r * k, 202);
+    let gy = randn(r * n, 203);
+    let drop = Some((0.2, 9));
+    // (y, and the gradients of sum(y * gy) for x, W, b, gamma, beta.)
+    let run = |layer: &dyn Fn(&Tensor) -> Result<Tensor>| -> Result<Vec<f32>> {
+        let xt = Tensor::param(&x, &[r, k])?;
+        let y = layer(&xt)?;
+        let loss = ops::sum_all(&ops::mul(&y, &t(&gy, &[r, n]))?)?;
+        let mut v = y.to_vec_f32()?;
+        for g in grad(&loss, &[&xt, &fc.w, &fc.b, &bn.gamma, &bn.beta], false)? {
+            v.extend(g.to_vec_f32()?);
+        }
+        Ok(v)
+    };
+    let fused = |xt: &Tensor| nn::fc_bn_relu(&fc, &bn, xt, BnMode::Batch { update: false }, drop);
+    let composed = |xt: &Tensor| -> Result<Tensor> {
+        let h = ops::relu(&bn.forward_train(&fc.forward(xt, false)?, false)?)?;
+        ops::dropout(&h, 0.2, 9)
+    };
+    let (whole, split) = both("fc_bn_relu", TINY, &|| run(&fused));
+    let unfused = with_split_limits(TINY, || run(&composed)).unwrap();
+    bitwise("fc_bn_relu split vs the unfused ops", &split, &unfused);
+    // The reference's forward (batch statistics, the same dropout mask).
+    let to64 = |v: Vec<f32>| -> Vec<f64> { v.iter().map(|&e| e as f64).collect() };
+    let cpu = CpuLayer { rows: r, k, n, eps: 1e-5f32 as f64, dropout: drop };
+    let (w, b, gamma, beta) = (fc.w.to_vec_f32(), fc.b.to_vec_f32(), bn.gamma.to_vec_f32(), bn.beta.to_vec_f32());
+    let want = cpu.forward(
+        &to64(x.clone()),
+        &to64(w.unwrap()),
+        &to64(b.unwrap()),
+        &to64(gamma.unwrap()),
+        &to64(beta.unwrap()),
+        None,
+    );
+    // Tolerance: abs 1e-4 + rel 1e-4 (batch statistics of 64 rows in f32 against f64);
+    // gradients, fused against split unfused: abs 2e-4 + rel 1e-3.
+    assert_close_f64("fc_bn_relu whole vs cpu", &whole[..r * n], &want.y, 1e-4, 1e-4);
+    assert_close_f64("fc_bn_relu split vs cpu", &split[..r * n], &want.y, 1e-4, 1e-4);
+    assert_close("fc_bn_relu gradients, whole vs split", &split[r * n..], &whole[r * n..], 2e-4, 1e-3);
+}
+
+#[test]
+fn fused_chains_past_a_binding_run_their_split_compositions() {
+    let _s = serial();
+    // [64, 8] operands (2 KiB, past TINY's binding): the L1 loss, the norm penalty and
+    // the row interpolation run their compositions, split; bitwise those, and the f64
+    // references.
+    let (r, c) = (64, 8);
+    let a = randn(r * c, 210);
+    let b = randn(r * c, 211);
+    let alpha: Vec<f32> = randn(r, 212).iter().map(|v| v.abs().min(1.0)).collect();
+    let fused = || -> Result<Vec<f32>> {
+        let (at, bt) = (t(&a, &[r, c]), t(&b, &[r, c]));
+        let mut v = ops::l1_loss(&at, &bt)?.to_vec_f32()?;
+        v.extend(ops::norm_penalty(&at)?.to_vec_f32()?);
+        v.extend(ops::lerp_rows(&at, &bt, &t(&alpha, &[r]))?.to_vec_f32()?);
+        Ok(v)
+    };
+    let composed = || -> Result<Vec<f32>> {
+        let (at, bt) = (t(&a, &[r, c]), t(&b, &[r, c]));
+        let mut v = chains::l1_loss_composed(&at, &bt)?.to_vec_f32()?;
+        v.extend(chains::norm_penalty_composed(&at)?.to_vec_f32()?);
+        v.extend(chains::lerp_rows_composed(&at, &bt, &t(&alpha, &[r]))?.to_vec_f32()?);
+        Ok(v)
+    };
+    let (whole, split) = both("chains", TINY, &fused);
+    bitwise("chains split vs their compositions", &split, &with_split_limits(TINY, composed).unwrap());
+    let (a64, b64): (Vec<f64>, Vec<f64>) =
+        (a.iter().map(|&v| v as f64).collect(), b.iter().map(|&v| v as f64).collect());
+    let al64: Vec<f64> = alpha.iter().map(|&v| v as f64).collect();
+    let mut want = vec![chains::l1_loss_cpu(&a64, &b64), chains::norm_penalty_cpu(&a64, c)];
+    want.extend(chains::lerp_rows_cpu(&a64, &b64, &al64, c));
+    // Tolerance: means of 512 or 64 f32 terms against f64: abs 1e-5 + rel 1e-5.
+    assert_close_f64("chains whole vs cpu", &whole, &want, 1e-5, 1e-5);
+    assert_close_f64("chains split vs cpu", &split, &want, 1e-5, 1e-5);
+}
+
+#[test]
+fn adam_arenas_past_a_binding_update_in_pieces() {
+    let _s = serial();
+    // Parameters of 300 and 200 values: arenas of 576 (2.3 KiB, past TINY's binding). The
+    // first has two gradient contributions (two slots whole; summed first when split).
+    // Two steps: split is bitwise the one-dispatch update (elementwise, and the slots sum
+    // in the order of the add), and both match the f64 reference.
+    let (n1, n2) = (300, 200);
+    let (p1, p2) = (randn(n1, 220), randn(n2, 221));
+    let (c1, c2, c3) = (randn(n1, 222), randn(n1, 223), randn(n2, 224));
+    let cfg = AdamConfig { lr: 1e-2, ..AdamConfig::default() };
+    let run = || -> Result<Vec<f32>> {
+        let (t1, t2) = (Tensor::param(&p1, &[n1])?, Tensor::param(&p2, &[n2])?);
+        let params =
+            vec![Param { name: "a".into(), tensor: t1.clone() }, Param { name: "b".into(), tensor: t2.clone() }];
+        let mut adam = Adam::new(params, cfg)?;
+        for _ in 0..2 {
+            let dot = |x: &Tensor, c: &[f32]| ops::sum_all(&ops::mul(x, &t(c, &[c.len()]))?);
+            let loss = ops::add(&ops::add(&dot(&t1, &c1)?, &dot(&t1, &c2)?)?, &dot(&t2, &c3)?)?;
+            adam.minimise(&loss)?;
+        }
+        let mut v = t1.to_vec_f32()?;
+        v.extend(t2.to_vec_f32()?);
+        for (m, w) in adam.m.iter().zip(&adam.v) {
+            v.extend(m.to_vec_f32()?);
+            v.extend(w.to_vec_f32()?);
+        }
+        Ok(v)
+    };
+    let adam_dispatches =
+        || gpu().unwrap().dispatches_by_kernel().iter().find(|(k, _)| *k == "adam.wgsl::adam").map_or(0, |(_, n)| *n);
+    let a0 = adam_dispatches();
+    let (whole, split) = both("adam", TINY, &run);
+    // One update a step whole; split, pieces of at most 256 values (3 of the 576). (The
+    // unfused path, `LOGAN_UNFUSED=1`, updates a parameter a dispatch.)
+    if logan_engine::fused() {
+        assert_eq!(adam_dispatches() - a0, 2 + 2 * 3, "Adam's dispatches, whole then split");
+    }
+    bitwise("adam whole vs split", &whole, &split);
+    // The reference: gradients c1 + c2 and c3, two steps.
+    let g1: Vec<f32> = c1.iter().zip(&c2).map(|(a, b)| a + b).collect();
+    let (mut q1, mut q2) = (p1.clone(), p2.clone());
+    let (mut m1, mut v1, mut m2, mut v2) = (vec![0.0; n1], vec![0.0; n1], vec![0.0; n2], vec![0.0; n2]);
+    for step in 1..=2 {
+        adam_cpu(&mut q1, &g1, &mut m1, &mut v1, cfg, step);
+        adam_cpu(&mut q2, &c3, &mut m2, &mut v2, cfg, step);
+    }
+    let want: Vec<f32> = [q1, q2, m1, v1, m2, v2].concat();
+    // Tolerance: abs 1e-6 + rel 1e-5 (f32 moments and square roots against f64).
+    assert_close("adam split vs cpu", &split, &want, 1e-6, 1e-5);
+}
+
+#[test]
+fn split_pieces_find_their_cached_bind_groups() {
+    let _s = serial();
+    // The fused path caches bind groups by (pipeline, parameters, buffer ranges): a
+    // repeated split op (8 pieces of one buffer) finds all of them, and pieces of one
+    // buffer at different offsets are different groups (the results say so).
+    let n = 2000;
+    let x = randn(n, 230);
+    let made = || gpu().unwrap().stats().bind_groups;
+    let f = || unary_raw(&t(&x, &[n]), Unary::Affine, 2.0, -1.0)?.to_vec_f32();
+    // (first result, bind groups it made; repeated result, bind groups it made)
+    let ((first, made_first), (again, made_again)) = with_split_limits(TINY, || -> Result<_> {
+        let b0 = made();
+        let first = f()?;
+        let b1 = made();
+        let again = f()?;
+        Ok(((first, b1 - b0), (again, made() - b1)))
+    })
+    .unwrap();
+    let want: Vec<f32> = x.iter().map(|&v| Unary::Affine.cpu(v, 2.0, -1.0)).collect();
+    bitwise("split affine vs cpu", &first, &want);
+    bitwise("split affine, repeated", &again, &want);
+    if logan_engine::fused() {
+        assert!(made_first >= 8, "{made_first} bind groups for 8 pieces");
+        assert_eq!(made_again, 0, "bind groups made by the repeated op");
     }
 }

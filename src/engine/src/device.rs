@@ -7,7 +7,31 @@
 use crate::error::{EngineError, Result};
 use std::cell::Cell;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
+
+/// 0: not yet read from the environment; 1: unfused; 2: fused.
+static FUSED: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the engine takes its fused paths: gradients only where asked for, fused
+/// layers and elementwise chains, one Adam dispatch per optimiser, cached bind groups
+/// and parameter uniforms. On unless `LOGAN_UNFUSED=1`; the unfused path is the engine
+/// as it was before them, kept so that benchmarks can compare both in one process.
+pub fn fused() -> bool {
+    match FUSED.load(Ordering::Relaxed) {
+        0 => {
+            let on = std::env::var("LOGAN_UNFUSED").map_or(true, |v| v.is_empty() || v == "0");
+            FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+            on
+        }
+        v => v == 2,
+    }
+}
+
+/// Chooses the fused or the unfused path from now on (see [`fused`]).
+pub fn set_fused(on: bool) {
+    FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+}
 
 /// How to pick the adapter.
 #[derive(Debug, Clone, Default)]
@@ -23,6 +47,10 @@ pub struct Kernel {
     pub source: &'static str,
     pub entry: &'static str,
 }
+
+/// An empty kernel (`shaders/noop.wgsl`): the fixed cost of a dispatch, for benchmarks.
+#[doc(hidden)]
+pub const NOOP: Kernel = crate::kernel!("noop.wgsl", "noop");
 
 /// Declares a kernel from a file in `shaders/`.
 #[macro_export]
@@ -67,7 +95,36 @@ struct Pending {
     passes: usize,
     param_slot: u64,
     last_op: &'static str,
+    reuse: Reuse,
 }
+
+/// What the fused path keeps between dispatches: a training step records the same
+/// dispatches with the same parameters on the same pooled buffers every time, so their
+/// parameter uniforms and bind groups are made once and found again (ratchet's pools).
+#[derive(Default)]
+struct Reuse {
+    /// Parameter words -> (page, offset) of a uniform slot holding them, written once.
+    slots: HashMap<Vec<u32>, (usize, u64)>,
+    pages: Vec<wgpu::Buffer>,
+    next_slot: u64,
+    binds: HashMap<BindKey, wgpu::BindGroup>,
+}
+
+/// A bind group's identity: the pipeline, the parameter slot, and (binding, buffer,
+/// offset, size): the pieces of a split op bind ranges of one buffer.
+#[derive(PartialEq, Eq, Hash)]
+struct BindKey {
+    pipeline: usize,
+    slot: (usize, u64),
+    buffers: Vec<(u32, wgpu::Buffer, u64, Option<u64>)>,
+}
+
+/// Parameter slots per uniform page, and pages before the slots are recycled (dropout
+/// seeds and Adam's bias corrections change every step, so new contents keep coming).
+const SLOTS_PER_PAGE: u64 = 4096;
+const MAX_PAGES: usize = 4;
+/// Cached bind groups before the cache starts over (each holds its buffers alive).
+const MAX_BINDS: usize = 65536;
 
 impl Pending {
     /// The encoder with no pass open, for copies and clears.
@@ -152,6 +209,8 @@ pub struct Stats {
     pub bytes_peak: u64,
     pub dispatches: u64,
     pub submits: u64,
+    /// Bind groups created (on the fused path, cache misses only).
+    pub bind_groups: u64,
 }
 
 pub struct Gpu {
@@ -162,13 +221,18 @@ pub struct Gpu {
     pub features: wgpu::Features,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     modules: Mutex<HashMap<String, Arc<wgpu::ShaderModule>>>,
-    pool: Mutex<HashMap<(u64, bool), Vec<wgpu::Buffer>>>,
+    /// Free buffers by (size, readback). Ordered sets, and `alloc` takes the first: the
+    /// buffers a step gets then depend only on which are free, not on the order earlier
+    /// steps released them, so a repeated step binds the same buffers and finds its
+    /// cached bind groups.
+    pool: Mutex<HashMap<(u64, bool), std::collections::BTreeSet<wgpu::Buffer>>>,
     pending: Mutex<Pending>,
     params: wgpu::Buffer,
     uniform_staging: Option<wgpu::Buffer>,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
     stats: Mutex<Stats>,
+    by_kernel: Mutex<HashMap<&'static str, u64>>,
 }
 
 static GPU: OnceLock<std::result::Result<Gpu, EngineError>> = OnceLock::new();
@@ -288,17 +352,32 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             modules: Mutex::new(HashMap::new()),
             pool: Mutex::new(HashMap::new()),
-            pending: Mutex::new(Pending { pass: None, encoder: None, passes: 0, param_slot: 0, last_op: "" }),
+            pending: Mutex::new(Pending {
+                pass: None,
+                encoder: None,
+                passes: 0,
+                param_slot: 0,
+                last_op: "",
+                reuse: Reuse::default(),
+            }),
             params,
             uniform_staging,
             errors,
             lost,
             stats: Mutex::new(Stats::default()),
+            by_kernel: Mutex::new(HashMap::new()),
         })
     }
 
     pub fn stats(&self) -> Stats {
         *self.stats.lock().unwrap()
+    }
+
+    /// Dispatches recorded so far per kernel (`file::entry`), most first.
+    pub fn dispatches_by_kernel(&self) -> Vec<(&'static str, u64)> {
+        let mut v: Vec<_> = self.by_kernel.lock().unwrap().iter().map(|(k, n)| (*k, *n)).collect();
+        v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+        v
     }
 
     pub fn reset_peak(&self) {
@@ -356,7 +435,7 @@ impl Gpu {
         if bytes > self.max_buffer() {
             return Err(EngineError::TooLarge { tensor: name.into(), bytes, limit: self.max_buffer() });
         }
-        if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop()) {
+        if let Some(b) = self.pool.lock().unwrap().get_mut(&(size, readback)).and_then(|v| v.pop_first()) {
             self.account(size as i64, false);
             return Ok(b);
         }
@@ -397,7 +476,7 @@ impl Gpu {
     pub(crate) fn release(&self, buf: wgpu::Buffer, readback: bool) {
         let size = buf.size();
         self.account(-(size as i64), false);
-        self.pool.lock().unwrap().entry((size, readback)).or_default().push(buf);
+        self.pool.lock().unwrap().entry((size, readback)).or_default().insert(buf);
     }
 
     fn pipeline(&self, k: &Kernel, constants: &[(&str, f64)]) -> Arc<wgpu::ComputePipeline> {
@@ -501,16 +580,42 @@ impl Gpu {
         if pending.param_slot >= PARAM_RING_SLOTS || pending.passes >= MAX_PENDING_PASSES {
             self.submit_locked(&mut pending);
         }
-        let offset = pending.param_slot * PARAM_SLOT;
-        pending.param_slot += 1;
-        let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
-        bytes[..params.len()].copy_from_slice(params);
-        self.queue.write_buffer(&self.params, offset, bytemuck::cast_slice(&bytes));
+        let bind = if fused() {
+            self.cached_bind_group(&mut pending, k, &pipeline, params, buffers)
+        } else {
+            let offset = pending.param_slot * PARAM_SLOT;
+            pending.param_slot += 1;
+            let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
+            bytes[..params.len()].copy_from_slice(params);
+            self.queue.write_buffer(&self.params, offset, bytemuck::cast_slice(&bytes));
+            self.create_bind_group(k, &pipeline, (&self.params, offset), buffers)
+        };
+        if let Some((src, dst, bytes)) = copy {
+            pending.encoder(&self.device).copy_buffer_to_buffer(src.buffer, src.offset, dst, 0, bytes);
+        }
+        let pass = pending.pass(&self.device);
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &bind, &[]);
+        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        pending.passes += 1;
+        pending.last_op = k.name;
+        self.stats.lock().unwrap().dispatches += 1;
+        *self.by_kernel.lock().unwrap().entry(k.name).or_default() += 1;
+        Ok(())
+    }
+
+    fn create_bind_group(
+        &self,
+        k: &Kernel,
+        pipeline: &wgpu::ComputePipeline,
+        (params, offset): (&wgpu::Buffer, u64),
+        buffers: &[(u32, Binding)],
+    ) -> wgpu::BindGroup {
         let layout = pipeline.get_bind_group_layout(0);
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
             resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                buffer: &self.params,
+                buffer: params,
                 offset,
                 size: wgpu::BufferSize::new(PARAM_SLOT),
             }),
@@ -525,22 +630,68 @@ impl Gpu {
                 }),
             });
         }
-        let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        self.stats.lock().unwrap().bind_groups += 1;
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(k.name),
             layout: &layout,
             entries: &entries,
-        });
-        if let Some((src, dst, bytes)) = copy {
-            pending.encoder(&self.device).copy_buffer_to_buffer(src.buffer, src.offset, dst, 0, bytes);
+        })
+    }
+
+    /// The bind group of a dispatch on the fused path: its parameters in a uniform slot
+    /// found by content (written once), the group found by (pipeline, slot, buffers).
+    fn cached_bind_group(
+        &self,
+        pending: &mut Pending,
+        k: &Kernel,
+        pipeline: &Arc<wgpu::ComputePipeline>,
+        params: &[u32],
+        buffers: &[(u32, Binding)],
+    ) -> wgpu::BindGroup {
+        let slot = match pending.reuse.slots.get(params) {
+            Some(s) => *s,
+            None => {
+                if pending.reuse.next_slot >= SLOTS_PER_PAGE * MAX_PAGES as u64 {
+                    // Slots are about to be rewritten: what was recorded reading them
+                    // goes first (a write lands before the next submit's commands).
+                    self.submit_locked(pending);
+                    pending.reuse.slots.clear();
+                    pending.reuse.next_slot = 0;
+                }
+                let (page, offset) = (
+                    (pending.reuse.next_slot / SLOTS_PER_PAGE) as usize,
+                    pending.reuse.next_slot % SLOTS_PER_PAGE * PARAM_SLOT,
+                );
+                pending.reuse.next_slot += 1;
+                if page == pending.reuse.pages.len() {
+                    pending.reuse.pages.push(self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("param-slots"),
+                        size: PARAM_SLOT * SLOTS_PER_PAGE,
+                        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    }));
+                }
+                let mut bytes = [0u32; (PARAM_SLOT / 4) as usize];
+                bytes[..params.len()].copy_from_slice(params);
+                self.queue.write_buffer(&pending.reuse.pages[page], offset, bytemuck::cast_slice(&bytes));
+                pending.reuse.slots.insert(params.to_vec(), (page, offset));
+                (page, offset)
+            }
+        };
+        let key = BindKey {
+            pipeline: Arc::as_ptr(pipeline) as usize,
+            slot,
+            buffers: buffers.iter().map(|(i, b)| (*i, b.buffer.clone(), b.offset, b.size)).collect(),
+        };
+        if let Some(b) = pending.reuse.binds.get(&key) {
+            return b.clone();
         }
-        let pass = pending.pass(&self.device);
-        pass.set_pipeline(&pipeline);
-        pass.set_bind_group(0, &bind, &[]);
-        pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
-        pending.passes += 1;
-        pending.last_op = k.name;
-        self.stats.lock().unwrap().dispatches += 1;
-        Ok(())
+        if pending.reuse.binds.len() >= MAX_BINDS {
+            pending.reuse.binds.clear();
+        }
+        let bind = self.create_bind_group(k, pipeline, (&pending.reuse.pages[slot.0], slot.1), buffers);
+        pending.reuse.binds.insert(key, bind.clone());
+        bind
     }
 
     /// Records a zero fill of a buffer.
@@ -549,23 +700,22 @@ impl Gpu {
         pending.encoder(&self.device).clear_buffer(buf, 0, None);
     }
 
-    /// Records a buffer-to-buffer copy.
-    pub(crate) fn copy(&self, src: &wgpu::Buffer, dst: &wgpu::Buffer, bytes: u64) {
-        self.copy_range(src, 0, dst, 0, bytes);
-    }
-
-    /// Records a copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`
-    /// (all multiples of 4).
-    pub(crate) fn copy_range(
-        &self,
-        src: &wgpu::Buffer,
-        src_offset: u64,
-        dst: &wgpu::Buffer,
-        dst_offset: u64,
-        bytes: u64,
-    ) {
+    /// Records a copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`.
+    pub(crate) fn copy_at(&self, src: &wgpu::Buffer, src_offset: u64, dst: &wgpu::Buffer, dst_offset: u64, bytes: u64) {
+        if bytes == 0 {
+            return;
+        }
         let mut pending = self.pending.lock().unwrap();
         pending.encoder(&self.device).copy_buffer_to_buffer(src, src_offset, dst, dst_offset, bytes);
+    }
+
+    /// Records a zero fill of `bytes` of a buffer from `offset`.
+    pub(crate) fn clear_range(&self, buf: &wgpu::Buffer, offset: u64, bytes: u64) {
+        if bytes == 0 {
+            return;
+        }
+        let mut pending = self.pending.lock().unwrap();
+        pending.encoder(&self.device).clear_buffer(buf, offset, Some(bytes));
     }
 
     fn submit_locked(&self, pending: &mut Pending) {
@@ -593,21 +743,26 @@ impl Gpu {
 
     /// Writes host data into a buffer, ordered after all work recorded so far.
     pub(crate) fn upload(&self, buf: &wgpu::Buffer, data: &[u8]) {
+        self.upload_at(buf, 0, data);
+    }
+
+    /// [`Gpu::upload`] from byte `offset` of the buffer.
+    pub(crate) fn upload_at(&self, buf: &wgpu::Buffer, offset: u64, data: &[u8]) {
         // write_buffer lands before the *next* submit's commands, so recorded work that
         // still reads this (pooled) buffer's old contents must be submitted first.
         self.flush();
         if !data.is_empty() {
-            self.queue.write_buffer(buf, 0, data);
+            self.queue.write_buffer(buf, offset, data);
         }
     }
 
-    /// Copies a buffer's first `bytes` back to the host (submits and waits).
-    pub(crate) fn download(&self, buf: &wgpu::Buffer, bytes: u64, name: &str) -> Result<Vec<u8>> {
+    /// Copies `bytes` of a buffer from byte `offset` back to the host (submits and waits).
+    pub(crate) fn download_at(&self, buf: &wgpu::Buffer, offset: u64, bytes: u64, name: &str) -> Result<Vec<u8>> {
         if bytes == 0 {
             return Ok(Vec::new());
         }
         let staging = self.alloc(bytes, name, true)?;
-        self.copy(buf, &staging, bytes.div_ceil(4) * 4);
+        self.copy_at(buf, offset, &staging, 0, bytes.div_ceil(4) * 4);
         self.flush();
         let (tx, rx) = std::sync::mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, 0..bytes.div_ceil(4) * 4, move |r| {

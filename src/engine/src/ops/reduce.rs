@@ -20,6 +20,10 @@ const SCATTER_MID: Kernel = kernel!("reduce.wgsl", "scatter_mid");
 const WIDE: usize = 16384;
 const CHUNK: usize = 64;
 const MAX_LOOP: usize = 16384;
+/// On the fused path an axis this short is summed in one pass whatever the output count
+/// (a loop of 1,024 loads costs less than a second dispatch); the unfused path chunks
+/// every axis longer than `CHUNK`, as before.
+const SERIAL: usize = 1024;
 
 fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     if x.numel() != a * k * i || x.dtype() != DType::F32 {
@@ -29,12 +33,13 @@ fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
 }
 
 /// Records `kernel` on `[a, k, i]` in pieces of whole slabs of `a` (every operand split
-/// along `a`), `per_slab` invocations a slab.
+/// along `a`), `per_slab` invocations a slab, `scale` as the kernel's factor (expand).
 fn record_slabs(
     op: &str,
     kernel: &Kernel,
     (a, k, i): (usize, usize, usize),
     per_slab: usize,
+    scale: f32,
     operands: &[Operand],
 ) -> Result<()> {
     let g = gpu()?;
@@ -42,14 +47,14 @@ fn record_slabs(
         g.dispatch_bound(
             kernel,
             &[],
-            &[p.rows as u32, k as u32, i as u32, 0],
+            &[p.rows as u32, k as u32, i as u32, 0, scale.to_bits()],
             binds,
             grid((p.rows * per_slab) as u64, 256),
         )
     })
 }
 
-fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
+fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
     check("sum", x, a, k, i)?;
     if k == 0 {
         return Tensor::zeros(&[a, i]);
@@ -58,17 +63,20 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     // trips in all, silently, so no invocation may loop that long. A chunk of rows must
     // also fit one binding (only very wide rows make it smaller).
     let g = gpu()?;
-    let chunk = if a * i < WIDE && k > CHUNK { CHUNK } else { k.min(MAX_LOOP) };
+    let serial = if crate::device::fused() { SERIAL } else { CHUNK };
+    let chunk = if a * i < WIDE && k > serial { CHUNK } else { k.min(MAX_LOOP) };
     // (At least 2 rows a chunk, so that each pass shortens the axis.)
     let chunk = chunk.min((g.split_binding() as usize / 4 / i.max(1)).max(2));
     let chunks = k.div_ceil(chunk);
     let out = Tensor::empty(&[a, chunks, i], DType::F32, "sum")?;
+    // The factor goes on the last pass only.
+    let pass_scale = if chunks == 1 { scale } else { 1.0 };
     let record = |a: usize, binds: &[(u32, Binding)], k: usize| {
         let chunks = k.div_ceil(chunk);
         g.dispatch_bound(
             &SUM_MID,
             &[],
-            &[a as u32, k as u32, i as u32, chunk as u32],
+            &[a as u32, k as u32, i as u32, chunk as u32, pass_scale.to_bits()],
             binds,
             grid((a * chunks * i) as u64, 256),
         )
@@ -102,42 +110,63 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     if chunks == 1 {
         out.reshape(&[a, i])
     } else {
-        sum_mid_raw(&out, a, chunks, i)
+        sum_mid_raw(&out, a, chunks, i, scale)
     }
+}
+
+/// `scale` times the sum over the middle axis, not recorded on the tape.
+pub(crate) fn sum_scaled_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
+    sum_mid_raw(x, a, k, i, scale)
 }
 
 /// Sum over the middle axis of `x` viewed as `[a, k, i]`, giving `[a, i]`.
 pub fn sum_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
-    let out = sum_mid_raw(x, a, k, i)?;
+    sum_mid_scaled(x, a, k, i, 1.0)
+}
+
+/// `scale` times [`sum_mid`], in the same dispatches (a mean with scale = 1 / k).
+pub fn sum_mid_scaled(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
+    let out = sum_mid_raw(x, a, k, i, scale)?;
     let shape = x.shape().to_vec();
     Ok(out.record(
         "sum",
         vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(expand_mid(g, a, k, i)?.reshape(&shape)?)])),
+        Box::new(move |_, g| Ok(vec![Some(expand_mid_scaled(g, a, k, i, scale)?.reshape(&shape)?)])),
     ))
 }
 
 /// Broadcast `x` (`[a, i]`) along a new middle axis of length `k`: `[a, k, i]`.
 pub fn expand_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
+    expand_mid_scaled(x, a, k, i, 1.0)
+}
+
+/// `scale` times [`expand_mid`], in its one dispatch.
+pub fn expand_mid_scaled(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<Tensor> {
     check("expand", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "expand")?;
     let g = gpu()?;
     if a > 1 {
         let operands =
             [Operand::rows(x.buffer(), i, a * i, &[1]), Operand::rows_out(out.buffer(), k * i, a * k * i, &[3])];
-        record_slabs("expand", &EXPAND_MID, (a, k, i), k * i, &operands)?;
+        record_slabs("expand", &EXPAND_MID, (a, k, i), k * i, scale, &operands)?;
     } else {
         // One row repeated: pieces of the copies.
         let operands = [Operand::whole(x.buffer(), &[1]), Operand::rows_out(out.buffer(), i, k * i, &[3])];
         for_each_piece("expand", k, Cut::ANY, &operands, |p, binds| {
-            g.dispatch_bound(&EXPAND_MID, &[], &[1, p.rows as u32, i as u32, 0], binds, grid((p.rows * i) as u64, 256))
+            g.dispatch_bound(
+                &EXPAND_MID,
+                &[],
+                &[1, p.rows as u32, i as u32, 0, scale.to_bits()],
+                binds,
+                grid((p.rows * i) as u64, 256),
+            )
         })?;
     }
     let shape = x.shape().to_vec();
     Ok(out.record(
         "expand",
         vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(sum_mid(g, a, k, i)?.reshape(&shape)?)])),
+        Box::new(move |_, g| Ok(vec![Some(sum_mid_scaled(g, a, k, i, scale)?.reshape(&shape)?)])),
     ))
 }
 
@@ -158,13 +187,24 @@ pub fn sum_all(x: &Tensor) -> Result<Tensor> {
     sum_mid(x, 1, x.numel(), 1)?.reshape(&[1])
 }
 
+/// The mean of all elements: `[1]` (on the fused path the factor rides on the sum's
+/// last pass, and on the broadcast of its backward).
 pub fn mean_all(x: &Tensor) -> Result<Tensor> {
-    scale(&sum_all(x)?, 1.0 / x.numel().max(1) as f32)
+    let inv = 1.0 / x.numel().max(1) as f32;
+    if crate::device::fused() {
+        return sum_mid_scaled(x, 1, x.numel(), 1, inv)?.reshape(&[1]);
+    }
+    scale(&sum_all(x)?, inv)
 }
 
+/// The mean of each column of `[rows, cols]`: `[cols]`.
 pub fn mean_rows(x: &Tensor) -> Result<Tensor> {
-    let (r, _) = dims2("mean_rows", x)?;
-    scale(&sum_rows(x)?, 1.0 / r.max(1) as f32)
+    let (r, c) = dims2("mean_rows", x)?;
+    let inv = 1.0 / r.max(1) as f32;
+    if crate::device::fused() {
+        return sum_mid_scaled(x, 1, r, c, inv)?.reshape(&[c]);
+    }
+    scale(&sum_rows(x)?, inv)
 }
 
 /// Broadcast a row `[cols]` to `[rows, cols]`.
@@ -187,7 +227,7 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
     }
     let out = Tensor::empty(&[a, i], DType::U32, "argmax")?;
     let operands = [Operand::rows(x.buffer(), k * i, a * k * i, &[1]), Operand::rows_out(out.buffer(), i, a * i, &[4])];
-    record_slabs("argmax", &ARGMAX_MID, (a, k, i), i, &operands)?;
+    record_slabs("argmax", &ARGMAX_MID, (a, k, i), i, 1.0, &operands)?;
     Ok(out)
 }
 
@@ -200,7 +240,7 @@ pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Res
         Operand::rows(idx.buffer(), i, a * i, &[2]),
         Operand::rows_out(out.buffer(), i, a * i, &[3]),
     ];
-    record_slabs("gather_mid", &GATHER_MID, (a, k, i), i, &operands)?;
+    record_slabs("gather_mid", &GATHER_MID, (a, k, i), i, 1.0, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "gather_mid",
@@ -218,7 +258,7 @@ pub fn scatter_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Re
         Operand::rows(idx.buffer(), i, a * i, &[2]),
         Operand::rows_out(out.buffer(), k * i, a * k * i, &[3]),
     ];
-    record_slabs("scatter_mid", &SCATTER_MID, (a, k, i), k * i, &operands)?;
+    record_slabs("scatter_mid", &SCATTER_MID, (a, k, i), k * i, 1.0, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
     Ok(out.record(
         "scatter_mid",

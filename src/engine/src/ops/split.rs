@@ -187,7 +187,7 @@ pub(crate) fn for_each_piece(
             } else {
                 let tmp = g.alloc(size, "split scratch", false)?;
                 if bytes > 0 {
-                    g.copy_range(o.buffer, start, &tmp, 0, bytes);
+                    g.copy_at(o.buffer, start, &tmp, 0, bytes);
                 }
                 scratch.push(Some(tmp));
             }
@@ -208,7 +208,7 @@ pub(crate) fn for_each_piece(
             let Some(tmp) = tmp else { continue };
             if let (true, Some((start, bytes))) = (o.output, place) {
                 if *bytes > 0 {
-                    g.copy_range(&tmp, 0, o.buffer, *start, *bytes);
+                    g.copy_at(&tmp, 0, o.buffer, *start, *bytes);
                 }
             }
             g.release(tmp, false);
