@@ -1,39 +1,54 @@
 // Earth Mover's Distance by the Jacobi auction with epsilon scaling. One workgroup per
-// cloud pair runs phases and rounds inside the kernel, with barriers between the passes
-// of a round; the state lives in storage buffers (O(n) per cloud), so a dispatch can stop
-// between two steps and the next dispatch carries on where it stopped.
+// cloud pair (entry point `auction`) runs the phases and rounds inside the kernel, with
+// barriers between the passes of a round; the state lives in storage buffers (O(n) per
+// cloud), so a dispatch can stop between two steps and the next dispatch carries on
+// where it stopped. Optionally (p.split > 0) the bids of a round with many bidders are
+// placed by `auction_bids`, p.split workgroups per cloud, dispatched before each
+// `auction` dispatch: the big rounds use many workgroups, the long tail of rounds with a
+// few bidders stays in one.
 //
 // Why dispatches stop: Mesa's llvmpipe (lavapipe) ends every loop of a shader, silently,
 // once the shader (per 8-lane chunk of a workgroup) has run 65,535 loop iterations in
 // total, all loops together (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS "loop limiter"). So
 // each dispatch has a budget of loop iterations (p.budget: below that limit on CPU
-// adapters; on GPUs it bounds a dispatch's duration, for display watchdogs), counts the
-// worst case of every step before it takes it, and stops when the next step would pass
-// the budget. The host dispatches again until every cloud reports all phases done.
-// Hand-unrolled loops (scan_strided, scan4) keep the iteration counts down.
+// adapters; on GPUs it bounds a dispatch's duration, for display watchdogs), checks the
+// worst case of every step before it takes it, counts what the step used, and stops when
+// the next step could pass the budget. The host dispatches again until every cloud
+// reports done. Hand-unrolled loops keep the iteration counts down. The host sizes
+// p.split so that one `auction_bids` slice fits the budget.
 //
-// The reference is src/engine/src/ops/emd/cpu.rs (bid_phase / resolve_phase /
-// assign_phase): the same f32 arithmetic in the same order, the same tie key, the same
-// conflict rule (highest bid by u32 atomicMax on the bits of the non-negative f32 bid,
-// then lowest bidder index by atomicMin), so the result does not depend on the order in
-// which invocations run. Only unassigned points bid; they are kept in a list per cloud
-// whose order is irrelevant (each bid depends only on the bidder and the prices).
+// The reference is src/engine/src/ops/emd/cpu.rs (nn_scale, phase_eps, bid_phase,
+// resolve_phase, assign_phase): the same f32 arithmetic in the same order, the same tie
+// rule (lowest tie_key among the targets of best value), the same conflict rule (highest
+// bid by u32 atomicMax on the bits of the non-negative f32 bid, then lowest bidder index
+// by atomicMin), so the result does not depend on the order in which invocations run.
+// Only unassigned points bid; they are kept in a list per cloud whose order is irrelevant
+// (each bid depends only on the bidder and the prices).
 //
 // Per cloud c (element k of cloud c lives at c * n + k):
 //   bp[j]       b_j's coordinates in xyz, its price in w (one 16-byte load per target)
 //   a2b[i]      target of a_i or NONE;  b2a[j]  owner of b_j or NONE
-//   bid[i]      (target, f32 bits of the bid) of a_i's bid this round
+//   bid[i]      (target, f32 bits of the bid) of a_i's bid this round; before the first
+//               phase, scratch of the nearest-neighbour sweep
 //   maxbid[j]   max bid bits on b_j this round (0 = none)
 //   winner[j]   lowest bidder index with that max (NONE = none)
 //   lists       two lists of n u32 per cloud: the unassigned points of this round / next
-//   st[c * ST_WORDS + ...] the cloud's progress (ST_*): zeroed by the host, read and
-//               written by invocation 0 only, except ST_NEXT (append cursor)
+//   prices[j]   warm-start prices in (FLAG_WARM), the final prices out
+//   st[c * p.st_words + ...] the cloud's progress (ST_*), then per phase its eps (bits),
+//               rounds and bids: zeroed by the host, written by invocation 0 only,
+//               except ST_NEXT (append cursor) and ST_SPLIT
+//
+// Steps of a cloud: init (coordinates, prices 0, extent), in relative mode the sweep
+// (nearest distance of every a_i, its mean: the eps scale), the eps of every phase and
+// the warm prices, then the phases, then the prices out.
 //
 // One round, for the m points of the current list:
 // (1) bids: each point scans all b_j: value = -||a_i - b_j|| - price_j, best and second
-//     best, bid = price_best + (best - second) + eps, atomicMax. In batches, in uniform
-//     control flow: 4 points per lane (one load of b_j for four distances) while more
-//     than WG are left, 1 per lane while more than WG / 2 are left, else g = WG /
+//     best, bid = price_best + (best - second) + eps, atomicMax. The scan keeps values
+//     only (max / min / select; an exact tie on the best is noted) and a second pass
+//     finds the tie key's choice only for batches where a bidder tied. In batches, in
+//     uniform control flow: 4 points per lane (one load of b_j for four distances) while
+//     more than WG are left, 1 per lane while more than WG / 2 are left, else g = WG /
 //     2^ceil(log2(left)) lanes per point, each scanning every g-th target, the partial
 //     scans merged in workgroup memory (merge: same result as one sequential scan).
 //     A dispatch may stop between two batches: the bids so far stay in bid / maxbid.
@@ -45,7 +60,7 @@
 // or after max_rounds rounds; ST_LEFT keeps the final phase's leftover count, which the
 // host completes (cpu::repair).
 
-// Invocations per workgroup (one workgroup per cloud): 8 on lavapipe, 256 on GPUs.
+// Invocations per workgroup: 8 on lavapipe, 256 on GPUs.
 override WG: u32 = 8;
 // Full scans share their loads of b_j through subgroup broadcasts (WG = subgroup size =
 // 8, llvmpipe, where a storage load all lanes make costs as much as 8 different ones):
@@ -57,8 +72,11 @@ override SHARE: bool = false;
 
 const NONE: u32 = 0xffffffffu;
 const NEG_BIG: f32 = -3.40282347e+38;
+// Nearest distances are summed in blocks of this many points, then the blocks in order:
+// a fixed order whatever the workgroup size (cpu::nn_scale does the same).
+const BLOCK: u32 = 64u;
 
-const ST_PHASE: u32 = 0u;  // current phase; == p.phases when the cloud is done
+const ST_PHASE: u32 = 0u;  // current phase; == p.phases when the phases are done
 const ST_STARTED: u32 = 1u; // 1: the current phase has started
 const ST_M: u32 = 2u;      // size of the current list
 const ST_ROUNDS: u32 = 3u; // rounds run in the current phase
@@ -66,16 +84,38 @@ const ST_TOTAL: u32 = 4u;  // rounds run in all phases
 const ST_PARITY: u32 = 5u; // which of the two lists is current
 const ST_LEFT: u32 = 6u;   // points left unassigned when the last phase ended
 const ST_NEXT: u32 = 7u;   // append cursor of the next list (during a round)
-const ST_BIDPOS: u32 = 8u; // list entries of this round whose bids are placed
-const ST_WORDS: u32 = 16u;
+const ST_BIDPOS: u32 = 8u; // list entries of this round whose bids are placed (sweep: bidders done)
+const ST_STEP: u32 = 9u;   // STEP_*: where the cloud is
+const ST_SPLIT: u32 = 10u; // ST_TOTAL + 1 of the round whose bids auction_bids placed
+const ST_MNN: u32 = 11u;   // f32 bits: mean nearest-neighbour distance (relative mode)
+const ST_EXT: u32 = 12u;   // f32 bits: largest |coordinate| of both clouds
+const ST_BIDS: u32 = 13u;  // bids placed in the current phase
+const ST_FIXED: u32 = 16u; // then eps bits [phases], rounds [phases], bids [phases]
+
+const STEP_INIT: u32 = 0u;  // nothing done yet
+const STEP_SWEEP: u32 = 1u; // coordinates loaded; nearest-neighbour sweep (relative mode)
+const STEP_EPS: u32 = 2u;   // eps of the phases and the warm prices next
+const STEP_RUN: u32 = 3u;   // phases
+const STEP_DONE: u32 = 4u;  // prices written out: the host may read everything
+
+const FLAG_RELATIVE: u32 = 1u; // eps_schedule holds multiples of the mean nearest distance
+const FLAG_WARM: u32 = 2u;     // start from `prices` (shifted to a minimum of 0)
+
+const MODE_BID: u32 = 0u;
+const MODE_SWEEP: u32 = 1u;
 
 struct Params {
     n: u32,          // points per cloud
     clouds: u32,     // B
     max_rounds: u32, // round cap per phase
     phases: u32,     // length of the eps schedule
-    budget: u32,     // loop iterations this dispatch may use (per 8-lane chunk)
+    budget: u32,     // loop iterations a dispatch may use (per 8-lane chunk)
     zero: u32,       // always 0; stops fma contraction (see dist)
+    flags: u32,      // FLAG_*
+    split: u32,      // workgroups per cloud of auction_bids; 0: auction places every bid
+    split_min: u32,  // list size from which a round's bids are left to auction_bids
+    st_words: u32,   // status words per cloud: ST_FIXED + 3 * phases
+    inv_n: f32,      // 1 / n in f32 (computed by the host)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -88,8 +128,9 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> maxbid: array<atomic<u32>>; // [B, n]
 @group(0) @binding(8) var<storage, read_write> winner: array<atomic<u32>>; // [B, n]
 @group(0) @binding(9) var<storage, read_write> lists: array<u32>; // [B, 2, n]
-@group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, ST_WORDS], zeroed by the host
+@group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, st_words], zeroed by the host
 @group(0) @binding(11) var<storage, read> eps_schedule: array<f32>; // [phases]
+@group(0) @binding(12) var<storage, read_write> prices: array<f32>; // [B, n]
 
 // Workgroup copies of the cloud's progress (uniform through workgroupUniformLoad).
 struct State {
@@ -101,12 +142,32 @@ struct State {
     parity: u32,
     left: u32,
     bidpos: u32,
+    step: u32,
+    bids: u32,
+    split: u32,
 }
 var<workgroup> state: State;
-// Partial scans of the cooperative bid batches.
+
+// One batch of bids (or of the sweep): list entries [start, min(start + 4 WG, end)).
+struct Job {
+    base: u32,  // c * n
+    cur: u32,   // offset of the current list
+    start: u32,
+    end: u32,
+    eps: f32,
+    mode: u32,  // MODE_*
+}
+var<workgroup> job: Job;
+// Set when a bidder of the batch tied on its best value (atomicOr), read uniformly.
+var<workgroup> tie_any: atomic<u32>;
+var<workgroup> tie_flag: u32;
+// Loop iterations the last batch used (written by lane 0, read uniformly).
+var<workgroup> batch_used: u32;
+// Partial scans of the cooperative batches; reductions.
 var<workgroup> part_best: array<f32, WG>;
 var<workgroup> part_second: array<f32, WG>;
 var<workgroup> part_bj: array<u32, WG>;
+var<workgroup> part_tie: array<u32, WG>;
 
 // ||a - b|| as cpu::dist_f32 computes it: each product rounded on its own (sqdist, from
 // part_sqdist.wgsl, so no driver contracts a * b + c into an fma).
@@ -128,23 +189,37 @@ fn tie_key(i: u32, j: u32) -> u32 {
     return x;
 }
 
-// Best value, second best, argmax of one bidder's scan so far.
+// A bidder's scan so far: best value, second best, the first target of the best value,
+// and tie = 1 when another target has that same best value (then the tie key picks).
 struct Scan {
     best: f32,
     second: f32,
     bj: u32,
+    tie: u32,
 }
 
-fn consider(s: Scan, i: u32, j: u32, v: f32) -> Scan {
-    var r = s;
-    if v > r.best || (v == r.best && tie_key(i, j) < tie_key(i, r.bj)) {
-        r.second = r.best;
-        r.best = v;
-        r.bj = j;
-    } else if v > r.second {
-        r.second = v;
+fn scan0() -> Scan {
+    return Scan(NEG_BIG, NEG_BIG, 0u, 0u);
+}
+
+// Target j of value v: the best and second best values of a sequential scan
+// (cpu::bid_phase) by max / min / select, no branch and no tie key.
+fn take(s: Scan, j: u32, v: f32) -> Scan {
+    let gt = v > s.best;
+    let eq = v == s.best;
+    return Scan(max(s.best, v), max(s.second, min(v, s.best)), select(s.bj, j, gt), select(select(s.tie, 1u, eq), 0u, gt));
+}
+
+// The scans of two disjoint parts of the targets, combined: the same best and second best
+// as one sequential scan; equal bests are a tie.
+fn merge(a: Scan, b: Scan) -> Scan {
+    if b.best > a.best {
+        return Scan(b.best, max(b.second, a.best), b.bj, b.tie);
     }
-    return r;
+    if a.best > b.best {
+        return Scan(a.best, max(a.second, b.best), a.bj, a.tie);
+    }
+    return Scan(a.best, a.best, a.bj, 1u);
 }
 
 fn value(pa: vec3<f32>, base: u32, j: u32) -> f32 {
@@ -152,58 +227,128 @@ fn value(pa: vec3<f32>, base: u32, j: u32) -> f32 {
     return -dist(pa, q.xyz) - q.w;
 }
 
-// The scan of two disjoint parts of the targets, combined: the same best, second best
-// and argmax as one sequential scan (the best is unique by the tie key, which is a
-// bijection of j; the second best is the largest of the other values).
-fn merge(a: Scan, b: Scan, i: u32) -> Scan {
-    if b.best > a.best || (b.best == a.best && tie_key(i, b.bj) < tie_key(i, a.bj)) {
-        return Scan(b.best, max(b.second, a.best), b.bj);
-    }
-    return Scan(a.best, max(a.second, b.best), a.bj);
-}
-
-// Scan of targets j0, j0 + g, j0 + 2g, ... < n for bidder i at pa.
-fn scan_strided(pa: vec3<f32>, i: u32, base: u32, j0: u32, g: u32) -> Scan {
+// Scan of targets j0, j0 + g, j0 + 2g, ... < n for a bidder at pa.
+fn scan_strided(pa: vec3<f32>, base: u32, j0: u32, g: u32) -> Scan {
     let n = p.n;
-    var sc = Scan(NEG_BIG, NEG_BIG, 0u);
+    var sc = scan0();
     var j = j0;
     for (; j + 7u * g < n; j += 8u * g) {
-        sc = consider(sc, i, j, value(pa, base, j));
-        sc = consider(sc, i, j + g, value(pa, base, j + g));
-        sc = consider(sc, i, j + 2u * g, value(pa, base, j + 2u * g));
-        sc = consider(sc, i, j + 3u * g, value(pa, base, j + 3u * g));
-        sc = consider(sc, i, j + 4u * g, value(pa, base, j + 4u * g));
-        sc = consider(sc, i, j + 5u * g, value(pa, base, j + 5u * g));
-        sc = consider(sc, i, j + 6u * g, value(pa, base, j + 6u * g));
-        sc = consider(sc, i, j + 7u * g, value(pa, base, j + 7u * g));
+        sc = take(sc, j, value(pa, base, j));
+        sc = take(sc, j + g, value(pa, base, j + g));
+        sc = take(sc, j + 2u * g, value(pa, base, j + 2u * g));
+        sc = take(sc, j + 3u * g, value(pa, base, j + 3u * g));
+        sc = take(sc, j + 4u * g, value(pa, base, j + 4u * g));
+        sc = take(sc, j + 5u * g, value(pa, base, j + 5u * g));
+        sc = take(sc, j + 6u * g, value(pa, base, j + 6u * g));
+        sc = take(sc, j + 7u * g, value(pa, base, j + 7u * g));
     }
     for (; j < n; j += g) {
-        sc = consider(sc, i, j, value(pa, base, j));
+        sc = take(sc, j, value(pa, base, j));
     }
     return sc;
 }
 
-// Scan of all targets for bidder i, every lane its own bidder: lane l loads b_{j + l}
-// and the broadcasts give every lane all 8 (same order, same result as scan_strided).
-fn scan_shared(pa: vec3<f32>, i: u32, base: u32, lane: u32) -> Scan {
+// Scan of all targets, every lane its own bidder: lane l loads b_{j + l} and the
+// broadcasts give every lane all 8 (same order, same result as scan_strided).
+fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
     let n = p.n;
-    var sc = Scan(NEG_BIG, NEG_BIG, 0u);
+    var sc = scan0();
     var j = 0u;
     for (; j + 8u <= n; j += 8u) {
         let w = share8(bp[base + j + lane]);
-        sc = consider(sc, i, j, -dist(pa, w[0].xyz) - w[0].w);
-        sc = consider(sc, i, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
-        sc = consider(sc, i, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
-        sc = consider(sc, i, j + 3u, -dist(pa, w[3].xyz) - w[3].w);
-        sc = consider(sc, i, j + 4u, -dist(pa, w[4].xyz) - w[4].w);
-        sc = consider(sc, i, j + 5u, -dist(pa, w[5].xyz) - w[5].w);
-        sc = consider(sc, i, j + 6u, -dist(pa, w[6].xyz) - w[6].w);
-        sc = consider(sc, i, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
+        sc = take(sc, j, -dist(pa, w[0].xyz) - w[0].w);
+        sc = take(sc, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
+        sc = take(sc, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
+        sc = take(sc, j + 3u, -dist(pa, w[3].xyz) - w[3].w);
+        sc = take(sc, j + 4u, -dist(pa, w[4].xyz) - w[4].w);
+        sc = take(sc, j + 5u, -dist(pa, w[5].xyz) - w[5].w);
+        sc = take(sc, j + 6u, -dist(pa, w[6].xyz) - w[6].w);
+        sc = take(sc, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
     }
     for (; j < n; j++) {
-        sc = consider(sc, i, j, value(pa, base, j));
+        sc = take(sc, j, value(pa, base, j));
     }
     return sc;
+}
+
+// The tie key's choice among the targets of value `best`: the running (key, target)
+// with target NONE while none is found; tie keys are distinct for one bidder (tie_key
+// is a bijection of j), so the choice does not depend on the order.
+fn key_take(kb: vec2<u32>, i: u32, j: u32, v: f32, best: f32) -> vec2<u32> {
+    if v == best {
+        let k = tie_key(i, j);
+        if kb.y == NONE || k < kb.x {
+            return vec2<u32>(k, j);
+        }
+    }
+    return kb;
+}
+
+fn key_merge(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
+    if b.y != NONE && (a.y == NONE || b.x < a.x) {
+        return b;
+    }
+    return a;
+}
+
+// Targets j0, j0 + g, ... for the tie key's choice (see key_take); unrolled as
+// scan_strided.
+fn key_strided(pa: vec3<f32>, i: u32, base: u32, best: f32, j0: u32, g: u32) -> vec2<u32> {
+    let n = p.n;
+    var kb = vec2<u32>(0u, NONE);
+    var j = j0;
+    for (; j + 7u * g < n; j += 8u * g) {
+        kb = key_take(kb, i, j, value(pa, base, j), best);
+        kb = key_take(kb, i, j + g, value(pa, base, j + g), best);
+        kb = key_take(kb, i, j + 2u * g, value(pa, base, j + 2u * g), best);
+        kb = key_take(kb, i, j + 3u * g, value(pa, base, j + 3u * g), best);
+        kb = key_take(kb, i, j + 4u * g, value(pa, base, j + 4u * g), best);
+        kb = key_take(kb, i, j + 5u * g, value(pa, base, j + 5u * g), best);
+        kb = key_take(kb, i, j + 6u * g, value(pa, base, j + 6u * g), best);
+        kb = key_take(kb, i, j + 7u * g, value(pa, base, j + 7u * g), best);
+    }
+    for (; j < n; j += g) {
+        kb = key_take(kb, i, j, value(pa, base, j), best);
+    }
+    return kb;
+}
+
+fn point_a(base: u32, i: u32) -> vec3<f32> {
+    let k = (base + i) * 3u;
+    return vec3<f32>(xa[k], xa[k + 1u], xa[k + 2u]);
+}
+
+// Bidder i's bid from its finished scan (ties resolved), or in the sweep its nearest
+// distance (prices are 0 then, so -best is the distance itself).
+fn finish(jb: Job, i: u32, sc: Scan) {
+    if jb.mode == MODE_SWEEP {
+        bid[jb.base + i].y = bitcast<u32>(-sc.best);
+        return;
+    }
+    var second = sc.second;
+    if second == NEG_BIG {
+        second = sc.best; // n == 1: the increment is eps
+    }
+    let bidv = bp[jb.base + sc.bj].w + (sc.best - second) + jb.eps;
+    let bits = bitcast<u32>(bidv);
+    bid[jb.base + i] = vec2<u32>(sc.bj, bits);
+    atomicMax(&maxbid[jb.base + sc.bj], bits);
+}
+
+// Whether any lane reported a tie (1u) since the last clear: uniform.
+fn any_tie(mine: u32, lid: u32) -> u32 {
+    if lid == 0u {
+        atomicStore(&tie_any, 0u);
+    }
+    workgroupBarrier();
+    if mine != 0u {
+        atomicOr(&tie_any, 1u);
+    }
+    workgroupBarrier();
+    if lid == 0u {
+        tie_flag = atomicLoad(&tie_any);
+    }
+    return workgroupUniformLoad(&tie_flag);
 }
 
 struct Scan4 {
@@ -213,55 +358,273 @@ struct Scan4 {
     s3: Scan,
 }
 
-// Target j for four bidders: one load of b_j for four distances.
-fn scan4(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, i0: u32, i1: u32, i2: u32, i3: u32, base: u32, j: u32) -> Scan4 {
-    return scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j, bp[base + j]);
-}
-
-// Target j (q = bp[j]) for four bidders.
-fn scan4q(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, i0: u32, i1: u32, i2: u32, i3: u32, j: u32, q: vec4<f32>) -> Scan4 {
+// Target j (q = bp[j]) for four bidders: one load of b_j for four distances.
+fn take4(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, j: u32, q: vec4<f32>) -> Scan4 {
     return Scan4(
-        consider(r.s0, i0, j, -dist(p0, q.xyz) - q.w),
-        consider(r.s1, i1, j, -dist(p1, q.xyz) - q.w),
-        consider(r.s2, i2, j, -dist(p2, q.xyz) - q.w),
-        consider(r.s3, i3, j, -dist(p3, q.xyz) - q.w),
+        take(r.s0, j, -dist(p0, q.xyz) - q.w),
+        take(r.s1, j, -dist(p1, q.xyz) - q.w),
+        take(r.s2, j, -dist(p2, q.xyz) - q.w),
+        take(r.s3, j, -dist(p3, q.xyz) - q.w),
     );
 }
 
-fn point_a(base: u32, i: u32) -> vec3<f32> {
-    let k = (base + i) * 3u;
-    return vec3<f32>(xa[k], xa[k + 1u], xa[k + 2u]);
-}
-
-// Places bidder i's bid from its finished scan.
-fn place_bid(base: u32, i: u32, sc: Scan, eps: f32) {
-    var second = sc.second;
-    if second == NEG_BIG {
-        second = sc.best; // n == 1: the increment is eps
+// The same four bidders' tie-key choices (only those with tie set search).
+fn key4(k: array<vec2<u32>, 4>, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, i: vec4<u32>, r: Scan4, j: u32, q: vec4<f32>) -> array<vec2<u32>, 4> {
+    var o = k;
+    if r.s0.tie != 0u {
+        o[0] = key_take(o[0], i.x, j, -dist(p0, q.xyz) - q.w, r.s0.best);
     }
-    let bidv = bp[base + sc.bj].w + (sc.best - second) + eps;
-    let bits = bitcast<u32>(bidv);
-    bid[base + i] = vec2<u32>(sc.bj, bits);
-    atomicMax(&maxbid[base + sc.bj], bits);
+    if r.s1.tie != 0u {
+        o[1] = key_take(o[1], i.y, j, -dist(p1, q.xyz) - q.w, r.s1.best);
+    }
+    if r.s2.tie != 0u {
+        o[2] = key_take(o[2], i.z, j, -dist(p2, q.xyz) - q.w, r.s2.best);
+    }
+    if r.s3.tie != 0u {
+        o[3] = key_take(o[3], i.w, j, -dist(p3, q.xyz) - q.w, r.s3.best);
+    }
+    return o;
 }
 
-// Worst-case loop iterations (per 8-lane chunk) of one batch of the bid pass: 4 bidders
-// per lane, 1 per lane, or g lanes per bidder; and of the resolve and assign passes.
-fn batch4_cost() -> u32 {
+fn entry(jb: Job, k: u32) -> u32 {
+    if jb.mode == MODE_SWEEP {
+        return k;
+    }
+    return lists[jb.cur + k];
+}
+
+// Loop iterations (per 8-lane chunk) of one scan of all targets by 4 bidders per lane
+// (shared loads or not), by 1 per lane, by g lanes per bidder (the tie pass of a batch
+// costs the same, except key4_cost for 4 per lane), and the worst case of a batch: both
+// passes plus its barriers and merges.
+fn scan4_cost() -> u32 {
     if SHARE && SHARE_AVAILABLE {
         return p.n / 8u + 12u;
     }
     return p.n / 4u + 12u;
 }
 
-fn batch1_cost() -> u32 {
-    return p.n / 8u + 16u;
+fn key4_cost() -> u32 {
+    return p.n / 4u + 8u;
 }
 
-fn coop_cost(g: u32) -> u32 {
+fn scang_cost(g: u32) -> u32 {
     return p.n / (8u * g) + 16u + g;
 }
 
+// Lanes per bidder of a cooperative batch of rem <= WG / 2 entries.
+fn coop_lanes(rem: u32) -> u32 {
+    return WG >> (32u - countLeadingZeros(rem - 1u));
+}
+
+fn batch_worst(start: u32, end: u32) -> u32 {
+    let rem = end - start;
+    if rem > WG {
+        return scan4_cost() + key4_cost() + 16u;
+    }
+    if 2u * rem > WG {
+        return 2u * scang_cost(1u) + 16u;
+    }
+    return 2u * scang_cost(coop_lanes(rem)) + 16u;
+}
+
+// Entries the next batch of [start, end) takes.
+fn batch_span(start: u32, end: u32) -> u32 {
+    return min(end - start, 4u * WG);
+}
+
+// One batch of the current job (read uniformly from `job`): batch_span entries. Leaves
+// the loop iterations it used in batch_used.
+fn batch(lid: u32) {
+    let jb = workgroupUniformLoad(&job);
+    let n = p.n;
+    let base = jb.base;
+    let rem = jb.end - jb.start;
+    let bidding = jb.mode == MODE_BID;
+    if rem > WG {
+        // 4 entries per lane; entries past the end (rem < 4 WG) repeat the last one and
+        // bid nothing.
+        let k = jb.start + lid;
+        let last = jb.end - 1u;
+        let i = vec4<u32>(entry(jb, k), entry(jb, min(k + WG, last)), entry(jb, min(k + 2u * WG, last)), entry(jb, min(k + 3u * WG, last)));
+        let p0 = point_a(base, i.x);
+        let p1 = point_a(base, i.y);
+        let p2 = point_a(base, i.z);
+        let p3 = point_a(base, i.w);
+        var r = Scan4(scan0(), scan0(), scan0(), scan0());
+        var j = 0u;
+        if SHARE && SHARE_AVAILABLE {
+            // Lane l loads b_{j + l}; the broadcasts give every lane all 8.
+            for (; j + 8u <= n; j += 8u) {
+                let w = share8(bp[base + j + lid]);
+                r = take4(r, p0, p1, p2, p3, j, w[0]);
+                r = take4(r, p0, p1, p2, p3, j + 1u, w[1]);
+                r = take4(r, p0, p1, p2, p3, j + 2u, w[2]);
+                r = take4(r, p0, p1, p2, p3, j + 3u, w[3]);
+                r = take4(r, p0, p1, p2, p3, j + 4u, w[4]);
+                r = take4(r, p0, p1, p2, p3, j + 5u, w[5]);
+                r = take4(r, p0, p1, p2, p3, j + 6u, w[6]);
+                r = take4(r, p0, p1, p2, p3, j + 7u, w[7]);
+            }
+        }
+        // Manually unrolled (a loop would count against llvmpipe's limit).
+        for (; j + 4u <= n; j += 4u) {
+            r = take4(r, p0, p1, p2, p3, j, bp[base + j]);
+            r = take4(r, p0, p1, p2, p3, j + 1u, bp[base + j + 1u]);
+            r = take4(r, p0, p1, p2, p3, j + 2u, bp[base + j + 2u]);
+            r = take4(r, p0, p1, p2, p3, j + 3u, bp[base + j + 3u]);
+        }
+        for (; j < n; j++) {
+            r = take4(r, p0, p1, p2, p3, j, bp[base + j]);
+        }
+        var used = scan4_cost() + 8u;
+        let v1 = k + WG < jb.end;
+        let v2 = k + 2u * WG < jb.end;
+        let v3 = k + 3u * WG < jb.end;
+        if bidding {
+            // Clones of the last entry never need the tie pass.
+            r.s1.tie = select(0u, r.s1.tie, v1);
+            r.s2.tie = select(0u, r.s2.tie, v2);
+            r.s3.tie = select(0u, r.s3.tie, v3);
+            if any_tie(r.s0.tie | r.s1.tie | r.s2.tie | r.s3.tie, lid) != 0u {
+                var kb = array<vec2<u32>, 4>(vec2<u32>(0u, NONE), vec2<u32>(0u, NONE), vec2<u32>(0u, NONE), vec2<u32>(0u, NONE));
+                var t = 0u;
+                for (; t + 4u <= n; t += 4u) {
+                    kb = key4(kb, p0, p1, p2, p3, i, r, t, bp[base + t]);
+                    kb = key4(kb, p0, p1, p2, p3, i, r, t + 1u, bp[base + t + 1u]);
+                    kb = key4(kb, p0, p1, p2, p3, i, r, t + 2u, bp[base + t + 2u]);
+                    kb = key4(kb, p0, p1, p2, p3, i, r, t + 3u, bp[base + t + 3u]);
+                }
+                for (; t < n; t++) {
+                    kb = key4(kb, p0, p1, p2, p3, i, r, t, bp[base + t]);
+                }
+                r.s0.bj = select(r.s0.bj, kb[0].y, r.s0.tie != 0u);
+                r.s1.bj = select(r.s1.bj, kb[1].y, r.s1.tie != 0u);
+                r.s2.bj = select(r.s2.bj, kb[2].y, r.s2.tie != 0u);
+                r.s3.bj = select(r.s3.bj, kb[3].y, r.s3.tie != 0u);
+                used += key4_cost();
+            }
+        }
+        finish(jb, i.x, r.s0);
+        if v1 {
+            finish(jb, i.y, r.s1);
+        }
+        if v2 {
+            finish(jb, i.z, r.s2);
+        }
+        if v3 {
+            finish(jb, i.w, r.s3);
+        }
+        if lid == 0u {
+            batch_used = used;
+        }
+        return;
+    }
+    if 2u * rem > WG {
+        // One entry per lane.
+        let k = jb.start + lid;
+        let i = entry(jb, min(k, jb.end - 1u));
+        let pa = point_a(base, i);
+        var sc: Scan;
+        if SHARE && SHARE_AVAILABLE {
+            sc = scan_shared(pa, base, lid);
+        } else {
+            sc = scan_strided(pa, base, 0u, 1u);
+        }
+        var used = scang_cost(1u) + 8u;
+        if bidding {
+            sc.tie = select(0u, sc.tie, k < jb.end);
+            if any_tie(sc.tie, lid) != 0u {
+                if sc.tie != 0u {
+                    sc.bj = key_strided(pa, i, base, sc.best, 0u, 1u).y;
+                }
+                used += scang_cost(1u);
+            }
+        }
+        if k < jb.end {
+            finish(jb, i, sc);
+        }
+        if lid == 0u {
+            batch_used = used;
+        }
+        return;
+    }
+    // rem <= WG / 2: g >= 2 lanes per entry.
+    let g = coop_lanes(rem);
+    let slot = lid / g;
+    let lane = lid % g;
+    let i = entry(jb, jb.start + min(slot, rem - 1u));
+    let pa = point_a(base, i);
+    let sc = scan_strided(pa, base, lane, g);
+    part_best[lid] = sc.best;
+    part_second[lid] = sc.second;
+    part_bj[lid] = sc.bj;
+    part_tie[lid] = sc.tie;
+    workgroupBarrier();
+    // Merge in two levels: groups of up to 8 lanes, then the group results; the slot's
+    // result ends in its first lane.
+    let leaf = min(g, 8u);
+    var acc = sc;
+    if lane % leaf == 0u {
+        for (var q = 1u; q < leaf; q++) {
+            acc = merge(acc, Scan(part_best[lid + q], part_second[lid + q], part_bj[lid + q], part_tie[lid + q]));
+        }
+    }
+    workgroupBarrier();
+    if lane % leaf == 0u {
+        part_best[lid] = acc.best; // only this lane reads or writes its own slot now
+        part_second[lid] = acc.second;
+        part_bj[lid] = acc.bj;
+        part_tie[lid] = acc.tie;
+    }
+    workgroupBarrier();
+    if lane == 0u {
+        for (var q = 8u; q < g; q += 8u) {
+            acc = merge(acc, Scan(part_best[lid + q], part_second[lid + q], part_bj[lid + q], part_tie[lid + q]));
+        }
+    }
+    workgroupBarrier();
+    if lane == 0u {
+        part_best[lid] = acc.best;
+        part_second[lid] = acc.second;
+        part_bj[lid] = acc.bj;
+        part_tie[lid] = acc.tie;
+    }
+    var used = scang_cost(g) + 8u;
+    // Every lane of a tied slot searches its targets for the tie key's choice.
+    var lead = scan0();
+    var mine = 0u;
+    if bidding {
+        mine = select(0u, acc.tie, lane == 0u && slot < rem);
+    }
+    if any_tie(mine, lid) != 0u {
+        lead = Scan(part_best[lid - lane], part_second[lid - lane], part_bj[lid - lane], part_tie[lid - lane]);
+        var kb = vec2<u32>(0u, NONE);
+        if lead.tie != 0u {
+            kb = key_strided(pa, i, base, lead.best, lane, g);
+        }
+        workgroupBarrier();
+        part_tie[lid] = kb.x;
+        part_bj[lid] = kb.y;
+        workgroupBarrier();
+        if lane == 0u && lead.tie != 0u {
+            for (var q = 1u; q < g; q++) {
+                kb = key_merge(kb, vec2<u32>(part_tie[lid + q], part_bj[lid + q]));
+            }
+            acc.bj = kb.y;
+        }
+        used += scang_cost(g);
+    }
+    if lane == 0u && slot < rem {
+        finish(jb, i, acc);
+    }
+    if lid == 0u {
+        batch_used = used;
+    }
+    workgroupBarrier();
+}
+
+// Resolve and assign passes, worst case; plain sweeps over a cloud's targets.
 fn settle_cost(m: u32) -> u32 {
     return 8u + 2u * ((m + WG - 1u) / WG);
 }
@@ -270,15 +633,66 @@ fn sweep_cost() -> u32 {
     return 4u + 2u * ((p.n + WG - 1u) / WG);
 }
 
+// The block sums and the eps of every phase, after the sweep.
+fn scale_cost() -> u32 {
+    let blocks = (p.n + BLOCK - 1u) / BLOCK;
+    return 8u + ((blocks + WG - 1u) / WG) * BLOCK + blocks + p.phases;
+}
+
+fn reduce_cost() -> u32 {
+    return 8u + WG;
+}
+
+fn sidx(c: u32, w: u32) -> u32 {
+    return c * p.st_words + w;
+}
+
 fn save(c: u32) {
-    atomicStore(&st[c * ST_WORDS + ST_PHASE], state.phase);
-    atomicStore(&st[c * ST_WORDS + ST_STARTED], state.started);
-    atomicStore(&st[c * ST_WORDS + ST_M], state.m);
-    atomicStore(&st[c * ST_WORDS + ST_ROUNDS], state.rounds);
-    atomicStore(&st[c * ST_WORDS + ST_TOTAL], state.total);
-    atomicStore(&st[c * ST_WORDS + ST_PARITY], state.parity);
-    atomicStore(&st[c * ST_WORDS + ST_LEFT], state.left);
-    atomicStore(&st[c * ST_WORDS + ST_BIDPOS], state.bidpos);
+    atomicStore(&st[sidx(c, ST_PHASE)], state.phase);
+    atomicStore(&st[sidx(c, ST_STARTED)], state.started);
+    atomicStore(&st[sidx(c, ST_M)], state.m);
+    atomicStore(&st[sidx(c, ST_ROUNDS)], state.rounds);
+    atomicStore(&st[sidx(c, ST_TOTAL)], state.total);
+    atomicStore(&st[sidx(c, ST_PARITY)], state.parity);
+    atomicStore(&st[sidx(c, ST_LEFT)], state.left);
+    atomicStore(&st[sidx(c, ST_BIDPOS)], state.bidpos);
+    atomicStore(&st[sidx(c, ST_STEP)], state.step);
+    atomicStore(&st[sidx(c, ST_BIDS)], state.bids);
+}
+
+fn load(c: u32) {
+    state.phase = atomicLoad(&st[sidx(c, ST_PHASE)]);
+    state.started = atomicLoad(&st[sidx(c, ST_STARTED)]);
+    state.m = atomicLoad(&st[sidx(c, ST_M)]);
+    state.rounds = atomicLoad(&st[sidx(c, ST_ROUNDS)]);
+    state.total = atomicLoad(&st[sidx(c, ST_TOTAL)]);
+    state.parity = atomicLoad(&st[sidx(c, ST_PARITY)]);
+    state.left = atomicLoad(&st[sidx(c, ST_LEFT)]);
+    state.bidpos = atomicLoad(&st[sidx(c, ST_BIDPOS)]);
+    state.step = atomicLoad(&st[sidx(c, ST_STEP)]);
+    state.bids = atomicLoad(&st[sidx(c, ST_BIDS)]);
+    state.split = atomicLoad(&st[sidx(c, ST_SPLIT)]);
+}
+
+fn phase_eps(c: u32, phase: u32) -> f32 {
+    return bitcast<f32>(atomicLoad(&st[sidx(c, ST_FIXED + phase)]));
+}
+
+// Largest of the WG values in part_best (after a barrier), by lane 0.
+fn part_max() -> f32 {
+    var m = part_best[0];
+    for (var q = 1u; q < WG; q++) {
+        m = max(m, part_best[q]);
+    }
+    return m;
+}
+
+fn part_min() -> f32 {
+    var m = part_best[0];
+    for (var q = 1u; q < WG; q++) {
+        m = min(m, part_best[q]);
+    }
+    return m;
 }
 
 @compute @workgroup_size(WG)
@@ -294,34 +708,133 @@ fn auction(
     let n = p.n;
     let base = c * n;
     if lid == 0u {
-        state.phase = atomicLoad(&st[c * ST_WORDS + ST_PHASE]);
-        state.started = atomicLoad(&st[c * ST_WORDS + ST_STARTED]);
-        state.m = atomicLoad(&st[c * ST_WORDS + ST_M]);
-        state.rounds = atomicLoad(&st[c * ST_WORDS + ST_ROUNDS]);
-        state.total = atomicLoad(&st[c * ST_WORDS + ST_TOTAL]);
-        state.parity = atomicLoad(&st[c * ST_WORDS + ST_PARITY]);
-        state.left = atomicLoad(&st[c * ST_WORDS + ST_LEFT]);
-        state.bidpos = atomicLoad(&st[c * ST_WORDS + ST_BIDPOS]);
+        load(c);
     }
     var s = workgroupUniformLoad(&state);
-    if s.phase >= p.phases {
-        return; // done
+    if s.step == STEP_DONE {
+        return;
     }
     var used = 0u;
+    var stop = false;
 
-    // First dispatch: coordinates and zero prices, clean round state.
-    if s.phase == 0u && s.started == 0u {
+    // First dispatch: coordinates and zero prices, clean round state, the extent.
+    if s.step == STEP_INIT {
+        var ext = 0.0;
         for (var j = lid; j < n; j += WG) {
             let k = (base + j) * 3u;
             bp[base + j] = vec4<f32>(xb[k], xb[k + 1u], xb[k + 2u], 0.0);
             atomicStore(&maxbid[base + j], 0u);
             atomicStore(&winner[base + j], NONE);
+            ext = max(ext, max(max(abs(xa[k]), abs(xa[k + 1u])), max(abs(xa[k + 2u]), abs(xb[k]))));
+            ext = max(ext, max(abs(xb[k + 1u]), abs(xb[k + 2u])));
         }
-        used += sweep_cost();
+        part_best[lid] = ext;
+        workgroupBarrier();
+        if lid == 0u {
+            atomicStore(&st[sidx(c, ST_EXT)], bitcast<u32>(part_max()));
+        }
+        used += sweep_cost() + reduce_cost();
+        s.bidpos = 0u;
+        s.step = select(STEP_EPS, STEP_SWEEP, (p.flags & FLAG_RELATIVE) != 0u);
+        storageBarrier();
+    }
+
+    // Relative mode: the nearest distance of every a_i (prices are all 0 now), in bid
+    // batches of bidders 0..n, then their mean in a fixed order.
+    if s.step == STEP_SWEEP {
+        loop {
+            if s.bidpos >= n {
+                break;
+            }
+            if used + batch_worst(s.bidpos, n) > p.budget {
+                stop = true;
+                break;
+            }
+            if lid == 0u {
+                job = Job(base, 0u, s.bidpos, n, 0.0, MODE_SWEEP);
+            }
+            batch(lid);
+            used += workgroupUniformLoad(&batch_used);
+            s.bidpos += batch_span(s.bidpos, n);
+        }
+        if !stop && used + scale_cost() > p.budget {
+            stop = true;
+        }
+        if !stop {
+            storageBarrier();
+            let blocks = (n + BLOCK - 1u) / BLOCK;
+            for (var b = lid; b < blocks; b += WG) {
+                var sum = 0.0;
+                for (var i = b * BLOCK; i < min(n, (b + 1u) * BLOCK); i++) {
+                    sum += bitcast<f32>(bid[base + i].y);
+                }
+                bid[base + b].x = bitcast<u32>(sum);
+            }
+            storageBarrier();
+            if lid == 0u {
+                var total = 0.0;
+                for (var b = 0u; b < blocks; b++) {
+                    total += bitcast<f32>(bid[base + b].x);
+                }
+                atomicStore(&st[sidx(c, ST_MNN)], bitcast<u32>(total * p.inv_n));
+            }
+            used += scale_cost();
+            s.bidpos = 0u;
+            s.step = STEP_EPS;
+            storageBarrier();
+        }
+    }
+
+    // The eps of every phase (cpu::phase_eps) and the warm prices, shifted so that their
+    // minimum is 0 (bids must stay non-negative for the u32 atomicMax).
+    if !stop && s.step == STEP_EPS {
+        if used + 2u * sweep_cost() + reduce_cost() + p.phases + 8u > p.budget {
+            stop = true;
+        } else {
+            if lid == 0u {
+                let relative = (p.flags & FLAG_RELATIVE) != 0u;
+                let mnn = bitcast<f32>(atomicLoad(&st[sidx(c, ST_MNN)]));
+                let floor = max(bitcast<f32>(atomicLoad(&st[sidx(c, ST_EXT)])) * 1.52587890625e-5, 1e-30);
+                for (var ph = 0u; ph < p.phases; ph++) {
+                    var e = eps_schedule[ph];
+                    if relative {
+                        e = max(e * mnn, floor);
+                    }
+                    atomicStore(&st[sidx(c, ST_FIXED + ph)], bitcast<u32>(e));
+                }
+            }
+            if (p.flags & FLAG_WARM) != 0u {
+                var lo = 3.40282347e+38;
+                for (var j = lid; j < n; j += WG) {
+                    lo = min(lo, prices[base + j]);
+                }
+                part_best[lid] = lo;
+                workgroupBarrier();
+                let shift = part_min();
+                for (var j = lid; j < n; j += WG) {
+                    bp[base + j].w = prices[base + j] - shift;
+                }
+            }
+            used += 2u * sweep_cost() + reduce_cost() + p.phases + 8u;
+            s.step = STEP_RUN;
+            storageBarrier();
+        }
     }
 
     loop {
+        if stop || s.step != STEP_RUN {
+            break;
+        }
         if s.phase >= p.phases {
+            // Done: the prices out.
+            if used + sweep_cost() > p.budget {
+                break;
+            }
+            for (var j = lid; j < n; j += WG) {
+                prices[base + j] = bp[base + j].w;
+            }
+            used += sweep_cost();
+            s.step = STEP_DONE;
             break;
         }
         if s.started == 0u {
@@ -340,161 +853,50 @@ fn auction(
             s.m = n;
             s.rounds = 0u;
             s.bidpos = 0u;
+            s.bids = 0u;
             storageBarrier();
         }
         if s.m == 0u || s.rounds >= p.max_rounds {
+            if lid == 0u {
+                atomicStore(&st[sidx(c, ST_FIXED + p.phases + s.phase)], s.rounds);
+                atomicStore(&st[sidx(c, ST_FIXED + 2u * p.phases + s.phase)], s.bids);
+            }
             s.left = s.m;
             s.phase += 1u;
             s.started = 0u;
             used += 2u;
             continue;
         }
-        let eps = eps_schedule[s.phase];
+        let eps = phase_eps(c, s.phase);
         let cur = base * 2u + s.parity * n;
         let nxt = base * 2u + (1u - s.parity) * n;
         let m = s.m;
 
-        // (1) Bids, in batches: 4 list entries per lane while more than WG are left
-        // (one load of b_j for four distances), then 1 per lane while more than WG / 2
-        // are left, or else g = WG / 2^ceil(log2(left)) lanes per entry, each lane
-        // scanning every g-th target, partial scans merged in workgroup memory.
-        var stop = false;
+        // (1) Bids, in batches (see batch), or all at once by auction_bids.
+        if p.split > 0u && m >= p.split_min && s.bidpos == 0u {
+            if lid == 0u {
+                state.split = atomicLoad(&st[sidx(c, ST_SPLIT)]);
+            }
+            if workgroupUniformLoad(&state.split) == s.total + 1u {
+                s.bidpos = m;
+            } else {
+                break; // auction_bids places them before the next dispatch
+            }
+        }
         loop {
             if s.bidpos >= m {
                 break;
             }
-            let rem = m - s.bidpos;
-            if rem > WG {
-                if used + batch4_cost() > p.budget {
-                    stop = true;
-                    break;
-                }
-                used += batch4_cost();
-                // Entries past the end (rem < 4 * WG) repeat the last one and bid nothing.
-                let k = s.bidpos + lid;
-                let last = m - 1u;
-                let i0 = lists[cur + k];
-                let i1 = lists[cur + min(k + WG, last)];
-                let i2 = lists[cur + min(k + 2u * WG, last)];
-                let i3 = lists[cur + min(k + 3u * WG, last)];
-                let p0 = point_a(base, i0);
-                let p1 = point_a(base, i1);
-                let p2 = point_a(base, i2);
-                let p3 = point_a(base, i3);
-                var s0 = Scan(NEG_BIG, NEG_BIG, 0u);
-                var s1 = s0;
-                var s2 = s0;
-                var s3 = s0;
-                var j = 0u;
-                if SHARE && SHARE_AVAILABLE {
-                    // Lane l loads b_{j + l}; the broadcasts give every lane all 8.
-                    for (; j + 8u <= n; j += 8u) {
-                        let w = share8(bp[base + j + lid]);
-                        var r = scan4q(Scan4(s0, s1, s2, s3), p0, p1, p2, p3, i0, i1, i2, i3, j, w[0]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 1u, w[1]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 2u, w[2]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 3u, w[3]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 4u, w[4]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 5u, w[5]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 6u, w[6]);
-                        r = scan4q(r, p0, p1, p2, p3, i0, i1, i2, i3, j + 7u, w[7]);
-                        s0 = r.s0;
-                        s1 = r.s1;
-                        s2 = r.s2;
-                        s3 = r.s3;
-                    }
-                }
-                // Manually unrolled (a loop would count against llvmpipe's limit).
-                for (; j + 4u <= n; j += 4u) {
-                    var r = scan4(Scan4(s0, s1, s2, s3), p0, p1, p2, p3, i0, i1, i2, i3, base, j);
-                    r = scan4(r, p0, p1, p2, p3, i0, i1, i2, i3, base, j + 1u);
-                    r = scan4(r, p0, p1, p2, p3, i0, i1, i2, i3, base, j + 2u);
-                    r = scan4(r, p0, p1, p2, p3, i0, i1, i2, i3, base, j + 3u);
-                    s0 = r.s0;
-                    s1 = r.s1;
-                    s2 = r.s2;
-                    s3 = r.s3;
-                }
-                for (; j < n; j++) {
-                    let r = scan4(Scan4(s0, s1, s2, s3), p0, p1, p2, p3, i0, i1, i2, i3, base, j);
-                    s0 = r.s0;
-                    s1 = r.s1;
-                    s2 = r.s2;
-                    s3 = r.s3;
-                }
-                place_bid(base, i0, s0, eps);
-                if k + WG < m {
-                    place_bid(base, i1, s1, eps);
-                }
-                if k + 2u * WG < m {
-                    place_bid(base, i2, s2, eps);
-                }
-                if k + 3u * WG < m {
-                    place_bid(base, i3, s3, eps);
-                }
-                s.bidpos = min(m, s.bidpos + 4u * WG);
-            } else if 2u * rem > WG {
-                if used + batch1_cost() > p.budget {
-                    stop = true;
-                    break;
-                }
-                used += batch1_cost();
-                let k = s.bidpos + lid;
-                let i = lists[cur + min(k, m - 1u)];
-                var sc: Scan;
-                if SHARE && SHARE_AVAILABLE {
-                    sc = scan_shared(point_a(base, i), i, base, lid);
-                } else {
-                    sc = scan_strided(point_a(base, i), i, base, 0u, 1u);
-                }
-                if k < m {
-                    place_bid(base, i, sc, eps);
-                }
-                s.bidpos += WG;
-            } else {
-                // rem <= WG / 2, so g >= 2.
-                let g = WG >> (32u - countLeadingZeros(rem - 1u));
-                if used + coop_cost(g) > p.budget {
-                    stop = true;
-                    break;
-                }
-                used += coop_cost(g);
-                let slot = lid / g;
-                let lane = lid % g;
-                let i = lists[cur + s.bidpos + min(slot, rem - 1u)];
-                let sc = scan_strided(point_a(base, i), i, base, lane, g);
-                part_best[lid] = sc.best;
-                part_second[lid] = sc.second;
-                part_bj[lid] = sc.bj;
-                workgroupBarrier();
-                // Merge in two levels: groups of up to 8 lanes, then the group results.
-                let leaf = min(g, 8u);
-                if lane % leaf == 0u {
-                    var acc = sc;
-                    for (var q = 1u; q < leaf; q++) {
-                        acc = merge(acc, Scan(part_best[lid + q], part_second[lid + q], part_bj[lid + q]), i);
-                    }
-                    if g > 8u {
-                        part_best[lid] = acc.best; // only this lane reads its own slot
-                        part_second[lid] = acc.second;
-                        part_bj[lid] = acc.bj;
-                    } else if slot < rem {
-                        place_bid(base, i, acc, eps);
-                    }
-                }
-                if g > 8u {
-                    workgroupBarrier();
-                    if slot < rem && lane == 0u {
-                        var acc = Scan(part_best[lid], part_second[lid], part_bj[lid]);
-                        for (var q = 8u; q < g; q += 8u) {
-                            acc = merge(acc, Scan(part_best[lid + q], part_second[lid + q], part_bj[lid + q]), i);
-                        }
-                        place_bid(base, i, acc, eps);
-                    }
-                }
-                workgroupBarrier();
-                s.bidpos = m;
+            if used + batch_worst(s.bidpos, m) > p.budget {
+                stop = true;
+                break;
             }
+            if lid == 0u {
+                job = Job(base, cur, s.bidpos, m, eps, MODE_BID);
+            }
+            batch(lid);
+            used += workgroupUniformLoad(&batch_used);
+            s.bidpos += batch_span(s.bidpos, m);
         }
         if stop {
             break;
@@ -528,7 +930,7 @@ fn auction(
                 let prev = b2a[t];
                 if prev != NONE {
                     a2b[base + prev] = NONE;
-                    lists[nxt + atomicAdd(&st[c * ST_WORDS + ST_NEXT], 1u)] = prev;
+                    lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = prev;
                 }
                 b2a[t] = i;
                 a2b[base + i] = bd.x;
@@ -536,21 +938,66 @@ fn auction(
                 atomicStore(&winner[t], NONE);
                 atomicStore(&maxbid[t], 0u);
             } else {
-                lists[nxt + atomicAdd(&st[c * ST_WORDS + ST_NEXT], 1u)] = i;
+                lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = i;
             }
         }
         storageBarrier();
         if lid == 0u {
-            state.m = atomicExchange(&st[c * ST_WORDS + ST_NEXT], 0u);
+            state.m = atomicExchange(&st[sidx(c, ST_NEXT)], 0u);
         }
         s.m = workgroupUniformLoad(&state.m);
         s.parity = 1u - s.parity;
         s.bidpos = 0u;
         s.rounds += 1u;
         s.total += 1u;
+        s.bids += m;
     }
     if lid == 0u {
         state = s;
         save(c);
+    }
+}
+
+// Bids of one round for the clouds whose auction waits for them (a list of at least
+// p.split_min, no bid placed yet): workgroup wid.x of p.split places the bids of its
+// slice of the list. Grid [p.split, B] (B over y and z).
+@compute @workgroup_size(WG)
+fn auction_bids(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let c = wid.y + wid.z * nwg.y;
+    if c >= p.clouds {
+        return;
+    }
+    if lid == 0u {
+        load(c);
+    }
+    let s = workgroupUniformLoad(&state);
+    let waiting = s.step == STEP_RUN && s.phase < p.phases && s.started == 1u && s.m >= p.split_min
+        && s.m > 0u && s.rounds < p.max_rounds && s.bidpos == 0u && s.split != s.total + 1u;
+    if !waiting {
+        return;
+    }
+    let base = c * p.n;
+    let chunk = (s.m + p.split - 1u) / p.split;
+    let start = min(s.m, wid.x * chunk);
+    let end = min(s.m, start + chunk);
+    let eps = phase_eps(c, s.phase);
+    let cur = base * 2u + s.parity * p.n;
+    var pos = start;
+    loop {
+        if pos >= end {
+            break;
+        }
+        if lid == 0u {
+            job = Job(base, cur, pos, end, eps, MODE_BID);
+        }
+        batch(lid);
+        pos += batch_span(pos, end);
+    }
+    if lid == 0u {
+        atomicStore(&st[sidx(c, ST_SPLIT)], s.total + 1u);
     }
 }

@@ -208,10 +208,10 @@ fn launch_shapes_and_budgets_give_the_same_result() {
             }
         }
         for launch in [
-            Launch { workgroup: Some(64), budget: None },
-            Launch { workgroup: Some(256), budget: None },
-            Launch { workgroup: Some(8), budget: Some(small) },
-            Launch { workgroup: Some(64), budget: Some(small64) },
+            Launch { workgroup: Some(64), budget: None, ..Launch::default() },
+            Launch { workgroup: Some(256), budget: None, ..Launch::default() },
+            Launch { workgroup: Some(8), budget: Some(small), ..Launch::default() },
+            Launch { workgroup: Some(64), budget: Some(small64), ..Launch::default() },
         ] {
             let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
             println!(
@@ -223,7 +223,7 @@ fn launch_shapes_and_budgets_give_the_same_result() {
             assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
         }
     }
-    let too_small = Launch { workgroup: Some(8), budget: Some(small - 100) };
+    let too_small = Launch { workgroup: Some(8), budget: Some(small - 100), ..Launch::default() };
     assert!(matches!(
         auction_gpu_with(&ta, &tb, &AuctionParams::default(), &too_small),
         Err(EngineError::Shape { .. })
@@ -421,4 +421,41 @@ fn emd_cpu_wrapper_matches_auction_cpu() {
     let got = emd_cpu(&tensor(&a), &tensor(&b), &AuctionParams::default()).unwrap();
     let want = auction_cpu(&a[0], &b[0], AuctionParams::default());
     assert_eq!(got[0], want);
+}
+
+/// Probe (ignored): GPU time of the auction at n = 2048 against round caps.
+#[test]
+#[ignore]
+fn probe_round_costs() {
+    device();
+    let n = 2048;
+    let mut r = rng(2024);
+    let a = vec![uniform(n, &mut r)];
+    let b = vec![uniform(n, &mut r)];
+    let (ta, tb) = (tensor(&a), tensor(&b));
+    let g = gpu().unwrap();
+    for (start, fin, cap) in [
+        (0.1f32, 0.1f32, 1u32),
+        (0.1, 0.1, 1),
+        (0.1, 0.1, 2),
+        (0.1, 0.1, 10),
+        (0.1, 0.1, 30),
+        (0.1, 0.1, 100),
+        (0.1, 0.1, 300),
+        (0.1, 0.1, 1000),
+        (0.1, 1e-4, 1000),
+    ] {
+        let params = AuctionParams::absolute(start, fin, 0.25, cap);
+        g.sync().unwrap();
+        let t = std::time::Instant::now();
+        let run = auction_gpu_with(&ta, &tb, &params, &Launch::default()).unwrap();
+        let _ = run.assign.to_vec_u32().unwrap();
+        println!(
+            "eps {start}->{fin} cap {cap}: {:.1} ms, rounds {:?}, repaired {:?}, dispatches {}",
+            t.elapsed().as_secs_f64() * 1e3,
+            run.rounds,
+            run.repaired,
+            run.dispatches
+        );
+    }
 }

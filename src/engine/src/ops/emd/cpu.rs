@@ -70,47 +70,61 @@ pub const NONE: u32 = u32::MAX;
 /// Lower bound for values in the bid scan (the GPU uses the same finite sentinel).
 pub const NEG_BIG: f32 = -f32::MAX;
 
-/// Parameters of the epsilon-scaled auction. Distances are in cloud units: the defaults
-/// are for clouds of diameter ~1 (e.g. inside [-0.5, 0.5]^3); scale all three eps by the
-/// cloud diameter otherwise.
+/// Parameters of the epsilon-scaled auction.
+///
+/// With `relative` (the default) the eps values are multiples of each cloud pair's mean
+/// nearest-neighbour distance `mnn = (1/n) sum_i min_j ||a_i - b_j||` ([`nn_scale`]),
+/// measured by a first sweep over the pair: the schedule follows the clouds' own scale,
+/// and since `n * mnn` is a lower bound of the optimum, a converged run is within
+/// `eps_final` (relative) of it. Otherwise they are in cloud units.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AuctionParams {
     /// Epsilon of the first phase.
     pub eps_start: f32,
-    /// Epsilon of the last phase; the converged cost is within `n * eps_final` of optimum.
+    /// Epsilon of the last phase; the converged cost is within `n * eps_final` of optimum
+    /// (`n * eps_final * mnn` in relative mode: at most `eps_final` relative).
     pub eps_final: f32,
     /// Multiplier of eps from one phase to the next, in (0, 1).
     pub eps_factor: f32,
     /// Round limit per phase (see the module doc for what happens when it is hit).
     pub max_rounds: u32,
+    /// Eps values relative to the pair's mean nearest-neighbour distance (see above).
+    pub relative: bool,
+    /// First eps of an auction started from given prices (a warm start): its phases run
+    /// from here down to `eps_final` ([`warm_schedule`]).
+    pub eps_warm: f32,
 }
 
 impl Default for AuctionParams {
-    /// `eps_start = 0.1`, `eps_final = 1e-4`, `eps_factor = 0.25`, `max_rounds = 1000`:
-    /// 6 phases (0.1, 0.025, 6.25e-3, 1.5625e-3, 3.9e-4, 1e-4), at most 6000 rounds,
-    /// then [`repair`] of the leftovers (0..5 measured at n = 2048..4096). Measured gap
-    /// to the exact optimum <= 0.05% at n = 1024..4096 on uniform, clustered and
-    /// duplicated clouds of diameter ~1 (the `n * eps_final` bound is 0.1..0.7%).
+    /// Relative eps: `eps_start = 1`, `eps_final = 0.01`, `eps_factor = 0.25`,
+    /// `max_rounds = 1000`, `eps_warm = 0.04`.
     fn default() -> Self {
-        AuctionParams { eps_start: 0.1, eps_final: 1e-4, eps_factor: 0.25, max_rounds: 1000 }
+        AuctionParams {
+            eps_start: 1.0,
+            eps_final: 0.01,
+            eps_factor: 0.25,
+            max_rounds: 1000,
+            relative: true,
+            eps_warm: 0.04,
+        }
     }
 }
 
 impl AuctionParams {
-    /// Fewer rounds: `eps_start = 0.1`, `eps_final = 1e-4`, `eps_factor = 0.1`,
-    /// `max_rounds = 300`: 4 phases (0.1, 0.01, 1e-3, 1e-4), at most 1200 rounds, then
-    /// [`repair`] of more leftovers (4..25 measured at n = 2048, 8..64 at 4096). Measured
-    /// gap <= 0.01%; the host repair costs ~5..10 ms per leftover at n = 2048 and
-    /// ~30 ms at 4096, so prefer the default at n = 4096.
+    /// Fewer rounds: the default with `eps_final = 0.05`: a bound of 5% of the optimum.
     pub fn fast() -> Self {
-        AuctionParams { eps_start: 0.1, eps_final: 1e-4, eps_factor: 0.1, max_rounds: 300 }
+        AuctionParams { eps_final: 0.05, eps_warm: 0.05, ..Self::default() }
     }
 
     /// No practical round limit (100,000 per phase): runs every phase to completion, so
-    /// `converged` is true and the `n * eps_final` bound holds; up to ~20k rounds at
-    /// n = 4096.
+    /// `converged` is true and the `n * eps_final` bound holds.
     pub fn exhaustive() -> Self {
         AuctionParams { max_rounds: 100_000, ..Self::default() }
+    }
+
+    /// Eps in cloud units (`relative` off), as the original absolute schedule.
+    pub fn absolute(eps_start: f32, eps_final: f32, eps_factor: f32, max_rounds: u32) -> Self {
+        AuctionParams { eps_start, eps_final, eps_factor, max_rounds, relative: false, eps_warm: eps_final }
     }
 }
 
@@ -125,12 +139,17 @@ pub struct AuctionResult {
     pub rounds: u32,
     /// True when the final phase assigned everyone within `max_rounds` (no fallback).
     pub converged: bool,
+    /// The final prices of the targets (a warm start for a later auction on similar clouds).
+    pub prices: Vec<f32>,
+    /// Eps of the final phase in cloud units: when converged, `cost` is within
+    /// `n * eps_final` of the optimum.
+    pub eps_final: f32,
 }
 
 /// Per-phase statistics of a run ([`auction_cpu_with_stats`]).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct AuctionStats {
-    /// Eps of each phase.
+    /// Eps of each phase, in cloud units.
     pub phase_eps: Vec<f32>,
     /// Rounds of each phase.
     pub phase_rounds: Vec<u32>,
@@ -155,6 +174,46 @@ pub fn eps_schedule(p: &AuctionParams) -> Vec<f32> {
     }
     out.push(p.eps_final);
     out
+}
+
+/// The phases of a warm start ([`auction_cpu_from`] with prices): as [`eps_schedule`]
+/// from `eps_warm` (when above `eps_final`) instead of `eps_start`.
+pub fn warm_schedule(p: &AuctionParams) -> Vec<f32> {
+    eps_schedule(&AuctionParams { eps_start: p.eps_warm, ..*p })
+}
+
+/// Points per block of the nearest-distance sum (a fixed order, whatever the workgroup
+/// size on the device).
+pub const NN_BLOCK: usize = 64;
+
+/// The eps scale of a pair in relative mode and the clouds' extent, as the kernel's sweep
+/// computes them: `(mnn, ext)`, with `mnn` the mean over `a_i` of the f32 distance to the
+/// nearest `b_j` (summed in f32 in blocks of [`NN_BLOCK`], then the blocks in order, times
+/// the f32 `1 / n`) and `ext` the largest `|coordinate|` of both clouds.
+pub fn nn_scale(a: &[[f32; 3]], b: &[[f32; 3]]) -> (f32, f32) {
+    let n = a.len();
+    let nn: Vec<f32> = a.iter().map(|p| b.iter().map(|q| dist_f32(p, q)).fold(f32::INFINITY, f32::min)).collect();
+    let mut total = 0.0f32;
+    for block in nn.chunks(NN_BLOCK) {
+        let mut sum = 0.0f32;
+        for &d in block {
+            sum += d;
+        }
+        total += sum;
+    }
+    let ext = a.iter().chain(b).flatten().fold(0.0f32, |m, x| m.max(x.abs()));
+    (total * (1.0 / n as f32), ext)
+}
+
+/// The eps of each phase in cloud units: `schedule` as it is, or in relative mode each
+/// value times `mnn`, at least `max(ext * 2^-16, 1e-30)` (clouds that coincide have
+/// `mnn = 0`; the floor keeps the increments above the prices' rounding).
+pub fn phase_eps(schedule: &[f32], relative: bool, mnn: f32, ext: f32) -> Vec<f32> {
+    if !relative {
+        return schedule.to_vec();
+    }
+    let floor = (ext * 1.525_878_9e-5).max(1e-30);
+    schedule.iter().map(|&e| (e * mnn).max(floor)).collect()
 }
 
 /// Deterministic per-(bidder, target) key breaking ties between equal best values in the
@@ -348,23 +407,51 @@ pub fn repair(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState) -> u32 {
 
 /// Epsilon-scaled Jacobi auction (see the module doc). Always returns a bijection.
 pub fn auction_cpu(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) -> AuctionResult {
-    auction_cpu_with_stats(a, b, params).0
+    auction_cpu_from(a, b, params, None).0
 }
 
 /// [`auction_cpu`] plus per-phase statistics.
 pub fn auction_cpu_with_stats(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionParams) -> (AuctionResult, AuctionStats) {
+    auction_cpu_from(a, b, params, None)
+}
+
+/// The auction, cold (`warm = None`: prices 0, [`eps_schedule`]) or started from given
+/// prices of the targets (shifted so that their minimum is 0; [`warm_schedule`]), with
+/// per-phase statistics. The GPU does exactly this (`gpu::auction_gpu_from`).
+pub fn auction_cpu_from(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    params: AuctionParams,
+    warm: Option<&[f32]>,
+) -> (AuctionResult, AuctionStats) {
     assert_eq!(a.len(), b.len(), "auction_cpu: clouds must have equal size");
     let n = a.len();
-    let schedule = eps_schedule(&params);
+    let schedule = if warm.is_some() { warm_schedule(&params) } else { eps_schedule(&params) };
     let mut stats = AuctionStats::default();
     if n == 0 {
-        let r = AuctionResult { assign: Vec::new(), cost: 0.0, rounds: 0, converged: true };
+        let r = AuctionResult {
+            assign: Vec::new(),
+            cost: 0.0,
+            rounds: 0,
+            converged: true,
+            prices: Vec::new(),
+            eps_final: 0.0,
+        };
         return (r, stats);
     }
+    let (mnn, ext) = if params.relative { nn_scale(a, b) } else { (0.0, 0.0) };
+    let eps_all = phase_eps(&schedule, params.relative, mnn, ext);
     let mut s = AuctionState::new(n);
+    if let Some(p) = warm {
+        assert_eq!(p.len(), n, "auction_cpu: one warm price per target");
+        let low = p.iter().fold(f32::MAX, |m, &x| m.min(x));
+        for (d, &x) in s.price.iter_mut().zip(p) {
+            *d = x - low;
+        }
+    }
     let mut rounds = 0u32;
     let mut unassigned = n as u32;
-    for &eps in &schedule {
+    for &eps in &eps_all {
         start_phase(&mut s);
         unassigned = n as u32;
         let mut phase_rounds = 0u32;
@@ -386,7 +473,8 @@ pub fn auction_cpu_with_stats(a: &[[f32; 3]], b: &[[f32; 3]], params: AuctionPar
         stats.fallback_assigned = repair(a, b, &mut s);
     }
     let cost = auction_cost(a, b, &s.a2b);
-    let r = AuctionResult { assign: s.a2b, cost, rounds, converged };
+    let eps_final = *eps_all.last().expect("a phase");
+    let r = AuctionResult { assign: s.a2b, cost, rounds, converged, prices: s.price, eps_final };
     (r, stats)
 }
 

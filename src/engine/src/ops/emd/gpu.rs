@@ -22,7 +22,7 @@
 //! shortest augmenting path per leftover, the auction's prices as duals), so the result
 //! is always a bijection.
 
-use super::cpu::{eps_schedule, AuctionParams};
+use super::cpu::{eps_schedule, warm_schedule, AuctionParams};
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, EngineError, Result};
 use crate::kernel;
@@ -32,75 +32,144 @@ const AUCTION: Kernel = kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_
 /// The auction with its bid scans sharing loads through subgroups (`SHARE`).
 const AUCTION_SUBGROUP: Kernel =
     kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_subgroup.wgsl", "auction");
+/// Bids of the big rounds, several workgroups per cloud (the split layout).
+const BIDS: Kernel = kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_none.wgsl", "auction_bids");
+const BIDS_SUBGROUP: Kernel =
+    kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_subgroup.wgsl", "auction_bids");
 
-/// Loop iterations per dispatch on CPU adapters: below lavapipe's 65,535 limit.
-pub const CPU_BUDGET: u32 = 60_000;
+/// Loop iterations per dispatch on CPU adapters, as the shader charges them: half of
+/// lavapipe's 65,535 limit. The charges are per-loop worst cases, yet llvmpipe's own
+/// count (its loop limiter: every loop iteration of the 8-lane chunk, until the last lane
+/// leaves) came out higher: a dispatch charged 58,900 ran past the limit (measured), so
+/// the budget keeps a factor of two.
+pub const CPU_BUDGET: u32 = 32_000;
 /// Loop iterations per dispatch (per invocation) on GPUs: some tens of ms at most.
 pub const GPU_BUDGET: u32 = 1 << 22;
-/// Workgroup size on GPUs (one workgroup per cloud: B workgroups in all).
+/// Workgroup size on GPUs.
 pub const GPU_WG: u32 = 256;
-/// Status words per cloud (see the shader's `ST_*`).
-const ST_WORDS: usize = 16;
-const ST_PHASE: usize = 0;
+/// Workgroups of the bid dispatch the split layout aims at on GPUs (B clouds times
+/// `split` workgroups each): enough to fill a large GPU.
+pub const GPU_SPLIT_TARGET: u32 = 1024;
+/// Fixed status words per cloud (the shader's `ST_*`), then eps, rounds and bids per phase.
+const ST_FIXED: usize = 16;
+const ST_STEP: usize = 9;
 const ST_TOTAL: usize = 4;
 const ST_LEFT: usize = 6;
+const STEP_DONE: u32 = 4;
+const FLAG_RELATIVE: u32 = 1;
+const FLAG_WARM: u32 = 2;
 
 /// Workgroup size on CPU adapters: one 8-lane chunk, so a workgroup is one llvmpipe
 /// coroutine (barriers cost nothing) and no lane scans for a bidder of another chunk.
 pub const CPU_WG: u32 = 8;
 
 /// Worst-case loop iterations of the most a dispatch may have to do before it can stop
-/// (the shader's `batch4_cost` / `coop_cost`, `settle_cost(n)`, two `sweep_cost`), so a
-/// budget of at least this always makes progress.
+/// (the shader's batch_worst, settle_cost(n), the sweeps and the steps before the
+/// phases), so a budget of at least this always makes progress.
 pub fn largest_step(n: u32, wg: u32) -> u64 {
-    let batch = (n as u64 / 4 + 16).max(n as u64 / 16 + 16 + wg as u64);
-    let settle = 8 + 2 * n.div_ceil(wg) as u64;
-    let sweep = 4 + 2 * n.div_ceil(wg) as u64;
-    batch + settle + 2 * sweep + 16
+    let n = n as u64;
+    let wg = wg as u64;
+    let sweep = 4 + 2 * n.div_ceil(wg);
+    let batch = (n / 4 + 12) + (n / 4 + 8) + 16;
+    let coop = 2 * (n / 16 + 16 + wg) + 16;
+    let blocks = n.div_ceil(64);
+    let scale = 8 + blocks.div_ceil(wg) * 64 + blocks + 64;
+    let before = (2 * sweep + 8 + wg + 64).max(scale).max(sweep + 8 + wg);
+    let settle = 8 + 2 * n.div_ceil(wg);
+    batch.max(coop).max(before) + settle + 2 * sweep + 16
+}
+
+/// Worst-case loop iterations of one `auction_bids` slice of `chunk` list entries.
+fn slice_cost(n: u32, wg: u32, chunk: u32) -> u64 {
+    let batch = (n as u64 / 4 + 12) + (n as u64 / 4 + 8) + 16;
+    let coop = 2 * (n as u64 / 16 + 16 + wg as u64) + 16;
+    chunk.div_ceil(4 * wg) as u64 * batch + 2 * coop.max(batch)
 }
 
 /// How the auction is launched; the defaults suit the adapter. For tests and tuning.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Launch {
-    /// Invocations per workgroup (one workgroup per cloud): [`CPU_WG`] on CPU adapters,
-    /// [`GPU_WG`] otherwise.
+    /// Invocations per workgroup: [`CPU_WG`] on CPU adapters, [`GPU_WG`] otherwise.
     pub workgroup: Option<u32>,
     /// Loop iterations per dispatch: [`CPU_BUDGET`] on CPU adapters, [`GPU_BUDGET`]
     /// otherwise. Must be at least [`largest_step`]; more than 65,535 on lavapipe gives
     /// wrong results (its loop limit).
     pub budget: Option<u32>,
+    /// The split layout: this many workgroups per cloud place the bids of every round
+    /// with at least `split_min` bidders (0: off, one workgroup per cloud does all). By
+    /// default off on CPU adapters (their cores are already busy with one cloud each
+    /// from B = 2 on) and, on GPUs, enough to give the bid dispatch about
+    /// [`GPU_SPLIT_TARGET`] workgroups from n = 1024 on. Raised where one workgroup's
+    /// slice would pass the loop budget.
+    pub split: Option<u32>,
+    /// Smallest list that the split layout bids for (default: `split` times the
+    /// workgroup size, one bidder per lane at least).
+    pub split_min: Option<u32>,
 }
 
-/// Workgroup size and per-dispatch budget for clouds of `n` points.
-fn launch_shape(n: usize, launch: &Launch) -> Result<(u32, u32)> {
+/// The resolved launch: workgroup size, budget, split, split_min.
+struct Shape {
+    wg: u32,
+    budget: u32,
+    split: u32,
+    split_min: u32,
+}
+
+/// Workgroup size, per-dispatch budget and split layout for `batch` clouds of `n` points.
+fn launch_shape(batch: usize, n: usize, launch: &Launch) -> Result<Shape> {
     let g = gpu()?;
     let max_wg = g.limits.max_compute_invocations_per_workgroup.min(g.limits.max_compute_workgroup_size_x);
     let cpu = g.info.device_type == wgpu::DeviceType::Cpu;
     let (wg, budget) = if cpu { (CPU_WG, CPU_BUDGET) } else { (GPU_WG, GPU_BUDGET) };
     let mut wg = launch.workgroup.unwrap_or(wg).clamp(1, max_wg);
-    if let Some(b) = launch.budget {
-        if (b as u64) < largest_step(n as u32, wg) {
-            return shape_err(
-                "emd",
-                format!("loop budget {b} is below the {} one step needs at n = {n}", largest_step(n as u32, wg)),
-            );
+    let budget = match launch.budget {
+        Some(b) => {
+            if (b as u64) < largest_step(n as u32, wg) {
+                return shape_err(
+                    "emd",
+                    format!("loop budget {b} is below the {} one step needs at n = {n}", largest_step(n as u32, wg)),
+                );
+            }
+            b
         }
-        return Ok((wg, b));
-    }
-    // A step should take at most half the budget, so a dispatch does a fair amount of work.
-    while largest_step(n as u32, wg) > (budget / 2) as u64 {
-        if wg >= max_wg || launch.workgroup.is_some() {
-            return shape_err("emd", format!("clouds of {n} points are too large for this adapter's loop limit"));
+        None => {
+            // A step should take at most half the budget, so a dispatch does a fair amount of work.
+            while largest_step(n as u32, wg) > (budget / 2) as u64 {
+                if wg >= max_wg || launch.workgroup.is_some() {
+                    return shape_err(
+                        "emd",
+                        format!("clouds of {n} points are too large for this adapter's loop limit"),
+                    );
+                }
+                wg = (wg * 2).min(max_wg);
+            }
+            budget
         }
-        wg = (wg * 2).min(max_wg);
+    };
+    let default_split = if cpu || n < 1024 { 0 } else { GPU_SPLIT_TARGET.div_ceil(batch.max(1) as u32) };
+    let mut split = launch.split.unwrap_or(default_split).min(n.max(1) as u32);
+    if split > 0 {
+        while slice_cost(n as u32, wg, (n as u32).div_ceil(split)) > budget as u64 {
+            if split >= n as u32 {
+                return shape_err("emd", format!("clouds of {n} points are too large for this loop budget"));
+            }
+            split += 1;
+        }
     }
-    Ok((wg, budget))
+    let grid_max = g.limits.max_compute_workgroups_per_dimension;
+    if split > grid_max {
+        return shape_err("emd", format!("{split} workgroups per cloud exceed the adapter's grid limit"));
+    }
+    let split_min = launch.split_min.unwrap_or(split * wg).max(1);
+    Ok(Shape { wg, budget, split, split_min })
 }
 
 /// Result of [`auction_gpu`].
 pub struct GpuAuction {
     /// u32 `[B, n]`: `a[c, i]` is matched to `b[c, assign[c, i]]`, a bijection per cloud.
     pub assign: Tensor,
+    /// f32 `[B, n]`: the final prices of the targets (a warm start for similar clouds).
+    pub prices: Tensor,
     /// Rounds run per cloud, over all phases.
     pub rounds: Vec<u32>,
     /// Points per cloud left unassigned by the final phase and completed on the host
@@ -108,6 +177,13 @@ pub struct GpuAuction {
     pub repaired: Vec<u32>,
     /// Auction dispatches recorded (all clouds together).
     pub dispatches: u32,
+    /// Per cloud, the eps of each phase in cloud units (the last one gives the bound
+    /// `n * eps` of a converged cloud).
+    pub phase_eps: Vec<Vec<f32>>,
+    /// Per cloud, the rounds of each phase.
+    pub phase_rounds: Vec<Vec<u32>>,
+    /// Per cloud, the bids (full scans of the targets) of each phase.
+    pub phase_bids: Vec<Vec<u32>>,
 }
 
 /// Checks the parameters [`eps_schedule`] would assert on, as an error.
@@ -115,12 +191,15 @@ pub fn check_params(params: &AuctionParams) -> Result<()> {
     let ok = params.eps_final > 0.0
         && params.eps_final.is_finite()
         && params.eps_start.is_finite()
+        && params.eps_warm.is_finite()
         && params.eps_factor > 0.0
         && params.eps_factor < 1.0;
     if !ok {
         return shape_err(
             "emd",
-            format!("bad auction parameters {params:?}: need finite eps_start, eps_final > 0 and 0 < eps_factor < 1"),
+            format!(
+                "bad auction parameters {params:?}: need finite eps_start and eps_warm, eps_final > 0 and 0 < eps_factor < 1"
+            ),
         );
     }
     Ok(())
@@ -147,19 +226,48 @@ pub fn pair_dims(a: &Tensor, b: &Tensor) -> Result<(usize, usize)> {
 /// The epsilon-scaled auction on the device for every cloud pair of `a`, `b`
 /// (`[B, n, 3]` each). Always a bijection per cloud; deterministic.
 pub fn auction_gpu(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<GpuAuction> {
-    auction_gpu_with(a, b, params, &Launch::default())
+    auction_gpu_from(a, b, params, None, &Launch::default())
 }
 
-/// [`auction_gpu`] with an explicit workgroup size and loop budget.
+/// [`auction_gpu`] with an explicit launch.
 pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: &Launch) -> Result<GpuAuction> {
+    auction_gpu_from(a, b, params, None, launch)
+}
+
+/// The auction cold (`warm = None`) or started from the prices `warm` (f32 `[B, n]`,
+/// finite; see [`super::cpu::auction_cpu_from`]), with an explicit launch.
+pub fn auction_gpu_from(
+    a: &Tensor,
+    b: &Tensor,
+    params: &AuctionParams,
+    warm: Option<&Tensor>,
+    launch: &Launch,
+) -> Result<GpuAuction> {
     let (batch, n) = pair_dims(a, b)?;
     check_params(params)?;
+    if let Some(w) = warm {
+        if w.shape() != [batch, n] || w.dtype() != DType::F32 {
+            return shape_err(
+                "emd",
+                format!(
+                    "warm prices must be f32 [{batch}, {n}] for clouds {:?}; got {:?} {:?}",
+                    a.shape(),
+                    w.dtype(),
+                    w.shape()
+                ),
+            );
+        }
+    }
     if batch == 0 || n == 0 {
         return Ok(GpuAuction {
             assign: Tensor::empty(&[batch, n], DType::U32, "emd_assign")?,
+            prices: Tensor::zeros(&[batch, n])?,
             rounds: vec![0; batch],
             repaired: vec![0; batch],
             dispatches: 0,
+            phase_eps: vec![Vec::new(); batch],
+            phase_rounds: vec![Vec::new(); batch],
+            phase_bids: vec![Vec::new(); batch],
         });
     }
     if (batch * n) as u64 >= u32::MAX as u64 / 4 {
@@ -167,8 +275,10 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
     }
     let g = gpu()?;
     let m = batch * n;
-    let schedule = eps_schedule(params);
-    let eps = Tensor::from_f32(&schedule, &[schedule.len()])?;
+    let schedule = if warm.is_some() { warm_schedule(params) } else { eps_schedule(params) };
+    let phases = schedule.len();
+    let st_words = ST_FIXED + 3 * phases;
+    let eps = Tensor::from_f32(&schedule, &[phases])?;
     let bp = Tensor::empty(&[m, 4], DType::F32, "emd_bp")?;
     let a2b = Tensor::empty(&[batch, n], DType::U32, "emd_assign")?;
     let b2a = Tensor::empty(&[m], DType::U32, "emd_b2a")?;
@@ -176,10 +286,13 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
     let maxbid = Tensor::empty(&[m], DType::U32, "emd_maxbid")?;
     let winner = Tensor::empty(&[m], DType::U32, "emd_winner")?;
     let lists = Tensor::empty(&[batch, 2, n], DType::U32, "emd_lists")?;
-    let status = Tensor::empty(&[batch, ST_WORDS], DType::U32, "emd_status")?;
+    let status = Tensor::empty(&[batch, st_words], DType::U32, "emd_status")?;
+    let prices = Tensor::empty(&[batch, n], DType::F32, "emd_prices")?;
+    if let Some(w) = warm {
+        g.copy(w.buffer(), prices.buffer(), (m * 4) as u64);
+    }
     g.clear(status.buffer());
-    let (wg, budget) = launch_shape(n, launch)?;
-    let groups = grid(batch as u64, 1);
+    let shape = launch_shape(batch, n, launch)?;
     let buffers = [
         (1, a.buffer()),
         (2, b.buffer()),
@@ -192,26 +305,49 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
         (9, lists.buffer()),
         (10, status.buffer()),
         (11, eps.buffer()),
+        (12, prices.buffer()),
     ];
     // Subgroups where the device has them (the module needs the feature); the scans share
     // loads where a workgroup is one 8-wide subgroup (llvmpipe: about 1.7x faster).
     let subgroups = g.features.contains(wgpu::Features::SUBGROUP);
-    let kernel = if subgroups { &AUCTION_SUBGROUP } else { &AUCTION };
-    let share = subgroups && wg == 8 && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
-    let p = [n as u32, batch as u32, params.max_rounds, schedule.len() as u32, budget, 0];
-    let phases = schedule.len() as u32;
-    // First batch: one dispatch per phase (enough on GPUs, and for small clouds on CPUs),
-    // then twice as many each time progress is checked.
-    let mut count = phases as usize;
+    let (kernel, bids) = if subgroups { (&AUCTION_SUBGROUP, &BIDS_SUBGROUP) } else { (&AUCTION, &BIDS) };
+    let share = subgroups && shape.wg == 8 && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
+    let flags = if params.relative { FLAG_RELATIVE } else { 0 } | if warm.is_some() { FLAG_WARM } else { 0 };
+    let p = [
+        n as u32,
+        batch as u32,
+        params.max_rounds,
+        phases as u32,
+        shape.budget,
+        0,
+        flags,
+        shape.split,
+        shape.split_min,
+        st_words as u32,
+        (1.0 / n as f32).to_bits(),
+    ];
+    let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
+    let groups = grid(batch as u64, 1);
+    let split_groups = {
+        let y = batch.min(65535);
+        [shape.split, y as u32, batch.div_ceil(y) as u32]
+    };
+    // First batch: one dispatch per phase and step (enough on GPUs, and for small clouds
+    // on CPUs), then twice as many each time progress is checked.
+    let mut count = phases + 2;
     let mut last: Vec<u32> = Vec::new();
     let mut dispatches = 0u32;
     let st = loop {
-        dispatches += count as u32;
         for _ in 0..count {
-            g.dispatch(kernel, &[("WG", wg as f64), ("SHARE", share as u32 as f64)], &p, &buffers, groups)?;
+            if shape.split > 0 {
+                g.dispatch(bids, &constants, &p, &buffers, split_groups)?;
+                dispatches += 1;
+            }
+            g.dispatch(kernel, &constants, &p, &buffers, groups)?;
+            dispatches += 1;
         }
         let st = status.to_vec_u32()?;
-        if st.chunks_exact(ST_WORDS).all(|s| s[ST_PHASE] >= phases) {
+        if st.chunks_exact(st_words).all(|s| s[ST_STEP] == STEP_DONE) {
             break st;
         }
         if st == last {
@@ -223,14 +359,30 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
         last = st;
         count = (count * 2).min(512);
     };
-    let left: Vec<u32> = st.chunks_exact(ST_WORDS).map(|s| s[ST_LEFT]).collect();
-    let rounds: Vec<u32> = st.chunks_exact(ST_WORDS).map(|s| s[ST_TOTAL]).collect();
+    let clouds: Vec<&[u32]> = st.chunks_exact(st_words).collect();
+    let left: Vec<u32> = clouds.iter().map(|s| s[ST_LEFT]).collect();
+    let rounds: Vec<u32> = clouds.iter().map(|s| s[ST_TOTAL]).collect();
+    let per = |k: usize| -> Vec<Vec<u32>> {
+        clouds.iter().map(|s| s[ST_FIXED + k * phases..ST_FIXED + (k + 1) * phases].to_vec()).collect()
+    };
+    let phase_eps: Vec<Vec<f32>> = per(0).iter().map(|v| v.iter().map(|&x| f32::from_bits(x)).collect()).collect();
+    let (phase_rounds, phase_bids) = (per(1), per(2));
+    let done = |assign: Tensor| GpuAuction {
+        assign,
+        prices: prices.clone(),
+        rounds: rounds.clone(),
+        repaired: left.clone(),
+        dispatches,
+        phase_eps: phase_eps.clone(),
+        phase_rounds: phase_rounds.clone(),
+        phase_bids: phase_bids.clone(),
+    };
     if left.iter().all(|&l| l == 0) {
-        return Ok(GpuAuction { assign: a2b, rounds, repaired: left, dispatches });
+        return Ok(done(a2b));
     }
     // Host completion of the clouds whose final phase ran out of rounds, on all cores.
     let mut assign = a2b.to_vec_u32()?;
-    let bpv = bp.to_vec_f32()?;
+    let pv = prices.to_vec_f32()?;
     let (av, bv) = (a.to_vec_f32()?, b.to_vec_f32()?);
     let pts = |v: &[f32], c: usize| -> Vec<[f32; 3]> {
         v[c * n * 3..(c + 1) * n * 3].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
@@ -242,17 +394,16 @@ pub fn auction_gpu_with(a: &Tensor, b: &Tensor, params: &AuctionParams, launch: 
     }
     let mut todo: Vec<(usize, &mut [u32])> = assign.chunks_mut(n).enumerate().filter(|(c, _)| left[*c] > 0).collect();
     let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(todo.len()).max(1);
-    let per = todo.len().div_ceil(threads);
+    let per_thread = todo.len().div_ceil(threads);
     std::thread::scope(|scope| {
-        for part in todo.chunks_mut(per) {
-            let (av, bv, bpv, pts) = (&av, &bv, &bpv, &pts);
+        for part in todo.chunks_mut(per_thread) {
+            let (av, bv, pv, pts) = (&av, &bv, &pv, &pts);
             scope.spawn(move || {
                 for (c, asg) in part.iter_mut() {
-                    let price: Vec<f32> = (0..n).map(|j| bpv[(*c * n + j) * 4 + 3]).collect();
-                    super::exact::complete_assignment(&pts(av, *c), &pts(bv, *c), asg, &price);
+                    super::exact::complete_assignment(&pts(av, *c), &pts(bv, *c), asg, &pv[*c * n..(*c + 1) * n]);
                 }
             });
         }
     });
-    Ok(GpuAuction { assign: Tensor::from_u32(&assign, &[batch, n])?, rounds, repaired: left, dispatches })
+    Ok(done(Tensor::from_u32(&assign, &[batch, n])?))
 }

@@ -43,10 +43,13 @@ pub struct EmdOutput {
     pub cost: Tensor,
     /// u32 `[B, n]`: `a[c, i]` is matched to `b[c, assign[c, i]]` (a bijection).
     pub assign: Tensor,
+    /// f32 `[B, n]`: the auction's final prices of the targets `b`: a warm start
+    /// ([`emd_warm`]) for later auctions against the same targets.
+    pub prices: Tensor,
 }
 
 /// Host-side information about one [`emd_with_stats`] call.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EmdStats {
     /// Auction rounds per cloud over all phases.
     pub rounds: Vec<u32>,
@@ -54,6 +57,13 @@ pub struct EmdStats {
     pub repaired: Vec<u32>,
     /// Auction kernel dispatches the call recorded.
     pub dispatches: u32,
+    /// Per cloud, the eps of each phase in cloud units; a converged cloud's cost is within
+    /// `n * ` its last eps of the optimum.
+    pub phase_eps: Vec<Vec<f32>>,
+    /// Per cloud, rounds per phase.
+    pub phase_rounds: Vec<Vec<u32>>,
+    /// Per cloud, bids (scans of all targets) per phase.
+    pub phase_bids: Vec<Vec<u32>>,
 }
 
 /// EMD of each cloud pair of `a`, `b` (`[B, n, 3]`, same shape): see the module doc.
@@ -63,12 +73,32 @@ pub fn emd(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<EmdOutput> 
 
 /// [`emd`] plus round and repair counts.
 pub fn emd_with_stats(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<(EmdOutput, EmdStats)> {
+    emd_warm(a, b, params, None)
+}
+
+/// [`emd_with_stats`] started from the prices `warm` (f32 `[B, n]`, e.g. the
+/// [`EmdOutput::prices`] of an earlier call against the same targets `b`): the auction
+/// then runs the phases from `params.eps_warm` down (fewer bids when the prices still
+/// fit). Same guarantees as a cold start (bijection, determinism, the bound).
+pub fn emd_warm(
+    a: &Tensor,
+    b: &Tensor,
+    params: &AuctionParams,
+    warm: Option<&Tensor>,
+) -> Result<(EmdOutput, EmdStats)> {
     let (batch, n) = gpu::pair_dims(a, b)?;
-    let run = crate::tensor::no_grad(|| gpu::auction_gpu(a, b, params))?;
+    let run = crate::tensor::no_grad(|| gpu::auction_gpu_from(a, b, params, warm, &gpu::Launch::default()))?;
     let cost = matching_cost(a, b, &run.assign, batch, n)?;
     Ok((
-        EmdOutput { cost, assign: run.assign },
-        EmdStats { rounds: run.rounds, repaired: run.repaired, dispatches: run.dispatches },
+        EmdOutput { cost, assign: run.assign, prices: run.prices },
+        EmdStats {
+            rounds: run.rounds,
+            repaired: run.repaired,
+            dispatches: run.dispatches,
+            phase_eps: run.phase_eps,
+            phase_rounds: run.phase_rounds,
+            phase_bids: run.phase_bids,
+        },
     ))
 }
 
@@ -87,11 +117,30 @@ pub fn matching_cost(a: &Tensor, b: &Tensor, assign: &Tensor, batch: usize, n: u
 /// The CPU reference on the same inputs: [`cpu::auction_cpu`] per cloud pair (reads the
 /// tensors back; for tests and benchmarks).
 pub fn emd_cpu(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<Vec<cpu::AuctionResult>> {
+    emd_cpu_from(a, b, params, None)
+}
+
+/// [`emd_cpu`] with warm prices `[B, n]` (as [`emd_warm`]).
+pub fn emd_cpu_from(
+    a: &Tensor,
+    b: &Tensor,
+    params: &AuctionParams,
+    warm: Option<&Tensor>,
+) -> Result<Vec<cpu::AuctionResult>> {
     let (batch, n) = gpu::pair_dims(a, b)?;
     gpu::check_params(params)?;
     let (av, bv) = (a.to_vec_f32()?, b.to_vec_f32()?);
+    let wv = match warm {
+        Some(w) => Some(w.to_vec_f32()?),
+        None => None,
+    };
     let pts = |v: &[f32], c: usize| -> Vec<[f32; 3]> {
         v[c * n * 3..(c + 1) * n * 3].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()
     };
-    Ok((0..batch).map(|c| cpu::auction_cpu(&pts(&av, c), &pts(&bv, c), *params)).collect())
+    Ok((0..batch)
+        .map(|c| {
+            let w = wv.as_ref().map(|w| &w[c * n..(c + 1) * n]);
+            cpu::auction_cpu_from(&pts(&av, c), &pts(&bv, c), *params, w).0
+        })
+        .collect())
 }
