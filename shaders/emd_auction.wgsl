@@ -86,7 +86,7 @@ const ST_LEFT: u32 = 6u;   // points left unassigned when the last phase ended
 const ST_NEXT: u32 = 7u;   // append cursor of the next list (during a round)
 const ST_BIDPOS: u32 = 8u; // list entries of this round whose bids are placed (sweep: bidders done)
 const ST_STEP: u32 = 9u;   // STEP_*: where the cloud is
-const ST_SPLIT: u32 = 10u; // ST_TOTAL + 1 of the round whose bids auction_bids placed
+const ST_SPLIT: u32 = 10u; // auction_bids workgroups done with the bids of the round
 const ST_MNN: u32 = 11u;   // f32 bits: mean nearest-neighbour distance (relative mode)
 const ST_EXT: u32 = 12u;   // f32 bits: largest |coordinate| of both clouds
 const ST_BIDS: u32 = 13u;  // bids placed in the current phase
@@ -148,7 +148,8 @@ struct State {
 }
 var<workgroup> state: State;
 
-// One batch of bids (or of the sweep): list entries [start, min(start + 4 WG, end)).
+// One batch of bids (or of the sweep): list entries [start, min(start + 4 WG, end));
+// every field uniform.
 struct Job {
     base: u32,  // c * n
     cur: u32,   // offset of the current list
@@ -157,12 +158,9 @@ struct Job {
     eps: f32,
     mode: u32,  // MODE_*
 }
-var<workgroup> job: Job;
 // Set when a bidder of the batch tied on its best value (atomicOr), read uniformly.
 var<workgroup> tie_any: atomic<u32>;
 var<workgroup> tie_flag: u32;
-// Loop iterations the last batch used (written by lane 0, read uniformly).
-var<workgroup> batch_used: u32;
 // Partial scans of the cooperative batches; reductions.
 var<workgroup> part_best: array<f32, WG>;
 var<workgroup> part_second: array<f32, WG>;
@@ -335,8 +333,12 @@ fn finish(jb: Job, i: u32, sc: Scan) {
     atomicMax(&maxbid[jb.base + sc.bj], bits);
 }
 
-// Whether any lane reported a tie (1u) since the last clear: uniform.
+// Whether any lane reported a tie (1u): uniform. One subgroup vote where the workgroup
+// is one subgroup (SHARE), else through workgroup memory.
 fn any_tie(mine: u32, lid: u32) -> u32 {
+    if SHARE && SHARE_AVAILABLE {
+        return select(0u, 1u, share_any(mine != 0u));
+    }
     if lid == 0u {
         atomicStore(&tie_any, 0u);
     }
@@ -433,10 +435,28 @@ fn batch_span(start: u32, end: u32) -> u32 {
     return min(end - start, 4u * WG);
 }
 
-// One batch of the current job (read uniformly from `job`): batch_span entries. Leaves
-// the loop iterations it used in batch_used.
-fn batch(lid: u32) {
-    let jb = workgroupUniformLoad(&job);
+// The butterfly merge of the partial scans of g lanes (a power of two), in registers
+// (SHARE: the workgroup is one subgroup): every lane of the group ends with the group's
+// best, second and tie (bj may differ between lanes only when tie is set).
+fn merge_lanes(sc: Scan, g: u32) -> Scan {
+    var acc = sc;
+    for (var mask = 1u; mask < g; mask <<= 1u) {
+        let o = Scan(share_xor_f32(acc.best, mask), share_xor_f32(acc.second, mask), share_xor_u32(acc.bj, mask), share_xor_u32(acc.tie, mask));
+        acc = merge(acc, o);
+    }
+    return acc;
+}
+
+fn key_lanes(kb: vec2<u32>, g: u32) -> vec2<u32> {
+    var acc = kb;
+    for (var mask = 1u; mask < g; mask <<= 1u) {
+        acc = key_merge(acc, vec2<u32>(share_xor_u32(acc.x, mask), share_xor_u32(acc.y, mask)));
+    }
+    return acc;
+}
+
+// One batch of the job jb: batch_span entries. Returns the loop iterations it used.
+fn batch(jb: Job, lid: u32) -> u32 {
     let n = p.n;
     let base = jb.base;
     let rem = jb.end - jb.start;
@@ -515,10 +535,7 @@ fn batch(lid: u32) {
         if v3 {
             finish(jb, i.w, r.s3);
         }
-        if lid == 0u {
-            batch_used = used;
-        }
-        return;
+        return used;
     }
     if 2u * rem > WG {
         // One entry per lane.
@@ -544,10 +561,7 @@ fn batch(lid: u32) {
         if k < jb.end {
             finish(jb, i, sc);
         }
-        if lid == 0u {
-            batch_used = used;
-        }
-        return;
+        return used;
     }
     // rem <= WG / 2: g >= 2 lanes per entry.
     let g = coop_lanes(rem);
@@ -556,6 +570,29 @@ fn batch(lid: u32) {
     let i = entry(jb, jb.start + min(slot, rem - 1u));
     let pa = point_a(base, i);
     let sc = scan_strided(pa, base, lane, g);
+    var used = scang_cost(g) + 8u;
+    if SHARE && SHARE_AVAILABLE {
+        var acc = merge_lanes(sc, g);
+        var mine = 0u;
+        if bidding {
+            mine = select(0u, acc.tie, slot < rem);
+        }
+        if any_tie(mine, lid) != 0u {
+            var kb = vec2<u32>(0u, NONE);
+            if acc.tie != 0u {
+                kb = key_strided(pa, i, base, acc.best, lane, g);
+            }
+            kb = key_lanes(kb, g);
+            if acc.tie != 0u {
+                acc.bj = kb.y;
+            }
+            used += scang_cost(g);
+        }
+        if lane == 0u && slot < rem {
+            finish(jb, i, acc);
+        }
+        return used;
+    }
     part_best[lid] = sc.best;
     part_second[lid] = sc.second;
     part_bj[lid] = sc.bj;
@@ -590,15 +627,13 @@ fn batch(lid: u32) {
         part_bj[lid] = acc.bj;
         part_tie[lid] = acc.tie;
     }
-    var used = scang_cost(g) + 8u;
     // Every lane of a tied slot searches its targets for the tie key's choice.
-    var lead = scan0();
     var mine = 0u;
     if bidding {
         mine = select(0u, acc.tie, lane == 0u && slot < rem);
     }
     if any_tie(mine, lid) != 0u {
-        lead = Scan(part_best[lid - lane], part_second[lid - lane], part_bj[lid - lane], part_tie[lid - lane]);
+        let lead = Scan(part_best[lid - lane], part_second[lid - lane], part_bj[lid - lane], part_tie[lid - lane]);
         var kb = vec2<u32>(0u, NONE);
         if lead.tie != 0u {
             kb = key_strided(pa, i, base, lead.best, lane, g);
@@ -618,10 +653,8 @@ fn batch(lid: u32) {
     if lane == 0u && slot < rem {
         finish(jb, i, acc);
     }
-    if lid == 0u {
-        batch_used = used;
-    }
     workgroupBarrier();
+    return used;
 }
 
 // Resolve and assign passes, worst case; plain sweeps over a cloud's targets.
@@ -750,11 +783,7 @@ fn auction(
                 stop = true;
                 break;
             }
-            if lid == 0u {
-                job = Job(base, 0u, s.bidpos, n, 0.0, MODE_SWEEP);
-            }
-            batch(lid);
-            used += workgroupUniformLoad(&batch_used);
+            used += batch(Job(base, 0u, s.bidpos, n, 0.0, MODE_SWEEP), lid);
             s.bidpos += batch_span(s.bidpos, n);
         }
         if !stop && used + scale_cost() > p.budget {
@@ -877,8 +906,11 @@ fn auction(
             if lid == 0u {
                 state.split = atomicLoad(&st[sidx(c, ST_SPLIT)]);
             }
-            if workgroupUniformLoad(&state.split) == s.total + 1u {
+            if workgroupUniformLoad(&state.split) >= p.split {
                 s.bidpos = m;
+                if lid == 0u {
+                    atomicStore(&st[sidx(c, ST_SPLIT)], 0u);
+                }
             } else {
                 break; // auction_bids places them before the next dispatch
             }
@@ -891,11 +923,7 @@ fn auction(
                 stop = true;
                 break;
             }
-            if lid == 0u {
-                job = Job(base, cur, s.bidpos, m, eps, MODE_BID);
-            }
-            batch(lid);
-            used += workgroupUniformLoad(&batch_used);
+            used += batch(Job(base, cur, s.bidpos, m, eps, MODE_BID), lid);
             s.bidpos += batch_span(s.bidpos, m);
         }
         if stop {
@@ -942,10 +970,19 @@ fn auction(
             }
         }
         storageBarrier();
-        if lid == 0u {
-            state.m = atomicExchange(&st[sidx(c, ST_NEXT)], 0u);
+        if SHARE && SHARE_AVAILABLE {
+            // Lane 0's exchange, broadcast in registers.
+            var next = 0u;
+            if lid == 0u {
+                next = atomicExchange(&st[sidx(c, ST_NEXT)], 0u);
+            }
+            s.m = share_first_u32(next);
+        } else {
+            if lid == 0u {
+                state.m = atomicExchange(&st[sidx(c, ST_NEXT)], 0u);
+            }
+            s.m = workgroupUniformLoad(&state.m);
         }
-        s.m = workgroupUniformLoad(&state.m);
         s.parity = 1u - s.parity;
         s.bidpos = 0u;
         s.rounds += 1u;
@@ -960,7 +997,8 @@ fn auction(
 
 // Bids of one round for the clouds whose auction waits for them (a list of at least
 // p.split_min, no bid placed yet): workgroup wid.x of p.split places the bids of its
-// slice of the list. Grid [p.split, B] (B over y and z).
+// slice of the list. Grid [p.split, B] (B over y and z). The host alternates these
+// dispatches with `auction` ones, so a round is bid for once.
 @compute @workgroup_size(WG)
 fn auction_bids(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -975,8 +1013,9 @@ fn auction_bids(
         load(c);
     }
     let s = workgroupUniformLoad(&state);
+    // (Not ST_SPLIT: the workgroups that finished first have counted themselves there.)
     let waiting = s.step == STEP_RUN && s.phase < p.phases && s.started == 1u && s.m >= p.split_min
-        && s.m > 0u && s.rounds < p.max_rounds && s.bidpos == 0u && s.split != s.total + 1u;
+        && s.m > 0u && s.rounds < p.max_rounds && s.bidpos == 0u;
     if !waiting {
         return;
     }
@@ -991,13 +1030,11 @@ fn auction_bids(
         if pos >= end {
             break;
         }
-        if lid == 0u {
-            job = Job(base, cur, pos, end, eps, MODE_BID);
-        }
-        batch(lid);
+        batch(Job(base, cur, pos, end, eps, MODE_BID), lid);
         pos += batch_span(pos, end);
     }
+    // The auction dispatch after this one resolves the round once all have counted.
     if lid == 0u {
-        atomicStore(&st[sidx(c, ST_SPLIT)], s.total + 1u);
+        atomicAdd(&st[sidx(c, ST_SPLIT)], 1u);
     }
 }

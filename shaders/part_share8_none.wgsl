@@ -6,3 +6,19 @@ const SHARE_AVAILABLE: bool = false;
 fn share8(v: vec4<f32>) -> array<vec4<f32>, 8> {
     return array<vec4<f32>, 8>(v, v, v, v, v, v, v, v);
 }
+
+fn share_any(x: bool) -> bool {
+    return x;
+}
+
+fn share_xor_f32(v: f32, mask: u32) -> f32 {
+    return v;
+}
+
+fn share_xor_u32(v: u32, mask: u32) -> u32 {
+    return v;
+}
+
+fn share_first_u32(v: u32) -> u32 {
+    return v;
+}

@@ -17,3 +17,20 @@ fn share8(v: vec4<f32>) -> array<vec4<f32>, 8> {
     w[7] = subgroupBroadcast(v, 7u);
     return w;
 }
+
+// The auction's other subgroup helpers (workgroup = one subgroup of 8).
+fn share_any(x: bool) -> bool {
+    return subgroupAny(x);
+}
+
+fn share_xor_f32(v: f32, mask: u32) -> f32 {
+    return subgroupShuffleXor(v, mask);
+}
+
+fn share_xor_u32(v: u32, mask: u32) -> u32 {
+    return subgroupShuffleXor(v, mask);
+}
+
+fn share_first_u32(v: u32) -> u32 {
+    return subgroupBroadcast(v, 0u);
+}

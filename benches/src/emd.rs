@@ -1,18 +1,22 @@
-//! EMD (`ops::emd::emd`, the GPU auction): wall time per call and gap to the exact
-//! optimum, at n = 1024, 2048, 4096 (B = 1) and B = 32 at n = 2048, for the default and
-//! the fast auction settings; peak device memory at B = 32, n = 2048.
+//! EMD (`ops::emd`, the GPU auction): wall time per call and gap to the exact optimum,
+//! at n = 1024, 2048, 4096 (B = 1) and B = 32 at n = 2048, for the default (relative
+//! eps), the fast and the former absolute settings; the split layout; a warm start;
+//! peak device memory at B = 32, n = 2048.
 //!
 //! `gpu ms`: one `emd` call including the status reads and any host completion of
 //! leftovers, synced (median of the timed calls; the kernel is compiled by a warm-up call
 //! first). `cpu ms`: the exact solver (`exact::exact_assignment`, Jonker-Volgenant, one
-//! thread) on the same clouds. Notes: gap = (auction cost - optimum) / optimum, rounds,
-//! points completed on the host, dispatches, and the CPU auction reference's time on the
-//! same cloud (`cpu::auction_cpu`, one thread). Clouds: uniform in [-0.5, 0.5]^3, seeded.
+//! thread) on the same clouds, timed in the same run. Notes: gap = (auction cost -
+//! optimum) / optimum, the bound `n * eps_final` relative to the optimum, rounds, points
+//! completed on the host, dispatches, per phase `eps: rounds/bids` (bids in units of n,
+//! each bid one scan of all n targets), and the CPU auction reference's time on the same
+//! cloud (`cpu::auction_cpu`, one thread). Clouds: uniform in [-0.5, 0.5]^3, seeded.
 
 use crate::row::Row;
 use logan_engine::ops::emd::cpu::{auction_cost, auction_cpu};
 use logan_engine::ops::emd::exact::exact_assignment;
-use logan_engine::ops::emd::{emd_with_stats, AuctionParams, EmdStats};
+use logan_engine::ops::emd::gpu::{auction_gpu_from, GpuAuction, Launch};
+use logan_engine::ops::emd::{matching_cost, AuctionParams};
 use logan_engine::{gpu, no_grad, Tensor};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
@@ -33,15 +37,24 @@ fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// One synced EMD call: (ms, assignment, stats).
-fn run_once(ta: &Tensor, tb: &Tensor, params: &AuctionParams) -> (f64, Vec<u32>, EmdStats) {
+/// One synced EMD call as `ops::emd::emd_warm` makes it (auction, then the cost), with an
+/// explicit launch: (ms, assignment, the auction's record).
+fn run_once(
+    ta: &Tensor,
+    tb: &Tensor,
+    params: &AuctionParams,
+    warm: Option<&Tensor>,
+    launch: &Launch,
+) -> (f64, Vec<u32>, GpuAuction) {
     let g = gpu().expect("device");
     g.sync().expect("sync");
     let t = Instant::now();
-    let (out, stats) = no_grad(|| emd_with_stats(ta, tb, params)).expect("emd");
-    let assign = out.assign.to_vec_u32().expect("read");
-    let _ = out.cost.to_vec_f32().expect("read");
-    (ms_since(t), assign, stats)
+    let (batch, n) = (ta.dim(0), ta.dim(1));
+    let run = no_grad(|| auction_gpu_from(ta, tb, params, warm, launch)).expect("emd");
+    let cost = no_grad(|| matching_cost(ta, tb, &run.assign, batch, n)).expect("cost");
+    let assign = run.assign.to_vec_u32().expect("read");
+    let _ = cost.to_vec_f32().expect("read");
+    (ms_since(t), assign, run)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -49,24 +62,45 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn settings() -> [(&'static str, AuctionParams); 2] {
-    [("default", AuctionParams::default()), ("fast", AuctionParams::fast())]
+fn settings() -> [(&'static str, AuctionParams); 3] {
+    [
+        ("default", AuctionParams::default()),
+        ("fast", AuctionParams::fast()),
+        // The defaults before eps became relative: 6 absolute phases 0.1 .. 1e-4.
+        ("absolute", AuctionParams::absolute(0.1, 1e-4, 0.25, 1000)),
+    ]
 }
 
 fn sum_u32(v: &[u32]) -> u64 {
     v.iter().map(|&x| x as u64).sum()
 }
 
+/// `eps: rounds r / bids n` per phase of cloud `c`.
+fn phases(run: &GpuAuction, c: usize, n: usize) -> String {
+    let parts: Vec<String> = (0..run.phase_eps[c].len())
+        .map(|k| {
+            format!(
+                "{:.2e}: {}r/{:.1}n",
+                run.phase_eps[c][k],
+                run.phase_rounds[c][k],
+                run.phase_bids[c][k] as f64 / n as f64
+            )
+        })
+        .collect();
+    parts.join(", ")
+}
+
 pub fn run(quick: bool) -> Vec<Row> {
     let mut rows = Vec::new();
     let mut rng = rand::rngs::StdRng::seed_from_u64(2024);
     let reps = if quick { 1 } else { 3 };
+    let cold = Launch::default();
 
     // Warm-up: compiles the kernels (on lavapipe the auction shader takes ~1 s).
     {
         let a = vec![uniform(64, &mut rng)];
         let b = vec![uniform(64, &mut rng)];
-        run_once(&tensor(&a), &tensor(&b), &AuctionParams::default());
+        run_once(&tensor(&a), &tensor(&b), &AuctionParams::default(), None, &cold);
     }
 
     let sizes: &[usize] = if quick { &[1024, 2048] } else { &[1024, 2048, 4096] };
@@ -77,31 +111,59 @@ pub fn run(quick: bool) -> Vec<Row> {
         let t = Instant::now();
         let (_, opt) = exact_assignment(&a, &b);
         let exact_ms = ms_since(t);
-        for (name, params) in settings() {
+        let mut variants: Vec<(String, AuctionParams, Launch)> =
+            settings().iter().map(|(name, p)| (name.to_string(), *p, cold)).collect();
+        if n == 2048 {
+            // Two workgroups share the bids of the big rounds (both lavapipe cores at B = 1).
+            variants.push(("default split=2".into(), AuctionParams::default(), Launch { split: Some(2), ..cold }));
+        }
+        for (name, params, launch) in variants {
             let mut times = Vec::new();
             let mut last = None;
             for _ in 0..reps {
-                let (ms, assign, stats) = run_once(&ta, &tb, &params);
+                let (ms, assign, run) = run_once(&ta, &tb, &params, None, &launch);
                 times.push(ms);
-                last = Some((assign, stats));
+                last = Some((assign, run));
             }
-            let (assign, stats) = last.expect("one run");
+            let (assign, run) = last.expect("one run");
             let gap = (auction_cost(&a, &b, &assign) - opt) / opt;
             let t = Instant::now();
             let cpu_auction = auction_cpu(&a, &b, params);
             let cpu_auction_ms = ms_since(t);
-            rows.push(
-                Row::new(format!("emd {name} B=1 n={n}"), median(times), Some(exact_ms)).note(format!(
-                    "gap {:.2e} (n*eps_final bound {:.1e}); {} rounds, {} completed on host, {} dispatches; cpu auction ref {:.0} ms (gap {:.2e})",
-                    gap,
-                    n as f64 * params.eps_final as f64 / opt,
-                    stats.rounds[0],
-                    stats.repaired[0],
-                    stats.dispatches,
-                    cpu_auction_ms,
-                    (cpu_auction.cost - opt) / opt
-                )),
-            );
+            let ms = median(times);
+            rows.push(Row::new(format!("emd {name} B=1 n={n}"), ms, Some(exact_ms)).note(format!(
+                "{:.1}x faster than exact; gap {:.2e} (n*eps_final bound {:.1e}); {} rounds, {} completed on host, {} dispatches; phases {}; cpu auction ref {:.0} ms (gap {:.2e})",
+                exact_ms / ms,
+                gap,
+                n as f64 * *run.phase_eps[0].last().unwrap_or(&0.0) as f64 / opt,
+                run.rounds[0],
+                run.repaired[0],
+                run.dispatches,
+                phases(&run, 0, n),
+                cpu_auction_ms,
+                (cpu_auction.cost - opt) / opt
+            )));
+        }
+        if n == 2048 {
+            // Warm start: the prices of (a, b) for a jittered a (each coordinate moved by up
+            // to a tenth of the mean nearest distance), against a cold start on the same pair.
+            let params = AuctionParams::default();
+            let (_, _, first) = run_once(&ta, &tb, &params, None, &cold);
+            let jit = 0.1 * 0.05;
+            let mut jr = rand::rngs::StdRng::seed_from_u64(7); // leaves the clouds below as before
+            let a2: Cloud = a.iter().map(|p| p.map(|x| x + jit * (jr.random::<f32>() - 0.5))).collect();
+            let ta2 = tensor(std::slice::from_ref(&a2));
+            let (_, opt2) = exact_assignment(&a2, &b);
+            for (name, warm) in [("cold", None), ("warm", Some(&first.prices))] {
+                let (ms, assign, run) = run_once(&ta2, &tb, &params, warm, &cold);
+                let gap = (auction_cost(&a2, &b, &assign) - opt2) / opt2;
+                rows.push(Row::new(format!("emd jittered a, {name} B=1 n={n}"), ms, None).note(format!(
+                    "gap {gap:.2e}; {} rounds, {} completed on host; phases {}",
+                    run.rounds[0],
+                    run.repaired[0],
+                    phases(&run, 0, n)
+                )));
+            }
         }
     }
 
@@ -119,7 +181,7 @@ pub fn run(quick: bool) -> Vec<Row> {
         g.sync().expect("sync");
         let live_before = g.stats().bytes_live;
         g.reset_peak();
-        let (ms, assign, stats) = run_once(&ta, &tb, &params);
+        let (ms, assign, run) = run_once(&ta, &tb, &params, None, &cold);
         let peak = g.stats().bytes_peak;
         let gaps: Vec<f64> = (0..checked)
             .map(|c| (auction_cost(&a[c], &b[c], &assign[c * n..(c + 1) * n]) - opts[c]) / opts[c])
@@ -127,13 +189,14 @@ pub fn run(quick: bool) -> Vec<Row> {
         let worst = gaps.iter().cloned().fold(0.0, f64::max);
         let mean = gaps.iter().sum::<f64>() / gaps.len() as f64;
         rows.push(Row::new(format!("emd {name} B=32 n=2048"), ms, None).note(format!(
-            "gap on {checked} clouds: mean {:.2e}, worst {:.2e}; rounds {}..{}, {} completed on host in all, {} dispatches; peak device memory {:.2} MiB ({:.2} MiB above the {:.2} MiB live before); exact {:.0} ms per cloud (x32 = {:.0} ms)",
+            "gap on {checked} clouds: mean {:.2e}, worst {:.2e}; rounds {}..{}, {} completed on host in all, {} dispatches; cloud 0 phases {}; peak device memory {:.2} MiB ({:.2} MiB above the {:.2} MiB live before); exact {:.0} ms per cloud (x32 = {:.0} ms)",
             mean,
             worst,
-            stats.rounds.iter().min().unwrap(),
-            stats.rounds.iter().max().unwrap(),
-            sum_u32(&stats.repaired),
-            stats.dispatches,
+            run.rounds.iter().min().unwrap(),
+            run.rounds.iter().max().unwrap(),
+            sum_u32(&run.repaired),
+            run.dispatches,
+            phases(&run, 0, n),
             peak as f64 / (1 << 20) as f64,
             (peak - live_before.min(peak)) as f64 / (1 << 20) as f64,
             live_before as f64 / (1 << 20) as f64,

@@ -10,8 +10,8 @@
 use kernels_tests::*;
 use logan_engine::ops::emd::cpu::{auction_cost, auction_cpu, is_bijection};
 use logan_engine::ops::emd::exact::exact_assignment;
-use logan_engine::ops::emd::gpu::{auction_gpu, auction_gpu_with, largest_step, Launch};
-use logan_engine::ops::emd::{emd, emd_cpu, emd_with_stats, AuctionParams};
+use logan_engine::ops::emd::gpu::{auction_gpu, auction_gpu_from, auction_gpu_with, largest_step, Launch};
+use logan_engine::ops::emd::{emd, emd_cpu, emd_cpu_from, emd_warm, emd_with_stats, AuctionParams};
 use logan_engine::{gpu, EngineError, Tensor};
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -105,7 +105,8 @@ fn bijection_and_gap_on_random_clustered_and_duplicated_clouds() {
 #[test]
 fn fast_params_and_training_params_stay_within_one_percent() {
     device();
-    let training = AuctionParams { eps_final: 0.005, max_rounds: 2000, ..AuctionParams::default() };
+    // The autoencoder's training settings (AeTrainConfig: emd_eps, emd_rounds).
+    let training = AuctionParams { eps_final: 0.1, max_rounds: 100, ..AuctionParams::default() };
     for (name, params) in [("fast", AuctionParams::fast()), ("training", training)] {
         let mut r = rng(77);
         let a: Vec<Cloud> = (0..2).map(|_| clustered(300, &mut r)).collect();
@@ -149,6 +150,7 @@ fn matches_the_cpu_reference_auction() {
         ("default", AuctionParams::default()),
         ("fast", AuctionParams::fast()),
         ("capped", AuctionParams { max_rounds: 20, ..AuctionParams::default() }),
+        ("absolute", AuctionParams::absolute(0.1, 1e-4, 0.25, 1000)),
     ];
     for (name, params) in cases {
         let mut r = rng(31);
@@ -423,39 +425,145 @@ fn emd_cpu_wrapper_matches_auction_cpu() {
     assert_eq!(got[0], want);
 }
 
-/// Probe (ignored): GPU time of the auction at n = 2048 against round caps.
+/// The split layout (several workgroups place the bids of the big rounds; the GPU
+/// default from n = 1024 on) gives the same result as one workgroup per cloud, and on a CPU
+/// adapter the CPU reference's, bit for bit: slices of 1 to 4 workgroups, lists from 1
+/// bidder on, with tiny loop budgets too.
 #[test]
-#[ignore]
-fn probe_round_costs() {
+fn split_layout_gives_the_same_result() {
     device();
-    let n = 2048;
-    let mut r = rng(2024);
-    let a = vec![uniform(n, &mut r)];
-    let b = vec![uniform(n, &mut r)];
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let n = 160;
+    let mut r = rng(23);
+    let a: Vec<Cloud> = vec![duplicated(n, &mut r), uniform(n, &mut r), clustered(n, &mut r)];
+    let b: Vec<Cloud> = vec![clustered(n, &mut r), duplicated(n, &mut r), uniform(n, &mut r)];
     let (ta, tb) = (tensor(&a), tensor(&b));
-    let g = gpu().unwrap();
-    for (start, fin, cap) in [
-        (0.1f32, 0.1f32, 1u32),
-        (0.1, 0.1, 1),
-        (0.1, 0.1, 2),
-        (0.1, 0.1, 10),
-        (0.1, 0.1, 30),
-        (0.1, 0.1, 100),
-        (0.1, 0.1, 300),
-        (0.1, 0.1, 1000),
-        (0.1, 1e-4, 1000),
-    ] {
-        let params = AuctionParams::absolute(start, fin, 0.25, cap);
-        g.sync().unwrap();
-        let t = std::time::Instant::now();
-        let run = auction_gpu_with(&ta, &tb, &params, &Launch::default()).unwrap();
-        let _ = run.assign.to_vec_u32().unwrap();
-        println!(
-            "eps {start}->{fin} cap {cap}: {:.1} ms, rounds {:?}, repaired {:?}, dispatches {}",
-            t.elapsed().as_secs_f64() * 1e3,
-            run.rounds,
-            run.repaired,
-            run.dispatches
-        );
+    let small = largest_step(n as u32, 8) as u32 + 50;
+    for params in [AuctionParams::default(), AuctionParams { max_rounds: 30, ..AuctionParams::default() }] {
+        let base = auction_gpu(&ta, &tb, &params).unwrap();
+        let want = base.assign.to_vec_u32().unwrap();
+        let prices = base.prices.to_vec_f32().unwrap();
+        if exact_device {
+            let refs = emd_cpu(&ta, &tb, &params).unwrap();
+            for c in 0..3 {
+                assert_eq!(&want[c * n..(c + 1) * n], refs[c].assign.as_slice(), "default launch vs CPU, cloud {c}");
+                assert_eq!(prices[c * n..(c + 1) * n], refs[c].prices[..], "prices vs CPU, cloud {c}");
+            }
+        }
+        for launch in [
+            Launch { split: Some(3), split_min: Some(5), ..Launch::default() },
+            Launch { split: Some(4), split_min: Some(40), workgroup: Some(64), ..Launch::default() },
+            Launch { split: Some(2), split_min: Some(1), budget: Some(small), ..Launch::default() },
+        ] {
+            let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
+            println!("{launch:?}: {} dispatches (one workgroup per cloud: {})", got.dispatches, base.dispatches);
+            assert_eq!(got.rounds, base.rounds, "{launch:?}: rounds");
+            assert_eq!(got.phase_bids, base.phase_bids, "{launch:?}: bids");
+            assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
+            assert_eq!(got.prices.to_vec_f32().unwrap(), prices, "{launch:?}: prices");
+        }
     }
+}
+
+/// Relative eps: each pair's phases are multiples of its mean nearest-neighbour distance
+/// (the CPU reference's, bit for bit on a CPU adapter), so scaling both clouds scales the
+/// eps; a converged run is within n * eps_final of the optimum, at most eps_final
+/// (relative) of it since n * mnn is a lower bound of the optimum.
+#[test]
+fn relative_eps_follow_the_clouds_scale_and_keep_the_bound() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let n = 256;
+    let mut r = rng(61);
+    let a0 = clustered(n, &mut r);
+    let b0 = uniform(n, &mut r);
+    let scaled = |c: &Cloud, s: f32| -> Cloud { c.iter().map(|p| p.map(|x| x * s)).collect() };
+    let params = AuctionParams { eps_final: 0.05, ..AuctionParams::exhaustive() };
+    let mut finals = Vec::new();
+    for s in [1.0f32, 8.0, 0.125] {
+        let (a, b) = (vec![scaled(&a0, s)], vec![scaled(&b0, s)]);
+        let (out, stats) = emd_with_stats(&tensor(&a), &tensor(&b), &params).unwrap();
+        let assign = out.assign.to_vec_u32().unwrap();
+        assert!(is_bijection(&assign, n));
+        assert_eq!(stats.repaired, vec![0], "scale {s}: converged");
+        let eps_final = *stats.phase_eps[0].last().unwrap() as f64;
+        let (_, opt) = exact_assignment(&a[0], &b[0]);
+        let cost = auction_cost(&a[0], &b[0], &assign);
+        let nn: f64 = a[0].iter().map(|p| b[0].iter().map(|q| cpu_dist(p, q)).fold(f64::MAX, f64::min)).sum::<f64>();
+        println!(
+            "scale {s}: eps {:?}, gap {:.2e}, bound {:.2e}",
+            stats.phase_eps[0],
+            (cost - opt) / opt,
+            n as f64 * eps_final / opt
+        );
+        assert!(
+            (eps_final - 0.05 * nn / n as f64).abs() <= 1e-4 * eps_final,
+            "scale {s}: eps_final {eps_final} vs 0.05 mnn"
+        );
+        assert!(cost - opt <= n as f64 * eps_final + 1e-5 * opt, "scale {s}: gap above the bound");
+        assert!((cost - opt) / opt <= 0.05 + 1e-6, "scale {s}: gap above eps_final relative");
+        finals.push(eps_final / s as f64);
+        if exact_device {
+            let want = &emd_cpu(&tensor(&a), &tensor(&b), &params).unwrap()[0];
+            assert_eq!(assign, want.assign, "scale {s}: vs CPU reference");
+            assert_eq!(*stats.phase_eps[0].last().unwrap(), want.eps_final);
+        }
+    }
+    assert!(finals.iter().all(|&e| (e - finals[0]).abs() <= 1e-4 * finals[0]), "eps scale with the clouds: {finals:?}");
+}
+
+fn cpu_dist(p: &[f32; 3], q: &[f32; 3]) -> f64 {
+    (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Warm starts: from the prices of an earlier auction (here on a jittered cloud, and
+/// from arbitrary prices, negative ones included), the result is still a bijection, the
+/// converged bound holds, and the GPU equals the CPU reference on a CPU adapter. The
+/// prices out are those of the CPU reference too.
+#[test]
+fn warm_starts_keep_the_bijection_and_the_bound() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let n = 200;
+    let mut r = rng(71);
+    let a: Vec<Cloud> = vec![uniform(n, &mut r), clustered(n, &mut r)];
+    let b: Vec<Cloud> = vec![clustered(n, &mut r), duplicated(n, &mut r)];
+    let jittered: Vec<Cloud> =
+        a.iter().map(|c| c.iter().map(|p| p.map(|x| x + 0.01 * (r.random::<f32>() - 0.5))).collect()).collect();
+    let params = AuctionParams::exhaustive();
+    let first = emd(&tensor(&a), &tensor(&b), &params).unwrap();
+    let arbitrary: Vec<f32> = (0..2 * n).map(|_| r.random::<f32>() * 2.0 - 1.0).collect();
+    let arbitrary = Tensor::from_f32(&arbitrary, &[2, n]).unwrap();
+    for (what, warm) in [("earlier prices", &first.prices), ("arbitrary prices", &arbitrary)] {
+        let (ta, tb) = (tensor(&jittered), tensor(&b));
+        let (out, stats) = emd_warm(&ta, &tb, &params, Some(warm)).unwrap();
+        let assign = out.assign.to_vec_u32().unwrap();
+        let refs = emd_cpu_from(&ta, &tb, &params, Some(warm)).unwrap();
+        for c in 0..2 {
+            let asg = &assign[c * n..(c + 1) * n];
+            assert!(is_bijection(asg, n), "{what}: cloud {c}");
+            let (_, opt) = exact_assignment(&jittered[c], &b[c]);
+            let cost = auction_cost(&jittered[c], &b[c], asg);
+            let eps_final = *stats.phase_eps[c].last().unwrap() as f64;
+            println!(
+                "{what}, cloud {c}: phases {:?} rounds {:?} bids {:?}, gap {:.2e}",
+                stats.phase_eps[c],
+                stats.phase_rounds[c],
+                stats.phase_bids[c],
+                (cost - opt) / opt
+            );
+            assert_eq!(stats.repaired[c], 0, "{what}: cloud {c} converged");
+            assert!(cost - opt <= n as f64 * eps_final + 1e-5 * opt, "{what}: cloud {c}: gap above the bound");
+            if exact_device {
+                assert_eq!(asg, refs[c].assign.as_slice(), "{what}: cloud {c} vs CPU reference");
+                let prices = out.prices.to_vec_f32().unwrap();
+                assert_eq!(prices[c * n..(c + 1) * n], refs[c].prices[..], "{what}: cloud {c} prices");
+            }
+        }
+    }
+    let bad = Tensor::from_f32(&[0.0; 10], &[2, 5]).unwrap();
+    assert!(matches!(
+        auction_gpu_from(&tensor(&a), &tensor(&b), &params, Some(&bad), &Launch::default()),
+        Err(EngineError::Shape { .. })
+    ));
 }

@@ -79,11 +79,13 @@ pub fn largest_step(n: u32, wg: u32) -> u64 {
     batch.max(coop).max(before) + settle + 2 * sweep + 16
 }
 
-/// Worst-case loop iterations of one `auction_bids` slice of `chunk` list entries.
+/// Worst-case loop iterations of one `auction_bids` slice of `chunk` list entries: one
+/// batch per 4 * wg entries (the last one takes whatever is left), each at most the worst
+/// batch (the shader's batch_worst).
 fn slice_cost(n: u32, wg: u32, chunk: u32) -> u64 {
     let batch = (n as u64 / 4 + 12) + (n as u64 / 4 + 8) + 16;
     let coop = 2 * (n as u64 / 16 + 16 + wg as u64) + 16;
-    chunk.div_ceil(4 * wg) as u64 * batch + 2 * coop.max(batch)
+    chunk.div_ceil(4 * wg) as u64 * batch.max(coop) + 16
 }
 
 /// How the auction is launched; the defaults suit the adapter. For tests and tuning.
@@ -326,6 +328,9 @@ pub fn auction_gpu_from(
         st_words as u32,
         (1.0 / n as f32).to_bits(),
     ];
+    // auction_bids binds only what it uses (wgpu's layout from the shader leaves the rest out).
+    let bid_buffers: Vec<(u32, &wgpu::Buffer)> =
+        buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10].contains(k)).copied().collect();
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
@@ -340,7 +345,7 @@ pub fn auction_gpu_from(
     let st = loop {
         for _ in 0..count {
             if shape.split > 0 {
-                g.dispatch(bids, &constants, &p, &buffers, split_groups)?;
+                g.dispatch(bids, &constants, &p, &bid_buffers, split_groups)?;
                 dispatches += 1;
             }
             g.dispatch(kernel, &constants, &p, &buffers, groups)?;
