@@ -2,20 +2,20 @@
 // cloud pair (entry point `auction`) runs the phases and rounds inside the kernel, with
 // barriers between the passes of a round; the state lives in storage buffers (O(n) per
 // cloud), so a dispatch can stop between two steps and the next dispatch carries on
-// where it stopped. Optionally (p.split > 0) the bids of a round with many bidders are
-// placed by `auction_bids`, p.split workgroups per cloud, dispatched before each
+// where it stopped. Optionally (q.split > 0) the bids of a round with many bidders are
+// placed by `auction_bids`, q.split workgroups per cloud, dispatched before each
 // `auction` dispatch: the big rounds use many workgroups, the long tail of rounds with a
 // few bidders stays in one.
 //
 // Why dispatches stop: Mesa's llvmpipe (lavapipe) ends every loop of a shader, silently,
 // once the shader (per 8-lane chunk of a workgroup) has run 65,535 loop iterations in
 // total, all loops together (gallivm's LP_MAX_TGSI_LOOP_ITERATIONS "loop limiter"). So
-// each dispatch has a budget of loop iterations (p.budget: below that limit on CPU
+// each dispatch has a budget of loop iterations (q.budget: below that limit on CPU
 // adapters; on GPUs it bounds a dispatch's duration, for display watchdogs), checks the
 // worst case of every step before it takes it, counts what the step used, and stops when
 // the next step could pass the budget. The host dispatches again until every cloud
 // reports done. Hand-unrolled loops keep the iteration counts down. The host sizes
-// p.split so that one `auction_bids` slice fits the budget.
+// q.split so that one `auction_bids` slice fits the budget.
 //
 // The reference is src/engine/src/ops/emd/cpu.rs (nn_scale, phase_eps, bid_phase,
 // resolve_phase, assign_phase): the same f32 arithmetic in the same order, the same tie
@@ -34,7 +34,7 @@
 //   winner[j]   lowest bidder index with that max (NONE = none)
 //   lists       two lists of n u32 per cloud: the unassigned points of this round / next
 //   prices[j]   warm-start prices in (FLAG_WARM), the final prices out
-//   st[c * p.st_words + ...] the cloud's progress (ST_*), then per phase its eps (bits),
+//   st[c * q.st_words + ...] the cloud's progress (ST_*), then per phase its eps (bits),
 //               rounds and bids: zeroed by the host, written by invocation 0 only,
 //               except ST_NEXT (append cursor) and ST_SPLIT
 //
@@ -76,7 +76,7 @@ const NEG_BIG: f32 = -3.40282347e+38;
 // a fixed order whatever the workgroup size (cpu::nn_scale does the same).
 const BLOCK: u32 = 64u;
 
-const ST_PHASE: u32 = 0u;  // current phase; == p.phases when the phases are done
+const ST_PHASE: u32 = 0u;  // current phase; == q.phases when the phases are done
 const ST_STARTED: u32 = 1u; // 1: the current phase has started
 const ST_M: u32 = 2u;      // size of the current list
 const ST_ROUNDS: u32 = 3u; // rounds run in the current phase
@@ -118,7 +118,7 @@ struct Params {
     inv_n: f32,      // 1 / n in f32 (computed by the host)
 }
 
-@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(0) var<uniform> p: Params; // only p.zero is read from here (see cfg)
 @group(0) @binding(1) var<storage, read> xa: array<f32>; // [B, n, 3]
 @group(0) @binding(2) var<storage, read> xb: array<f32>; // [B, n, 3]
 @group(0) @binding(3) var<storage, read_write> bp: array<vec4<f32>>; // [B, n]
@@ -131,6 +131,17 @@ struct Params {
 @group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, st_words], zeroed by the host
 @group(0) @binding(11) var<storage, read> eps_schedule: array<f32>; // [phases]
 @group(0) @binding(12) var<storage, read_write> prices: array<f32>; // [B, n]
+// The same words as p, from a storage buffer: lavapipe inlines uniform values that steer
+// loops and branches into the shader and recompiles it whenever the uniform block
+// changes (every dispatch here: each has its own slot of the engine's parameter ring),
+// which was measured to cost ~0.5 s per dispatch of this kernel. Values read from storage
+// are not inlined. p.zero stays a uniform (part_sqdist.wgsl reads it).
+@group(0) @binding(13) var<storage, read> cfg: array<u32>; // the words of Params
+var<private> q: Params;
+
+fn load_params() {
+    q = Params(cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5], cfg[6], cfg[7], cfg[8], cfg[9], bitcast<f32>(cfg[10]));
+}
 
 // Workgroup copies of the cloud's progress (uniform through workgroupUniformLoad).
 struct State {
@@ -227,7 +238,7 @@ fn value(pa: vec3<f32>, base: u32, j: u32) -> f32 {
 
 // Scan of targets j0, j0 + g, j0 + 2g, ... < n for a bidder at pa.
 fn scan_strided(pa: vec3<f32>, base: u32, j0: u32, g: u32) -> Scan {
-    let n = p.n;
+    let n = q.n;
     var sc = scan0();
     var j = j0;
     for (; j + 7u * g < n; j += 8u * g) {
@@ -249,7 +260,7 @@ fn scan_strided(pa: vec3<f32>, base: u32, j0: u32, g: u32) -> Scan {
 // Scan of all targets, every lane its own bidder: lane l loads b_{j + l} and the
 // broadcasts give every lane all 8 (same order, same result as scan_strided).
 fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
-    let n = p.n;
+    let n = q.n;
     var sc = scan0();
     var j = 0u;
     for (; j + 8u <= n; j += 8u) {
@@ -292,7 +303,7 @@ fn key_merge(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
 // Targets j0, j0 + g, ... for the tie key's choice (see key_take); unrolled as
 // scan_strided.
 fn key_strided(pa: vec3<f32>, i: u32, base: u32, best: f32, j0: u32, g: u32) -> vec2<u32> {
-    let n = p.n;
+    let n = q.n;
     var kb = vec2<u32>(0u, NONE);
     var j = j0;
     for (; j + 7u * g < n; j += 8u * g) {
@@ -401,17 +412,17 @@ fn entry(jb: Job, k: u32) -> u32 {
 // passes plus its barriers and merges.
 fn scan4_cost() -> u32 {
     if SHARE && SHARE_AVAILABLE {
-        return p.n / 8u + 12u;
+        return q.n / 8u + 12u;
     }
-    return p.n / 4u + 12u;
+    return q.n / 4u + 12u;
 }
 
 fn key4_cost() -> u32 {
-    return p.n / 4u + 8u;
+    return q.n / 4u + 8u;
 }
 
 fn scang_cost(g: u32) -> u32 {
-    return p.n / (8u * g) + 16u + g;
+    return q.n / (8u * g) + 16u + g;
 }
 
 // Lanes per bidder of a cooperative batch of rem <= WG / 2 entries.
@@ -457,7 +468,7 @@ fn key_lanes(kb: vec2<u32>, g: u32) -> vec2<u32> {
 
 // One batch of the job jb: batch_span entries. Returns the loop iterations it used.
 fn batch(jb: Job, lid: u32) -> u32 {
-    let n = p.n;
+    let n = q.n;
     let base = jb.base;
     let rem = jb.end - jb.start;
     let bidding = jb.mode == MODE_BID;
@@ -663,13 +674,13 @@ fn settle_cost(m: u32) -> u32 {
 }
 
 fn sweep_cost() -> u32 {
-    return 4u + 2u * ((p.n + WG - 1u) / WG);
+    return 4u + 2u * ((q.n + WG - 1u) / WG);
 }
 
 // The block sums and the eps of every phase, after the sweep.
 fn scale_cost() -> u32 {
-    let blocks = (p.n + BLOCK - 1u) / BLOCK;
-    return 8u + ((blocks + WG - 1u) / WG) * BLOCK + blocks + p.phases;
+    let blocks = (q.n + BLOCK - 1u) / BLOCK;
+    return 8u + ((blocks + WG - 1u) / WG) * BLOCK + blocks + q.phases;
 }
 
 fn reduce_cost() -> u32 {
@@ -677,7 +688,7 @@ fn reduce_cost() -> u32 {
 }
 
 fn sidx(c: u32, w: u32) -> u32 {
-    return c * p.st_words + w;
+    return c * q.st_words + w;
 }
 
 fn save(c: u32) {
@@ -734,11 +745,12 @@ fn auction(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    load_params();
     let c = wid.x + wid.y * nwg.x;
-    if c >= p.clouds {
+    if c >= q.clouds {
         return; // the whole workgroup leaves together (c is uniform)
     }
-    let n = p.n;
+    let n = q.n;
     let base = c * n;
     if lid == 0u {
         load(c);
@@ -768,7 +780,7 @@ fn auction(
         }
         used += sweep_cost() + reduce_cost();
         s.bidpos = 0u;
-        s.step = select(STEP_EPS, STEP_SWEEP, (p.flags & FLAG_RELATIVE) != 0u);
+        s.step = select(STEP_EPS, STEP_SWEEP, (q.flags & FLAG_RELATIVE) != 0u);
         storageBarrier();
     }
 
@@ -779,14 +791,14 @@ fn auction(
             if s.bidpos >= n {
                 break;
             }
-            if used + batch_worst(s.bidpos, n) > p.budget {
+            if used + batch_worst(s.bidpos, n) > q.budget {
                 stop = true;
                 break;
             }
             used += batch(Job(base, 0u, s.bidpos, n, 0.0, MODE_SWEEP), lid);
             s.bidpos += batch_span(s.bidpos, n);
         }
-        if !stop && used + scale_cost() > p.budget {
+        if !stop && used + scale_cost() > q.budget {
             stop = true;
         }
         if !stop {
@@ -805,7 +817,7 @@ fn auction(
                 for (var b = 0u; b < blocks; b++) {
                     total += bitcast<f32>(bid[base + b].x);
                 }
-                atomicStore(&st[sidx(c, ST_MNN)], bitcast<u32>(total * p.inv_n));
+                atomicStore(&st[sidx(c, ST_MNN)], bitcast<u32>(total * q.inv_n));
             }
             used += scale_cost();
             s.bidpos = 0u;
@@ -817,14 +829,14 @@ fn auction(
     // The eps of every phase (cpu::phase_eps) and the warm prices, shifted so that their
     // minimum is 0 (bids must stay non-negative for the u32 atomicMax).
     if !stop && s.step == STEP_EPS {
-        if used + 2u * sweep_cost() + reduce_cost() + p.phases + 8u > p.budget {
+        if used + 2u * sweep_cost() + reduce_cost() + q.phases + 8u > q.budget {
             stop = true;
         } else {
             if lid == 0u {
-                let relative = (p.flags & FLAG_RELATIVE) != 0u;
+                let relative = (q.flags & FLAG_RELATIVE) != 0u;
                 let mnn = bitcast<f32>(atomicLoad(&st[sidx(c, ST_MNN)]));
                 let floor = max(bitcast<f32>(atomicLoad(&st[sidx(c, ST_EXT)])) * 1.52587890625e-5, 1e-30);
-                for (var ph = 0u; ph < p.phases; ph++) {
+                for (var ph = 0u; ph < q.phases; ph++) {
                     var e = eps_schedule[ph];
                     if relative {
                         e = max(e * mnn, floor);
@@ -832,7 +844,7 @@ fn auction(
                     atomicStore(&st[sidx(c, ST_FIXED + ph)], bitcast<u32>(e));
                 }
             }
-            if (p.flags & FLAG_WARM) != 0u {
+            if (q.flags & FLAG_WARM) != 0u {
                 var lo = 3.40282347e+38;
                 for (var j = lid; j < n; j += WG) {
                     lo = min(lo, prices[base + j]);
@@ -844,7 +856,7 @@ fn auction(
                     bp[base + j].w = prices[base + j] - shift;
                 }
             }
-            used += 2u * sweep_cost() + reduce_cost() + p.phases + 8u;
+            used += 2u * sweep_cost() + reduce_cost() + q.phases + 8u;
             s.step = STEP_RUN;
             storageBarrier();
         }
@@ -854,9 +866,9 @@ fn auction(
         if stop || s.step != STEP_RUN {
             break;
         }
-        if s.phase >= p.phases {
+        if s.phase >= q.phases {
             // Done: the prices out.
-            if used + sweep_cost() > p.budget {
+            if used + sweep_cost() > q.budget {
                 break;
             }
             for (var j = lid; j < n; j += WG) {
@@ -868,7 +880,7 @@ fn auction(
         }
         if s.started == 0u {
             // Phase start: everyone unassigned (prices kept), the list is 0..n.
-            if used + sweep_cost() > p.budget {
+            if used + sweep_cost() > q.budget {
                 break;
             }
             let list = base * 2u + s.parity * n;
@@ -885,10 +897,10 @@ fn auction(
             s.bids = 0u;
             storageBarrier();
         }
-        if s.m == 0u || s.rounds >= p.max_rounds {
+        if s.m == 0u || s.rounds >= q.max_rounds {
             if lid == 0u {
-                atomicStore(&st[sidx(c, ST_FIXED + p.phases + s.phase)], s.rounds);
-                atomicStore(&st[sidx(c, ST_FIXED + 2u * p.phases + s.phase)], s.bids);
+                atomicStore(&st[sidx(c, ST_FIXED + q.phases + s.phase)], s.rounds);
+                atomicStore(&st[sidx(c, ST_FIXED + 2u * q.phases + s.phase)], s.bids);
             }
             s.left = s.m;
             s.phase += 1u;
@@ -902,11 +914,11 @@ fn auction(
         let m = s.m;
 
         // (1) Bids, in batches (see batch), or all at once by auction_bids.
-        if p.split > 0u && m >= p.split_min && s.bidpos == 0u {
+        if q.split > 0u && m >= q.split_min && s.bidpos == 0u {
             if lid == 0u {
                 state.split = atomicLoad(&st[sidx(c, ST_SPLIT)]);
             }
-            if workgroupUniformLoad(&state.split) >= p.split {
+            if workgroupUniformLoad(&state.split) >= q.split {
                 s.bidpos = m;
                 if lid == 0u {
                     atomicStore(&st[sidx(c, ST_SPLIT)], 0u);
@@ -919,7 +931,7 @@ fn auction(
             if s.bidpos >= m {
                 break;
             }
-            if used + batch_worst(s.bidpos, m) > p.budget {
+            if used + batch_worst(s.bidpos, m) > q.budget {
                 stop = true;
                 break;
             }
@@ -929,7 +941,7 @@ fn auction(
         if stop {
             break;
         }
-        if used + settle_cost(m) > p.budget {
+        if used + settle_cost(m) > q.budget {
             break; // resolve in the next dispatch
         }
         used += settle_cost(m);
@@ -996,8 +1008,8 @@ fn auction(
 }
 
 // Bids of one round for the clouds whose auction waits for them (a list of at least
-// p.split_min, no bid placed yet): workgroup wid.x of p.split places the bids of its
-// slice of the list. Grid [p.split, B] (B over y and z). The host alternates these
+// q.split_min, no bid placed yet): workgroup wid.x of q.split places the bids of its
+// slice of the list. Grid [q.split, B] (B over y and z). The host alternates these
 // dispatches with `auction` ones, so a round is bid for once.
 @compute @workgroup_size(WG)
 fn auction_bids(
@@ -1005,8 +1017,9 @@ fn auction_bids(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
+    load_params();
     let c = wid.y + wid.z * nwg.y;
-    if c >= p.clouds {
+    if c >= q.clouds {
         return;
     }
     if lid == 0u {
@@ -1014,17 +1027,17 @@ fn auction_bids(
     }
     let s = workgroupUniformLoad(&state);
     // (Not ST_SPLIT: the workgroups that finished first have counted themselves there.)
-    let waiting = s.step == STEP_RUN && s.phase < p.phases && s.started == 1u && s.m >= p.split_min
-        && s.m > 0u && s.rounds < p.max_rounds && s.bidpos == 0u;
+    let waiting = s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m >= q.split_min
+        && s.m > 0u && s.rounds < q.max_rounds && s.bidpos == 0u;
     if !waiting {
         return;
     }
-    let base = c * p.n;
-    let chunk = (s.m + p.split - 1u) / p.split;
+    let base = c * q.n;
+    let chunk = (s.m + q.split - 1u) / q.split;
     let start = min(s.m, wid.x * chunk);
     let end = min(s.m, start + chunk);
     let eps = phase_eps(c, s.phase);
-    let cur = base * 2u + s.parity * p.n;
+    let cur = base * 2u + s.parity * q.n;
     var pos = start;
     loop {
         if pos >= end {

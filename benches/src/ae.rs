@@ -196,6 +196,26 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         best = best.min(t.elapsed().as_secs_f64());
     }
 
+    // The small preset's step with the EMD settings before eps became relative (absolute
+    // 0.1 .. 0.005, 2000 rounds per phase), alternated with the current ones.
+    let mut former = None;
+    if case.label.starts_with("small(256,4)") {
+        let current = m.emd;
+        let old = emd::AuctionParams::absolute(0.1, 0.005, 0.25, 2000);
+        let (mut best_new, mut best_old) = (f64::INFINITY, f64::INFINITY);
+        for r in 0..reps {
+            for (params, best) in [(current, &mut best_new), (old, &mut best_old)] {
+                m.emd = params;
+                let t = Instant::now();
+                m.step(&batches[r % 2])?;
+                g.sync()?;
+                *best = best.min(t.elapsed().as_secs_f64());
+            }
+        }
+        m.emd = current;
+        former = Some((best_new, best_old));
+    }
+
     // Phases, sync-separated; the best of `reps` per phase.
     let mut phases = vec![f64::INFINITY; PHASES.len()];
     for r in 0..reps.min(2) {
@@ -229,6 +249,14 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         case.b,
         fmt_dur(proj)
     ))];
+    if let Some((new, old)) = former {
+        rows.push(Row::new(format!("step {} former EMD settings", case.label), old * 1e3, None).note(format!(
+            "absolute eps 0.1 -> 0.005, 2000 rounds per phase (the defaults before relative eps), alternated in this \
+             process with the current settings ({:.1} ms): {:.2}x",
+            new * 1e3,
+            old / new
+        )));
+    }
     for (name, v) in PHASES.iter().zip(&phases) {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",

@@ -103,22 +103,16 @@ pub struct AeTrainConfig {
     pub lr: f32,
     pub seed: u64,
     pub checkpoint_every: usize,
-    /// Auction EMD: final epsilon and round cap during training.
+    /// Auction EMD during training: the final epsilon, relative to each pair's mean
+    /// nearest-neighbour distance (a bound of that fraction of the optimum), and the round
+    /// cap per phase (leftovers completed exactly on the host).
     pub emd_eps: f32,
     pub emd_rounds: u32,
 }
 
 impl Default for AeTrainConfig {
     fn default() -> Self {
-        AeTrainConfig {
-            epochs: 400,
-            batch: 32,
-            lr: 5e-4,
-            seed: 1,
-            checkpoint_every: 10,
-            emd_eps: 0.005,
-            emd_rounds: 2000,
-        }
+        AeTrainConfig { epochs: 400, batch: 32, lr: 5e-4, seed: 1, checkpoint_every: 10, emd_eps: 0.1, emd_rounds: 100 }
     }
 }
 

@@ -86,12 +86,23 @@ pub fn emd_command(a: &Path, b: &Path, exact: bool, eps: Option<f32>, max_rounds
     }
     let t0 = std::time::Instant::now();
     let (ta, tb) = (tensor(&pa)?, tensor(&pb)?);
-    let out = logan_engine::no_grad(|| emd::emd(&ta, &tb, &params))?;
+    let (out, stats) = logan_engine::no_grad(|| emd::emd_with_stats(&ta, &tb, &params))?;
     let cost = out.cost.item()? as f64;
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let n = pa.len();
+    // The final eps in cloud units (relative mode: times the pair's mean nearest distance).
+    let eps_abs = stats.phase_eps.first().and_then(|e| e.last()).copied().unwrap_or(0.0);
     println!("EMD {cost:.6} (per point {:.6}) for {n} points in {ms:.1} ms", cost / n.max(1) as f64);
-    println!("settings: eps_final {} eps_start {} eps_factor {} max_rounds {}; bound: within n*eps = {:.6} of the optimum when converged", params.eps_final, params.eps_start, params.eps_factor, params.max_rounds, n as f64 * params.eps_final as f64);
+    println!(
+        "settings: eps_final {}{} eps_start {} eps_factor {} max_rounds {}; bound: within n*eps = {:.6} of the optimum when converged{}",
+        params.eps_final,
+        if params.relative { format!(" x mean nearest distance = {eps_abs:.3e}") } else { String::new() },
+        params.eps_start,
+        params.eps_factor,
+        params.max_rounds,
+        n as f64 * eps_abs as f64,
+        if stats.repaired.iter().any(|&k| k > 0) { " (not converged: leftovers completed exactly)" } else { "" }
+    );
     if exact {
         let t1 = std::time::Instant::now();
         let (_, opt) = emd::exact::exact_assignment(&pa, &pb);

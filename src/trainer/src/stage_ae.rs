@@ -48,6 +48,10 @@ pub fn load_train_set(data: &Path, points: usize, skip_bad: bool, seed: u64, lim
     Ok(TrainSet { clouds, files })
 }
 
+/// The auction settings of autoencoder training: eps relative to each pair's mean
+/// nearest-neighbour distance (`AuctionParams::relative`, the default), ending at
+/// `emd_eps`, at most `emd_rounds` rounds per phase (leftovers are completed exactly on
+/// the host).
 pub fn emd_params(train: &AeTrainConfig) -> AuctionParams {
     AuctionParams { eps_final: train.emd_eps, max_rounds: train.emd_rounds, ..AuctionParams::default() }
 }

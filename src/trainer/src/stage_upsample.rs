@@ -59,7 +59,8 @@ fn run_data(run_dir: &Path) -> Result<PathBuf> {
 }
 
 fn emd_params(cfg: &UpsamplerConfig) -> AuctionParams {
-    AuctionParams { eps_final: cfg.emd_eps, max_rounds: cfg.emd_rounds, ..AuctionParams::default() }
+    // Eps in cloud units, as the upsampler was tuned with.
+    AuctionParams::absolute(0.1, cfg.emd_eps, 0.25, cfg.emd_rounds)
 }
 
 fn save(up: &Upsampler, ae: &Autoencoder, opts: &UpsampleOptions, run_dir: &Path, epoch: usize) -> Result<()> {

@@ -329,8 +329,13 @@ pub fn auction_gpu_from(
         (1.0 / n as f32).to_bits(),
     ];
     // auction_bids binds only what it uses (wgpu's layout from the shader leaves the rest out).
+    // The same words again as a storage buffer, which the kernel reads them from (see
+    // `cfg` in the shader: lavapipe recompiles shaders whose uniforms steer loops).
+    let cfg = Tensor::from_u32(&p, &[p.len()])?;
+    let mut buffers = buffers.to_vec();
+    buffers.push((13, cfg.buffer()));
     let bid_buffers: Vec<(u32, &wgpu::Buffer)> =
-        buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10].contains(k)).copied().collect();
+        buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10, 13].contains(k)).copied().collect();
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
