@@ -11,9 +11,13 @@
 //! `bid_value[n]` (per bidder), `max_bid_bits[n]`, `winner[n]` (per target).
 //!
 //! The eps schedule is [`eps_schedule`]: `eps_start`, times `eps_factor` each phase,
-//! clamped to and ending at `eps_final`. Each phase starts with everyone unassigned
-//! ([`start_phase`], prices kept), then repeats rounds until every `a_i` is assigned or
-//! `max_rounds` rounds were run in that phase. One round is three passes, one kernel each:
+//! clamped to and ending at `eps_final` ([`warm_schedule`] from `eps_warm` when the
+//! auction starts from given prices, shifted to a minimum of 0). In relative mode (the
+//! default) each value is multiplied by the pair's mean nearest-neighbour distance
+//! ([`nn_scale`], [`phase_eps`]): a first sweep over the pair on the device. Each phase
+//! starts with everyone unassigned ([`start_phase`], prices kept), then repeats rounds
+//! until every `a_i` is assigned or `max_rounds` rounds were run in that phase. One round
+//! is three passes, one kernel each:
 //!
 //! 1. [`bid_phase`] (one invocation per unassigned `a_i`, scanning all `b_j`):
 //!    `value_j = -dist(a_i, b_j) - price_j`; best `w1` at `j1`, second best `w2`
@@ -58,8 +62,22 @@
 //! the prices (prices are of the order of the cloud diameter, so `eps_final >= 1e-6 *
 //! diameter`), `0 < eps_factor < 1`.
 //!
+//! Where the rounds go (uniform clouds, n = 2048, default settings, the bench's notes):
+//! each phase places 3-6 n bids, most of them in its first few dozen rounds, then runs a
+//! tail of hundreds to a thousand rounds with 1-3 bidders, each evicting the next (the
+//! search for the last free targets, one step a round); a larger eps does not shorten it
+//! (a single phase at eps = mnn still takes ~1,800 rounds). Measured and not adopted:
+//! keeping the pairs that still satisfy eps-CS at a phase start (mixed: fewer rounds on
+//! clustered clouds, more on uniform ones), capping the earlier phases harder (the final
+//! phase then does their work at a small eps), lowering free targets' prices before the
+//! host completion (no faster), candidate lists of the k nearest targets checked against
+//! the lowest price (the check fails for ~94% of the bids: prices span ~0.6 of a unit
+//! cube).
+//!
 //! The GPU version computes `dist` with its own sqrt (WGSL does not require correct
 //! rounding), so it matches this reference in cost and gap, not necessarily bit for bit.
+//! Its scans keep values only (max / min / select) and find the tie key's choice in a
+//! second pass when a bidder tied: the same result as [`bid_phase`].
 
 // Index loops on purpose: each loop body is one GPU invocation.
 #![allow(clippy::needless_range_loop)]

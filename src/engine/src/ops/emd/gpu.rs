@@ -1,21 +1,26 @@
 //! GPU auction (kernel `shaders/emd_auction.wgsl`, reference [`super::cpu`]).
 //!
-//! One workgroup per cloud pair runs the phases and rounds of the epsilon-scaled Jacobi
-//! auction inside the kernel, with barriers between the bid, resolve and assign passes of
-//! a round; only the unassigned points bid (a list per cloud). State (prices, owners,
-//! bids, lists, progress) lives in storage buffers, 48 bytes per point and cloud plus 64
-//! bytes per cloud: O(B * n), no n x n matrix (1.5 MiB at B = 32, n = 2048 besides the
-//! inputs and the cost's own tensors).
+//! One workgroup per cloud pair runs the steps of the epsilon-scaled Jacobi auction
+//! inside the kernel: in relative mode a nearest-neighbour sweep (the eps scale), the warm
+//! prices, then phases of rounds, with barriers between the bid, resolve and assign passes
+//! of a round; only the unassigned points bid (a list per cloud). State (prices, owners,
+//! bids, lists, progress) lives in storage buffers, 52 bytes per point and cloud plus
+//! `4 * (16 + 3 * phases)` bytes per cloud: O(B * n), no n x n matrix. With the split
+//! layout ([`Launch::split`]) the bids of the big rounds are placed by a second entry point,
+//! several workgroups per cloud, dispatched before each auction dispatch.
 //!
 //! A dispatch stops between two steps (bid batches, resolve + assign, phase starts) once
-//! its loop-iteration budget would be passed, and the next dispatch carries on. The budget exists because lavapipe (Mesa's
-//! llvmpipe) silently ends all loops of a shader after 65,535 loop iterations in total
-//! (per 8-lane chunk; gallivm's loop limiter): without it a phase would stop early and
-//! look finished. On GPUs the budget bounds the duration of one dispatch instead (a
-//! display watchdog, ~2 s on Windows, would otherwise kill long dispatches at large
-//! `max_rounds * n`). The host records a batch of dispatches, reads the per-cloud
-//! progress (16 words per cloud), and records more until every cloud is done: a few
-//! syncs per call.
+//! its loop-iteration budget would be passed, and the next dispatch carries on. The budget
+//! exists because lavapipe (Mesa's llvmpipe) silently ends all loops of a shader after
+//! 65,535 loop iterations in total (per 8-lane chunk; gallivm's loop limiter): without it
+//! a phase would stop early and look finished. On GPUs the budget bounds the duration of
+//! one dispatch instead (a display watchdog, ~2 s on Windows, would otherwise kill long
+//! dispatches at large `max_rounds * n`). The host records a batch of dispatches, reads
+//! the per-cloud progress, and records more until every cloud is done: a few syncs per
+//! call. The kernel reads its parameters from a storage copy (`cfg`): lavapipe inlines
+//! uniform values that steer loops and recompiles the shader whenever the uniform block
+//! changes, which with the engine's parameter ring meant every dispatch (~0.5 s each,
+//! measured).
 //!
 //! Clouds whose final phase hit `max_rounds` with points still unassigned are completed
 //! on the host exactly as [`super::cpu::auction_cpu`] does ([`super::cpu::repair`]: one
@@ -98,11 +103,12 @@ pub struct Launch {
     /// wrong results (its loop limit).
     pub budget: Option<u32>,
     /// The split layout: this many workgroups per cloud place the bids of every round
-    /// with at least `split_min` bidders (0: off, one workgroup per cloud does all). By
-    /// default off on CPU adapters (their cores are already busy with one cloud each
-    /// from B = 2 on) and, on GPUs, enough to give the bid dispatch about
-    /// [`GPU_SPLIT_TARGET`] workgroups from n = 1024 on. Raised where one workgroup's
-    /// slice would pass the loop budget.
+    /// with at least `split_min` bidders (0: off, one workgroup per cloud does all). Each
+    /// such round costs two dispatches. By default off on CPU adapters (lavapipe: 1.5x
+    /// slower at B = 1, n = 2048, measured; its cores are busy with one cloud each from
+    /// B = 2 on) and, on GPUs, from n = 2048 and B < 128, enough workgroups to give the
+    /// bid dispatch about [`GPU_SPLIT_TARGET`]. Raised where one workgroup's slice would
+    /// pass the loop budget.
     pub split: Option<u32>,
     /// Smallest list that the split layout bids for (default: `split` times the
     /// workgroup size, one bidder per lane at least).
@@ -148,7 +154,9 @@ fn launch_shape(batch: usize, n: usize, launch: &Launch) -> Result<Shape> {
             budget
         }
     };
-    let default_split = if cpu || n < 1024 { 0 } else { GPU_SPLIT_TARGET.div_ceil(batch.max(1) as u32) };
+    // Unmeasured on GPUs (none here): on when B workgroups clearly leave a large GPU idle.
+    let default_split =
+        if cpu || n < 2048 || batch >= 128 { 0 } else { GPU_SPLIT_TARGET.div_ceil(batch.max(1) as u32) };
     let mut split = launch.split.unwrap_or(default_split).min(n.max(1) as u32);
     if split > 0 {
         while slice_cost(n as u32, wg, (n as u32).div_ceil(split)) > budget as u64 {

@@ -4,14 +4,19 @@
 //!   an epsilon-scaled Jacobi auction on the device ([`gpu`], kernel
 //!   `shaders/emd_auction.wgsl`), and its cost `sum_i ||a_i - b_assign(i)||` as a `[B]`
 //!   tensor differentiable with respect to both clouds (the assignment held fixed).
+//! - [`emd_warm`]: the same started from the prices of an earlier call against the same
+//!   targets (every call returns its final prices, O(n) per cloud).
 //! - [`cpu`]: the auction's CPU reference; [`exact`]: the exact optimum (JV), for tests.
 //!
 //! Guarantees: the assignment is always a bijection (a final phase that hits
 //! `max_rounds` is completed on the host as in [`cpu::auction_cpu`]); the same inputs give
 //! the same assignment (integer atomics only); when the final phase converges the cost
-//! is within `n * eps_final` of the optimum. Sizes: any `n >= 0`; `n = 0` (or `B = 0`)
-//! gives a zero cost `[B]` and an empty assignment `[B, 0]`. Clouds of different shapes
-//! are an error naming both. Eps values are in cloud units (see [`AuctionParams`]).
+//! is within `n * eps_final` of the optimum, cold or warm. Sizes: any `n >= 0`; `n = 0`
+//! (or `B = 0`) gives a zero cost `[B]` and an empty assignment `[B, 0]`. Clouds of
+//! different shapes are an error naming both. By default the eps values are relative to
+//! each pair's mean nearest-neighbour distance, so the default's converged bound is 1% of
+//! the optimum whatever the clouds' scale ([`AuctionParams`]; [`EmdStats::phase_eps`]
+//! gives them in cloud units).
 //!
 //! The gradient of `||x - y||` is `(x - y) / ||x - y||`, taken as 0 where the points
 //! coincide ([`crate::ops::loss::row_norm`]).
@@ -79,7 +84,11 @@ pub fn emd_with_stats(a: &Tensor, b: &Tensor, params: &AuctionParams) -> Result<
 /// [`emd_with_stats`] started from the prices `warm` (f32 `[B, n]`, e.g. the
 /// [`EmdOutput::prices`] of an earlier call against the same targets `b`): the auction
 /// then runs the phases from `params.eps_warm` down (fewer bids when the prices still
-/// fit). Same guarantees as a cold start (bijection, determinism, the bound).
+/// fit: a cloud jittered by a tenth of the mean nearest distance takes a third of the cold
+/// time in the bench). Same guarantees as a cold start (bijection, determinism, the
+/// bound). Measured on autoencoder decodings one epoch apart (and on the sub-code
+/// decodings from D(z)'s prices), the old prices cost 1.3-4x the bids of a cold start at
+/// `eps_warm` <= 4 `eps_final` and about the same above, so training does not use them.
 pub fn emd_warm(
     a: &Tensor,
     b: &Tensor,
