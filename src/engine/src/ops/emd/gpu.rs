@@ -104,9 +104,9 @@ pub struct Launch {
     pub budget: Option<u32>,
     /// The split layout: this many workgroups per cloud place the bids of every round
     /// with at least `split_min` bidders (0: off, one workgroup per cloud does all). Each
-    /// such round costs two dispatches. By default off on CPU adapters (lavapipe: 1.5x
-    /// slower at B = 1, n = 2048, measured; its cores are busy with one cloud each from
-    /// B = 2 on) and, on GPUs, from n = 2048 and B < 128, enough workgroups to give the
+    /// such round costs two dispatches. By default off on CPU adapters (lavapipe, B = 1,
+    /// n = 2048: 194 ms against 173 ms with one workgroup, measured; its cores are busy
+    /// with one cloud each from B = 2 on) and, on GPUs, from n = 2048 and B < 128, enough workgroups to give the
     /// bid dispatch about [`GPU_SPLIT_TARGET`]. Raised where one workgroup's slice would
     /// pass the loop budget.
     pub split: Option<u32>,
