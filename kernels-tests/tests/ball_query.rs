@@ -2,9 +2,11 @@
 //! test that would catch a driver computing the squared distance with other roundings.
 
 use kernels_tests::*;
+use logan_engine::device::loop_trip_limit;
 use logan_engine::ops::ball_query::{ball_query, ball_query_cpu};
-use logan_engine::ops::fps::{fps_cpu, sq_dist};
-use logan_engine::Tensor;
+use logan_engine::ops::cloud::sq_dist;
+use logan_engine::ops::fps::fps_cpu;
+use logan_engine::{EngineError, Tensor};
 use rand::Rng;
 
 fn run(xyz: &[f32], cen: &[f32], b: usize, n: usize, m: usize, r: f32, k: usize) -> Vec<u32> {
@@ -91,4 +93,16 @@ fn zero_k_and_shape_errors() {
     let x = Tensor::from_f32(&xyz, &[2, 10, 3]).unwrap();
     let c1 = Tensor::from_f32(&cen[..12], &[1, 4, 3]).unwrap();
     assert!(ball_query(&x, &c1, 0.5, 4).is_err());
+    // Past the adapter's loop limit: an error naming the trips, not a silently short scan.
+    if let Some(limit) = loop_trip_limit().unwrap() {
+        let n = limit as usize;
+        let big = Tensor::from_f32(&vec![0.0; n * 3], &[1, n, 3]).unwrap();
+        let c = Tensor::from_f32(&[0.0; 3], &[1, 1, 3]).unwrap();
+        match ball_query(&big, &c, 0.5, 4) {
+            Err(EngineError::LoopLimit { op, trips, limit: l }) => {
+                assert_eq!((op.as_str(), trips, l), ("ball_query", n as u64 + 4, limit))
+            }
+            other => panic!("expected a loop-limit error, got {other:?}"),
+        }
+    }
 }

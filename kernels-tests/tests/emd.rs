@@ -228,7 +228,7 @@ fn launch_shapes_and_budgets_give_the_same_result() {
     let too_small = Launch { workgroup: Some(8), budget: Some(small - 100), ..Launch::default() };
     assert!(matches!(
         auction_gpu_with(&ta, &tb, &AuctionParams::default(), &too_small),
-        Err(EngineError::Shape { .. })
+        Err(EngineError::Argument { .. })
     ));
 }
 
@@ -408,7 +408,7 @@ fn mismatched_shapes_and_bad_params_are_errors() {
         AuctionParams { eps_factor: 1.0, ..AuctionParams::default() },
         AuctionParams { eps_start: f32::NAN, ..AuctionParams::default() },
     ] {
-        assert!(matches!(emd(&a, &a, &bad), Err(EngineError::Shape { .. })), "{bad:?} accepted");
+        assert!(matches!(emd(&a, &a, &bad), Err(EngineError::Argument { .. })), "{bad:?} accepted");
     }
 }
 

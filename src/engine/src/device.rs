@@ -785,6 +785,25 @@ impl Gpu {
     }
 }
 
+/// Loop trips after which llvmpipe ends every loop of a shader invocation (Mesa gallivm
+/// `LP_MAX_TGSI_LOOP_ITERATIONS`).
+pub const LLVMPIPE_LOOP_TRIPS: u64 = 65_535;
+
+/// Loop trips one invocation may make on this adapter before the driver silently ends
+/// its loops: llvmpipe (lavapipe) stops every loop of a shader invocation once all its
+/// loops together made [`LLVMPIPE_LOOP_TRIPS`] trips. `None`: no such limit known. CPU adapters are all treated as llvmpipe.
+pub fn loop_trip_limit() -> Result<Option<u64>> {
+    Ok((gpu()?.info.device_type == wgpu::DeviceType::Cpu).then_some(LLVMPIPE_LOOP_TRIPS))
+}
+
+/// Errors when a kernel's invocations would loop more often than [`loop_trip_limit`].
+pub fn check_loop_trips(op: &str, trips: u64) -> Result<()> {
+    match loop_trip_limit()? {
+        Some(limit) if trips >= limit => Err(EngineError::LoopLimit { op: op.to_string(), trips, limit }),
+        _ => Ok(()),
+    }
+}
+
 /// Workgroup counts for `n` invocations of `wg` threads, split over x and y so no
 /// dimension passes the 65,535 limit. Shaders compute `i = gid.x + gid.y * nwg.x * wg`.
 pub fn grid(n: u64, wg: u32) -> [u32; 3] {

@@ -12,8 +12,12 @@ pub enum EngineError {
     DeviceLost(String),
     /// A tensor larger than the adapter allows.
     TooLarge { tensor: String, bytes: u64, limit: u64 },
-    /// Wrong shapes or arguments for an op.
+    /// Wrong shapes for an op.
     Shape { op: String, msg: String },
+    /// An argument outside the range an op takes (a probability, auction parameters).
+    Argument { op: String, msg: String },
+    /// A kernel's invocations would loop more often than the adapter lets them.
+    LoopLimit { op: String, trips: u64, limit: u64 },
 }
 
 pub type Result<T> = std::result::Result<T, EngineError>;
@@ -30,7 +34,11 @@ impl fmt::Display for EngineError {
                 f,
                 "tensor '{tensor}' needs {bytes} bytes, more than the adapter's limit of {limit} bytes per buffer (use a smaller batch or point count)"
             ),
-            EngineError::Shape { op, msg } => write!(f, "{op}: {msg}"),
+            EngineError::Shape { op, msg } | EngineError::Argument { op, msg } => write!(f, "{op}: {msg}"),
+            EngineError::LoopLimit { op, trips, limit } => write!(
+                f,
+                "{op}: needs {trips} loop trips per invocation; this adapter (llvmpipe) silently stops loops after {limit}"
+            ),
         }
     }
 }
@@ -40,4 +48,9 @@ impl std::error::Error for EngineError {}
 /// Shorthand for a shape error.
 pub fn shape_err<T>(op: &str, msg: impl Into<String>) -> Result<T> {
     Err(EngineError::Shape { op: op.to_string(), msg: msg.into() })
+}
+
+/// Shorthand for an argument error.
+pub fn arg_err<T>(op: &str, msg: impl Into<String>) -> Result<T> {
+    Err(EngineError::Argument { op: op.to_string(), msg: msg.into() })
 }

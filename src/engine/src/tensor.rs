@@ -231,9 +231,6 @@ impl Tensor {
     pub fn node(&self) -> Option<&Node> {
         self.0.node.as_ref()
     }
-    pub fn is_param(&self) -> bool {
-        self.0.param
-    }
     /// Whether gradients flow into this tensor.
     pub fn requires_grad(&self) -> bool {
         self.0.param || self.0.node.is_some()

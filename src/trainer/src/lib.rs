@@ -8,6 +8,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod distances;
 pub mod error;
 pub mod info;
 pub mod io;

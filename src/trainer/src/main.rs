@@ -546,8 +546,8 @@ fn run(cli: Cli) -> Result<()> {
                 stage_translate::translate_files(&run, to_b, &input, &out, upsample).map(|_| ())
             }
         }
-        Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::info::emd_command(&a, &b, exact, eps, max_rounds),
-        Cmd::Chamfer { a, b } => logan_gpu::info::chamfer_command(&a, &b),
+        Cmd::Emd { a, b, exact, eps, max_rounds } => logan_gpu::distances::emd_command(&a, &b, exact, eps, max_rounds),
+        Cmd::Chamfer { a, b } => logan_gpu::distances::chamfer_command(&a, &b),
         Cmd::Eval { run, out, dense_data: Some(dense), .. } => {
             let out = out.unwrap_or_else(|| run.clone());
             logan_gpu::stage_upsample::evaluate_dense(&run, &dense, &out).map(|_| ())

@@ -7,10 +7,11 @@
 //! its first index found; an empty ball (impossible when centroids are cloud points)
 //! with 0. One invocation per centroid. Not differentiable (indices).
 
+use crate::device::check_loop_trips;
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
-use crate::ops::fps::{check_loop_trips, cloud_dims, sq_dist};
+use crate::ops::cloud::{cloud_dims, sq_dist};
 use crate::tensor::{DType, Tensor};
 
 const BALL_QUERY: Kernel = kernel!("ball_query.wgsl" + "part_sqdist.wgsl", "ball_query");

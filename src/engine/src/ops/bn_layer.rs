@@ -32,7 +32,7 @@
 
 use crate::autograd::grad_with_seed;
 use crate::device::{gpu, Gpu, Kernel};
-use crate::error::{shape_err, Result};
+use crate::error::{arg_err, shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::{add_row, affine, dropout, mul, mul_row, relu, rsqrt, sub_row};
 use crate::ops::matmul::matmul;
@@ -93,7 +93,7 @@ pub fn fits(x: &Tensor, w: &Tensor) -> Result<bool> {
     }
     let (rows, k, n) = (x.dim(0), w.dim(0), w.dim(1));
     let trips = (rows * k / 64 + rows / 16 + 3 * rows + 64) as u64;
-    let within = crate::ops::fps::loop_trip_limit()?.is_none_or(|l| trips < l);
+    let within = crate::device::loop_trip_limit()?.is_none_or(|l| trips < l);
     Ok(rows > 0
         && k > 0
         && n > 0
@@ -148,7 +148,7 @@ pub fn fc_bn_relu(
     let cfg = BnLayerCfg { dropout: cfg.dropout.filter(|(p, _)| *p > 0.0), ..cfg };
     if let Some((p, _)) = cfg.dropout {
         if !(0.0..1.0).contains(&p) {
-            return shape_err("fc_bn_relu", format!("dropout probability {p} not in [0, 1)"));
+            return arg_err("fc_bn_relu", format!("dropout probability {p} not in [0, 1)"));
         }
     }
     let g = gpu()?;

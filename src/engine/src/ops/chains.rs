@@ -133,7 +133,7 @@ pub fn norm_penalty(x: &Tensor) -> Result<Tensor> {
     }
     let (rows, cols) = (x.dim(0), x.dim(1));
     // An invocation loops over its row's columns.
-    let long_rows = crate::ops::fps::loop_trip_limit()?.is_some_and(|l| cols as u64 + 64 >= l);
+    let long_rows = crate::device::loop_trip_limit()?.is_some_and(|l| cols as u64 + 64 >= l);
     if long_rows || !fits(&[x])? {
         return norm_penalty_composed(x);
     }

@@ -9,11 +9,12 @@
 //! neighbours, sub, square, sums, scale), so gradients reach both clouds with the
 //! assignment held fixed, as in every Chamfer implementation.
 
+use crate::device::check_loop_trips;
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
+use crate::ops::cloud::{cloud_dims, sq_dist};
 use crate::ops::elementwise::{add, scale, square, sub};
-use crate::ops::fps::{check_loop_trips, cloud_dims, sq_dist};
 use crate::ops::group::gather_points;
 use crate::ops::reduce::sum_mid;
 use crate::tensor::{DType, Tensor};

@@ -5,7 +5,7 @@
 //! (`[cols]` over `[rows, cols]`), one column (`[rows]`), or a single value.
 
 use crate::device::{gpu, grid, Kernel};
-use crate::error::{shape_err, Result};
+use crate::error::{arg_err, shape_err, Result};
 use crate::kernel;
 use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
 use crate::ops::split::{for_each_piece, Cut, Operand};
@@ -357,7 +357,7 @@ pub fn dropout_keep_cpu(seed: u32, i: u32, p: f32) -> bool {
 /// Inverted dropout with a mask that is a pure function of (seed, element index).
 pub fn dropout(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {
     if !(0.0..1.0).contains(&p) {
-        return shape_err("dropout", format!("probability {p} not in [0, 1)"));
+        return arg_err("dropout", format!("probability {p} not in [0, 1)"));
     }
     let out = dropout_raw(x, p, seed)?;
     Ok(out.record("dropout", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(dropout(g, p, seed)?)]))))

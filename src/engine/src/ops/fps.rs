@@ -8,16 +8,17 @@
 //!
 //! Squared distances are `dx * dx + dy * dy + dz * dz` with `d = p - q`, every product
 //! rounded (the shaders stop drivers from contracting them into fmas), on the GPU and in
-//! the CPU reference ([`sq_dist`]), so both pick the same points bit for bit.
+//! the CPU reference ([`sq_dist`](crate::ops::cloud::sq_dist)), so both pick the same points bit for bit.
 //!
 //! The whole loop for one cloud is one workgroup (256 invocations on GPUs) in one
 //! dispatch; up to 16 points per invocation live in registers (N <= 4,096), larger
 //! clouds keep their distances in a global scratch buffer. On lavapipe the loop is split over several dispatches where it would
-//! pass llvmpipe's limit on loop trips per invocation ([`loop_trip_limit`]).
+//! pass llvmpipe's limit on loop trips per invocation ([`loop_trip_limit`](crate::device::loop_trip_limit)).
 
-use crate::device::{gpu, Kernel};
+use crate::device::{check_loop_trips, gpu, loop_trip_limit, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
+use crate::ops::cloud::{cloud_dims, sq_dist};
 use crate::tensor::{DType, Tensor};
 
 const FPS: Kernel = kernel!("fps.wgsl" + "part_sqdist.wgsl", "fps");
@@ -26,45 +27,6 @@ const FPS_GLOBAL: Kernel = kernel!("fps.wgsl" + "part_sqdist.wgsl", "fps_global"
 const REG_PER_INVOCATION: usize = 16;
 /// Workgroup size on GPUs (see [`workgroup_size`] for CPU adapters).
 const GPU_WG: u32 = 256;
-
-/// Loop trips one invocation may make on this adapter before the driver silently ends
-/// its loops: llvmpipe (lavapipe) stops every loop of a shader invocation once all its
-/// loops together made 65,535 trips (Mesa gallivm `LP_MAX_TGSI_LOOP_ITERATIONS`).
-/// `None`: no such limit known. CPU adapters are all treated as llvmpipe.
-pub fn loop_trip_limit() -> Result<Option<u64>> {
-    Ok((gpu()?.info.device_type == wgpu::DeviceType::Cpu).then_some(65_535))
-}
-
-/// Errors when a kernel's invocations would loop more often than [`loop_trip_limit`].
-pub fn check_loop_trips(op: &str, trips: u64) -> Result<()> {
-    match loop_trip_limit()? {
-        Some(limit) if trips >= limit => shape_err(
-            op,
-            format!(
-                "needs {trips} loop trips per invocation; this adapter (llvmpipe) silently stops loops after {limit}"
-            ),
-        ),
-        _ => Ok(()),
-    }
-}
-
-/// `(B, N)` of an f32 point cloud tensor `[B, N, 3]`.
-pub(crate) fn cloud_dims(op: &str, t: &Tensor) -> Result<(usize, usize)> {
-    if t.dims() != 3 || t.dim(2) != 3 || t.dtype() != DType::F32 {
-        return shape_err(op, format!("expects f32 points [B, N, 3], got {:?} {:?}", t.dtype(), t.shape()));
-    }
-    Ok((t.dim(0), t.dim(1)))
-}
-
-/// Squared Euclidean distance exactly as the point-cloud kernels compute it:
-/// `(dx * dx + dy * dy) + dz * dz` with `d = a - b`, no fma (Rust never contracts).
-#[inline(always)]
-pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
-    let dx = a[0] - b[0];
-    let dy = a[1] - b[1];
-    let dz = a[2] - b[2];
-    dx * dx + dy * dy + dz * dz
-}
 
 /// Farthest-point sampling: u32 `[B, m]` indices into each cloud of `xyz [B, N, 3]`.
 /// Errors when `m > N` (or `N == 0` with `m > 0`).

@@ -19,12 +19,13 @@
 //! A [`GatherIndex`] computes its inverse once, lazily (the first backward that needs
 //! it), and shares it between every gather and scatter made with it.
 
+use crate::device::check_loop_trips;
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
+use crate::ops::cloud::cloud_dims;
 use crate::ops::columns::concat_cols;
 use crate::ops::elementwise::sub;
-use crate::ops::fps::{check_loop_trips, cloud_dims};
 use crate::ops::reduce::expand_mid;
 use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::tensor::{DType, Tensor};

@@ -126,10 +126,10 @@ fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool,
 }
 
 /// Loop trips a split-able reduction may make per invocation: llvmpipe's limit
-/// ([`crate::ops::fps::loop_trip_limit`]) or a lower test override
+/// ([`crate::device::loop_trip_limit`]) or a lower test override
 /// ([`crate::device::with_split_limits`]); `usize::MAX` where there is none.
 fn split_loop_trips() -> Result<usize> {
-    let dev = crate::ops::fps::loop_trip_limit()?.map_or(usize::MAX, |l| l as usize);
+    let dev = crate::device::loop_trip_limit()?.map_or(usize::MAX, |l| l as usize);
     Ok(crate::device::split_limits_override().map_or(dev, |o| dev.min(o.loop_trips.max(2) as usize)))
 }
 

@@ -21,5 +21,6 @@ pub use matmul::{linear, matmul};
 pub use reduce::{expand_mid, max_mid, mean_all, mean_rows, repeat_rows, sum_all, sum_cols, sum_mid, sum_rows};
 pub mod ball_query;
 pub mod chamfer;
+pub mod cloud;
 pub mod fps;
 pub mod group;

@@ -29,7 +29,7 @@
 
 use super::cpu::{eps_schedule, warm_schedule, AuctionParams};
 use crate::device::{gpu, grid, Kernel};
-use crate::error::{shape_err, EngineError, Result};
+use crate::error::{arg_err, shape_err, EngineError, Result};
 use crate::kernel;
 use crate::tensor::{DType, Tensor};
 
@@ -133,7 +133,7 @@ fn launch_shape(batch: usize, n: usize, launch: &Launch) -> Result<Shape> {
     let budget = match launch.budget {
         Some(b) => {
             if (b as u64) < largest_step(n as u32, wg) {
-                return shape_err(
+                return arg_err(
                     "emd",
                     format!("loop budget {b} is below the {} one step needs at n = {n}", largest_step(n as u32, wg)),
                 );
@@ -205,7 +205,7 @@ pub fn check_params(params: &AuctionParams) -> Result<()> {
         && params.eps_factor > 0.0
         && params.eps_factor < 1.0;
     if !ok {
-        return shape_err(
+        return arg_err(
             "emd",
             format!(
                 "bad auction parameters {params:?}: need finite eps_start and eps_warm, eps_final > 0 and 0 < eps_factor < 1"
@@ -407,7 +407,10 @@ pub fn auction_gpu_from(
     };
     for c in (0..batch).filter(|&c| left[c] > 0) {
         if av[c * n * 3..(c + 1) * n * 3].iter().chain(&bv[c * n * 3..(c + 1) * n * 3]).any(|x| !x.is_finite()) {
-            return Err(EngineError::Shape { op: "emd".into(), msg: format!("cloud {c} has non-finite coordinates") });
+            return Err(EngineError::Argument {
+                op: "emd".into(),
+                msg: format!("cloud {c} has non-finite coordinates"),
+            });
         }
     }
     let mut todo: Vec<(usize, &mut [u32])> = assign.chunks_mut(n).enumerate().filter(|(c, _)| left[*c] > 0).collect();
