@@ -6,34 +6,21 @@
 //! Per case: the wall time of a whole step (recorded without syncs, synced at its end),
 //! the dispatches it records, the device memory (the peak of live tensors, and all the
 //! buffer pool holds), and the projected time of 400 epochs on 10,000 shapes. Then the
-//! step broken into kernel families, each phase synced before the next
+//! step broken into kernel families, the phases the model and Adam report
+//! (`Autoencoder::loss_phased`, `Adam::minimise_phased`), each synced before the next
 //! (`gpu().sync()`): sync-separated wall time, since the engine has no timestamp queries
 //! wired; shares are of the sum of the phases. A step slower than [`SLOW_STEP_S`] is
 //! timed once and not broken down (the paper's step on lavapipe takes minutes).
 
 use crate::pointcloud::sphere;
 use crate::row::Row;
-use logan_engine::ops::{self, ball_query, emd, fps, group};
+use logan_engine::ops::emd;
 use logan_engine::optim::{Adam, AdamConfig};
-use logan_engine::{gpu, grad, Result, Tensor};
+use logan_engine::{gpu, Result, Tensor};
 use logan_gpu::config::{AeConfig, AeTrainConfig};
-use logan_gpu::model::autoencoder::{Autoencoder, Codes};
+use logan_gpu::model::autoencoder::Autoencoder;
 use logan_gpu::stage_ae::emd_params;
 use std::time::Instant;
-
-/// The phases of the broken-down step, in order.
-const PHASES: &[&str] = &[
-    "enc fps+gather",
-    "enc ball query",
-    "enc group",
-    "enc shared MLP",
-    "enc max-pool",
-    "enc heads+concat",
-    "decoder",
-    "EMD+loss",
-    "backward",
-    "Adam",
-];
 
 /// Shapes and epochs of the projection (the paper's schedule).
 const PROJ_SHAPES: usize = 10_000;
@@ -66,7 +53,7 @@ fn cases(quick: bool) -> Vec<Case> {
 struct Model {
     ae: Autoencoder,
     adam: Adam,
-    params: Vec<Tensor>,
+    train: AeTrainConfig,
     emd: emd::AuctionParams,
 }
 
@@ -75,86 +62,51 @@ impl Model {
         let train = AeTrainConfig::default();
         let ae = Autoencoder::new(cfg, train.seed)?;
         let adam = Adam::new(ae.params(), AdamConfig { lr: train.lr, ..AdamConfig::default() })?;
-        let params = ae.params().into_iter().map(|p| p.tensor).collect();
-        Ok(Model { ae, adam, params, emd: emd_params(&train) })
+        let emd = emd_params(&train);
+        Ok(Model { ae, adam, train, emd })
     }
 
     /// One step exactly as `stage_ae::train_autoencoder` records it.
     fn step(&mut self, x: &Tensor) -> Result<()> {
-        let out = self.ae.loss(x, &self.emd)?;
+        let out = self.ae.loss_with(x, &self.emd, self.train.chamfer_weight)?;
         self.adam.minimise(&out.loss)
     }
 
-    /// The same step with a sync after each phase; seconds per phase (see [`PHASES`]).
-    fn phased_step(&mut self, x: &Tensor) -> Result<Vec<f64>> {
+    /// The same step, the model and Adam syncing where each phase ends: seconds per
+    /// phase, in the order the phases first end.
+    fn phased_step(&mut self, x: &Tensor) -> Result<Vec<(&'static str, f64)>> {
         let g = gpu()?;
         g.sync()?;
-        let mut t = vec![0.0f64; PHASES.len()];
+        let mut t: Vec<(&'static str, f64)> = Vec::new();
         let mut clock = Instant::now();
-        let mut lap = |t: &mut Vec<f64>, i: usize| -> Result<()> {
+        let mut end = |name: &'static str| -> Result<()> {
             g.sync()?;
-            t[i] += clock.elapsed().as_secs_f64();
+            let dt = clock.elapsed().as_secs_f64();
+            match t.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, s)) => *s += dt,
+                None => t.push((name, dt)),
+            }
             clock = Instant::now();
             Ok(())
         };
-        // Encoder, as `Encoder::forward(x, training = true)`.
-        let enc = &self.ae.encoder;
-        let b = x.dim(0);
-        let mut xyz = x.clone();
-        let mut feats: Option<Tensor> = None;
-        let mut parts = Vec::new();
-        for (sa, head) in enc.sa.iter().zip(&enc.heads) {
-            let c = &sa.cfg;
-            let centre_idx = fps::farthest_point_sample(&xyz, c.npoint)?;
-            let centres = group::gather_points(&xyz, &centre_idx)?;
-            lap(&mut t, 0)?;
-            let ball = ball_query::ball_query(&xyz, &centres, c.radius, c.nsample)?;
-            lap(&mut t, 1)?;
-            let mut h = group::group(&xyz, feats.as_ref(), &centres, &ball)?;
-            lap(&mut t, 2)?;
-            for fc in &sa.mlp {
-                h = fc.forward(&h, true)?;
-            }
-            lap(&mut t, 3)?;
-            let width = h.dim(1);
-            let (pooled, _) = ops::max_mid(&h, b * c.npoint, c.nsample, width)?;
-            lap(&mut t, 4)?;
-            let mut hg = pooled.clone();
-            for layer in &head.layers {
-                hg = layer.forward(&hg, true, None)?;
-            }
-            let gw = hg.dim(1);
-            let (z_k, _) = ops::max_mid(&hg, b, c.npoint, gw)?;
-            parts.push(z_k);
-            feats = Some(pooled.reshape(&[b, c.npoint, width])?);
-            xyz = centres;
-            lap(&mut t, 5)?;
-        }
-        let refs: Vec<&Tensor> = parts.iter().collect();
-        let codes = Codes { z: ops::concat_cols(&refs)?, parts };
-        lap(&mut t, 5)?;
-        // Decoder on the five inputs of each shape.
-        let k = 1 + codes.parts.len();
-        let n = self.ae.cfg.points;
-        let recon = self.ae.decoder.forward(&self.ae.decoder_inputs(&codes)?)?;
-        lap(&mut t, 6)?;
-        // EMD against the expanded targets and the weighted loss, as `Autoencoder::loss`.
-        let target = ops::expand_mid(&x.reshape(&[b, 1, n * 3])?, b, k, n * 3)?.reshape(&[b * k, n, 3])?;
-        let cost = emd::emd(&recon, &target, &self.emd)?.cost;
-        let mut w = vec![self.ae.cfg.lambda1; b * k];
-        for i in 0..b {
-            w[i * k] = 1.0;
-        }
-        let weights = Tensor::from_f32(&w, &[b * k])?;
-        let loss = ops::scale(&ops::sum_all(&ops::mul(&cost, &weights)?)?, 1.0 / b as f32)?;
-        lap(&mut t, 7)?;
-        let prefs: Vec<&Tensor> = self.params.iter().collect();
-        let grads = grad(&loss, &prefs, false)?;
-        lap(&mut t, 8)?;
-        self.adam.step(&grads)?;
-        lap(&mut t, 9)?;
+        let out = self.ae.loss_phased(x, &self.emd, self.train.chamfer_weight, &mut end)?;
+        self.adam.minimise_phased(&out.loss, &mut end)?;
         Ok(t)
     }
+}
+
+/// The best time of each phase over several phased steps (names in first-run order).
+fn best_phases(runs: &[Vec<(&'static str, f64)>]) -> Vec<(&'static str, f64)> {
+    let mut best: Vec<(&'static str, f64)> = Vec::new();
+    for run in runs {
+        for &(name, v) in run {
+            match best.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, b)) => *b = b.min(v),
+                None => best.push((name, v)),
+            }
+        }
+    }
+    best
 }
 
 fn mib(bytes: u64) -> f64 {
@@ -258,30 +210,20 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     }
 
     // Phases, sync-separated; the best of `reps` per phase.
-    let mut phases = vec![f64::INFINITY; PHASES.len()];
-    for r in 0..reps.min(2) {
-        let t = m.phased_step(&batches[r % 2])?;
-        phases.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
-    }
-    let phase_sum: f64 = phases.iter().sum();
+    let runs = (0..reps.min(2)).map(|r| m.phased_step(&batches[r % 2])).collect::<Result<Vec<_>>>()?;
+    let phases = best_phases(&runs);
+    let phase_sum: f64 = phases.iter().map(|(_, v)| v).sum();
     // The same for the unfused twin: the step's time outside the EMD (which both paths
     // run alike) is what the fused layers and Adam change.
-    let mut phases_unfused = vec![f64::INFINITY; PHASES.len()];
+    let mut phases_unfused = Vec::new();
     if let Some(twin) = twin.as_mut() {
         logan_engine::set_fused(false);
-        let r = (|| -> Result<()> {
-            for r in 0..reps.min(2) {
-                let t = twin.phased_step(&batches[r % 2])?;
-                phases_unfused.iter_mut().zip(&t).for_each(|(p, v)| *p = p.min(*v));
-            }
-            Ok(())
-        })();
+        let r = (0..reps.min(2)).map(|r| twin.phased_step(&batches[r % 2])).collect::<Result<Vec<_>>>();
         logan_engine::set_fused(true);
-        r?;
+        phases_unfused = best_phases(&r?);
     }
     drop(twin);
-    let outside_emd =
-        |p: &[f64]| -> f64 { PHASES.iter().zip(p).filter(|(n, _)| **n != "EMD+loss").map(|(_, v)| v).sum() };
+    let outside_emd = |p: &[(&str, f64)]| -> f64 { p.iter().filter(|(n, _)| *n != "EMD+loss").map(|(_, v)| v).sum() };
     let (rest, rest_unfused) = (outside_emd(&phases), outside_emd(&phases_unfused));
 
     let steps_per_epoch = PROJ_SHAPES / case.b;
@@ -340,7 +282,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         rest_unfused / rest,
         rest_unfused * 1e3
     )));
-    for (name, v) in PHASES.iter().zip(&phases) {
+    for (name, v) in &phases {
         rows.push(Row::new(format!("  {} {name}", case.label), v * 1e3, None).note(format!(
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",
             100.0 * v / phase_sum,

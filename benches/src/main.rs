@@ -17,7 +17,7 @@ mod row;
 mod summary;
 mod translator;
 
-use row::{json_str, Row};
+use row::Row;
 
 type RunFn = fn(bool) -> Vec<Row>;
 
@@ -140,20 +140,14 @@ fn main() {
         print!("{table}");
     }
     if args.json {
-        let rows: Vec<String> = all
-            .iter()
-            .map(|(m, r)| {
-                let j = r.to_json();
-                format!("{{\"module\":{},{}", json_str(m), &j[1..])
-            })
-            .collect();
-        println!(
-            "{{\"adapter\":{},\"backend\":{},\"device_type\":{},\"quick\":{},\"rows\":[{}]}}",
-            json_str(&g.info.name),
-            json_str(&format!("{:?}", g.info.backend)),
-            json_str(&format!("{:?}", g.info.device_type)),
-            args.quick,
-            rows.join(",")
-        );
+        let rows: Vec<serde_json::Value> = all.iter().map(|(m, r)| r.to_json(m)).collect();
+        let doc = serde_json::json!({
+            "adapter": g.info.name,
+            "backend": format!("{:?}", g.info.backend),
+            "device_type": format!("{:?}", g.info.device_type),
+            "quick": args.quick,
+            "rows": rows,
+        });
+        println!("{doc}");
     }
 }

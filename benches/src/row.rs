@@ -47,41 +47,16 @@ impl Row {
         self
     }
 
-    /// The row as one JSON object (no serde in this crate).
-    pub fn to_json(&self) -> String {
-        format!(
-            "{{\"name\":{},\"gpu_ms\":{},\"cpu_ms\":{},\"gflops\":{},\"note\":{},\"headline\":{}}}",
-            json_str(&self.name),
-            json_num(Some(self.gpu_ms)),
-            json_num(self.cpu_ms),
-            json_num(self.gflops),
-            json_str(&self.note),
-            self.headline
-        )
+    /// The row as a JSON object under `module` (non-finite times become null).
+    pub fn to_json(&self, module: &str) -> serde_json::Value {
+        serde_json::json!({
+            "module": module,
+            "name": self.name,
+            "gpu_ms": self.gpu_ms,
+            "cpu_ms": self.cpu_ms,
+            "gflops": self.gflops,
+            "note": self.note,
+            "headline": self.headline,
+        })
     }
-}
-
-pub fn json_num(v: Option<f64>) -> String {
-    match v {
-        Some(x) if x.is_finite() => format!("{x}"),
-        _ => "null".into(),
-    }
-}
-
-pub fn json_str(s: &str) -> String {
-    let mut o = String::with_capacity(s.len() + 2);
-    o.push('"');
-    for c in s.chars() {
-        match c {
-            '"' => o.push_str("\\\""),
-            '\\' => o.push_str("\\\\"),
-            '\n' => o.push_str("\\n"),
-            '\r' => o.push_str("\\r"),
-            '\t' => o.push_str("\\t"),
-            c if (c as u32) < 0x20 => o.push_str(&format!("\\u{:04x}", c as u32)),
-            c => o.push(c),
-        }
-    }
-    o.push('"');
-    o
 }

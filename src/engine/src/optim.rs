@@ -86,14 +86,23 @@ impl Adam {
     /// One update minimising `loss`: its gradient with respect to every parameter, each
     /// parameter's contributions summed inside the update's one dispatch.
     pub fn minimise(&mut self, loss: &Tensor) -> Result<()> {
+        self.minimise_phased(loss, &mut |_| Ok(()))
+    }
+
+    /// [`Self::minimise`], calling `end("backward")` once the gradients are recorded and
+    /// `end("Adam")` after the update: where a bench syncs to time the two phases.
+    pub fn minimise_phased(&mut self, loss: &Tensor, end: &mut dyn FnMut(&'static str) -> Result<()>) -> Result<()> {
         let wrt: Vec<&Tensor> = self.params.iter().map(|p| &p.tensor).collect();
         if fused() {
             let parts = grad_parts(loss, &wrt)?;
-            self.step_parts(&parts)
+            end("backward")?;
+            self.step_parts(&parts)?;
         } else {
             let grads = grad(loss, &wrt, false)?;
-            self.step(&grads)
+            end("backward")?;
+            self.step(&grads)?;
         }
+        end("Adam")
     }
 
     /// One update whose gradient for `params[i]` is the sum of `parts[i]` (none: zero).

@@ -16,6 +16,11 @@ use logan_engine::nn::{Linear, Param};
 use logan_engine::ops::{self, ball_query, chamfer, emd, fps, group};
 use logan_engine::{Result, Tensor};
 
+/// Called with a phase's name where it ends (the same name may end several times: the
+/// encoder's phases once per SA layer). Training passes a no-op; the bench syncs there
+/// and times the phases of the step training runs, so the two cannot drift apart.
+pub type PhaseEnd<'a> = &'a mut dyn FnMut(&'static str) -> Result<()>;
+
 /// One SA layer's shared MLP.
 pub struct SetAbstraction {
     pub cfg: SaConfig,
@@ -75,6 +80,11 @@ impl Encoder {
 
     /// Encodes clouds `[B, N, 3]`.
     pub fn forward(&self, xyz: &Tensor, training: bool) -> Result<Codes> {
+        self.forward_phased(xyz, training, &mut |_| Ok(()))
+    }
+
+    /// [`Self::forward`], calling `end(phase)` at the end of each phase (see [`PhaseEnd`]).
+    pub fn forward_phased(&self, xyz: &Tensor, training: bool, end: PhaseEnd) -> Result<Codes> {
         let b = xyz.dim(0);
         let mut xyz = xyz.clone();
         let mut feats: Option<Tensor> = None;
@@ -83,13 +93,18 @@ impl Encoder {
             let c = &sa.cfg;
             let centre_idx = fps::farthest_point_sample(&xyz, c.npoint)?;
             let centres = group::gather_points(&xyz, &centre_idx)?;
+            end("enc fps+gather")?;
             let ball = ball_query::ball_query(&xyz, &centres, c.radius, c.nsample)?;
+            end("enc ball query")?;
             let mut h = group::group(&xyz, feats.as_ref(), &centres, &ball)?;
+            end("enc group")?;
             for fc in &sa.mlp {
                 h = fc.forward(&h, true)?;
             }
+            end("enc shared MLP")?;
             let width = h.dim(1);
             let (pooled, _) = ops::max_mid(&h, b * c.npoint, c.nsample, width)?;
+            end("enc max-pool")?;
             // Branch head on the layer's points, then max over them.
             let mut g = pooled.clone();
             for layer in &head.layers {
@@ -100,9 +115,12 @@ impl Encoder {
             parts.push(z_k);
             feats = Some(pooled.reshape(&[b, c.npoint, width])?);
             xyz = centres;
+            end("enc heads+concat")?;
         }
         let refs: Vec<&Tensor> = parts.iter().collect();
-        Ok(Codes { z: ops::concat_cols(&refs)?, parts })
+        let z = ops::concat_cols(&refs)?;
+        end("enc heads+concat")?;
+        Ok(Codes { z, parts })
     }
 
     pub fn params(&self) -> Vec<Param> {
@@ -201,11 +219,24 @@ impl Autoencoder {
     /// [`Self::loss`] with `chamfer_weight * points * Chamfer` added to each decoding's EMD
     /// (`AeTrainConfig::chamfer_weight`); `costs` stays the EMD alone.
     pub fn loss_with(&self, x: &Tensor, emd_params: &emd::AuctionParams, chamfer_weight: f32) -> Result<AeLoss> {
+        self.loss_phased(x, emd_params, chamfer_weight, &mut |_| Ok(()))
+    }
+
+    /// [`Self::loss_with`], calling `end(phase)` at the end of each phase (see
+    /// [`PhaseEnd`]): the encoder's, "decoder" and "EMD+loss".
+    pub fn loss_phased(
+        &self,
+        x: &Tensor,
+        emd_params: &emd::AuctionParams,
+        chamfer_weight: f32,
+        end: PhaseEnd,
+    ) -> Result<AeLoss> {
         let b = x.dim(0);
         let n = self.cfg.points;
-        let codes = self.encoder.forward(x, true)?;
+        let codes = self.encoder.forward_phased(x, true, end)?;
         let k = 1 + codes.parts.len();
         let recon = self.decoder.forward(&self.decoder_inputs(&codes)?)?; // [B*k, n, 3]
+        end("decoder")?;
         let target = ops::expand_mid(&x.reshape(&[b, 1, n * 3])?, b, k, n * 3)?.reshape(&[b * k, n, 3])?;
         let cost = emd::emd(&recon, &target, emd_params)?.cost; // [B*k]
         let mut w = vec![self.cfg.lambda1; b * k];
@@ -220,6 +251,7 @@ impl Autoencoder {
             cost.clone()
         };
         let loss = ops::scale(&ops::sum_all(&ops::mul(&per_decoding, &weights)?)?, 1.0 / b as f32)?;
+        end("EMD+loss")?;
         Ok(AeLoss { loss, costs: cost })
     }
 
