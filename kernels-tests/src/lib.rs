@@ -5,6 +5,7 @@
 
 use logan_engine::Tensor;
 use rand::{Rng, SeedableRng};
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 pub fn rng(seed: u64) -> rand::rngs::StdRng {
     rand::rngs::StdRng::seed_from_u64(seed)
@@ -18,6 +19,55 @@ pub fn randn(n: usize, seed: u64) -> Vec<f32> {
 /// Opens the device once per test process (lavapipe leaks when devices are recreated).
 pub fn device() {
     logan_engine::gpu().expect("a GPU adapter (on CI: lavapipe)");
+}
+
+/// Tests of one process that read process-wide counters (dispatches, buffers created) or
+/// switch the fused path off take [`exclusive`]; the others of that process [`shared`].
+static TURNS: RwLock<()> = RwLock::new(());
+
+/// The device, shared with the other tests that take [`shared`].
+pub fn shared() -> RwLockReadGuard<'static, ()> {
+    device();
+    TURNS.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The device to this test alone among those that take [`shared`] or [`exclusive`].
+pub fn exclusive() -> RwLockWriteGuard<'static, ()> {
+    device();
+    TURNS.write().unwrap_or_else(|e| e.into_inner())
+}
+
+/// An f32 tensor of `data` (the shape must fit).
+pub fn tensor(data: &[f32], shape: &[usize]) -> Tensor {
+    Tensor::from_f32(data, shape).unwrap()
+}
+
+/// An f32 tensor's values.
+pub fn values(x: &Tensor) -> Vec<f32> {
+    x.to_vec_f32().unwrap()
+}
+
+pub fn to64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&e| e as f64).collect()
+}
+
+/// `f` of every value.
+pub fn map64(x: &[f64], f: impl Fn(f64) -> f64) -> Vec<f64> {
+    x.iter().map(|&v| f(v)).collect()
+}
+
+pub fn sigmoid64(v: f64) -> f64 {
+    1.0 / (1.0 + (-v).exp())
+}
+
+/// Values in [0.2, 1.2): for ops defined (or smooth) only for positive inputs.
+pub fn positive(n: usize, seed: u64) -> Vec<f32> {
+    randn(n, seed).iter().map(|v| v.abs() + 0.2).collect()
+}
+
+/// Values at least 0.05 from 0: no central difference straddles a kink there.
+pub fn kinkless(n: usize, seed: u64) -> Vec<f32> {
+    away_from_zero(&randn(n, seed), 0.05)
 }
 
 /// Asserts |a - b| <= abs + rel * |b| elementwise, naming the first failure.

@@ -9,13 +9,6 @@ use kernels_tests::*;
 use logan_engine::nn::BatchNorm;
 use logan_engine::{gpu, grad, ops, set_fused, Tensor};
 
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    device();
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// Dispatches recorded by `f`.
 fn dispatches<R>(f: impl FnOnce() -> R) -> (R, u64) {
     let before = gpu().unwrap().stats().dispatches;
@@ -29,7 +22,7 @@ fn values(ts: &[Tensor]) -> Vec<Vec<f32>> {
 
 #[test]
 fn grad_differentiates_only_what_reaches_the_wanted_tensors() {
-    let _s = serial();
+    let _s = exclusive();
     // A critic-like graph: linear -> batch norm -> relu -> linear -> sum.
     let (b, i, h) = (6, 4, 8);
     let x = Tensor::param(&randn(b * i, 1), &[b, i]).unwrap();
@@ -99,7 +92,7 @@ fn grad_differentiates_only_what_reaches_the_wanted_tensors() {
 
 #[test]
 fn grad_parts_lists_one_contribution_per_use() {
-    let _s = serial();
+    let _s = exclusive();
     // w is used three times (two products and a sum), b once, c never.
     let x = Tensor::from_f32(&randn(12, 10), &[3, 4]).unwrap();
     let w = Tensor::param(&randn(8, 11), &[4, 2]).unwrap();
@@ -122,7 +115,7 @@ fn grad_parts_lists_one_contribution_per_use() {
 
 #[test]
 fn a_rule_returning_the_wrong_number_of_gradients_is_an_error() {
-    let _s = serial();
+    let _s = exclusive();
     let x = Tensor::param(&[1.0, 2.0], &[2]).unwrap();
     let y = ops::scale(&x, 2.0).unwrap().detach().record("short_rule", vec![x.clone()], Box::new(|_, _| Ok(vec![])));
     let loss = ops::sum_all(&y).unwrap();

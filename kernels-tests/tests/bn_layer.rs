@@ -17,26 +17,9 @@ use logan_engine::autograd::grad_with_seed;
 use logan_engine::nn::{self, BatchNorm, BnMode, Linear};
 use logan_engine::ops::bn_layer::{self, BnLayerCfg, BnStats, CpuLayer};
 use logan_engine::{grad, set_fused, Tensor};
-use std::sync::Mutex;
-
-/// The tests take turns: one switches the fused path off for a while.
-static SERIAL: Mutex<()> = Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    device();
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 const EPS: f64 = 1e-5f32 as f64;
 const MARGIN: f64 = 0.02;
-
-fn to64(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&e| e as f64).collect()
-}
-
-fn v(t: &Tensor) -> Vec<f32> {
-    t.to_vec_f32().unwrap()
-}
 
 /// Layer inputs (x, W, b, gamma, beta) at a seed.
 fn inputs(rows: usize, k: usize, n: usize, seed: u64) -> [Vec<f32>; 5] {
@@ -78,7 +61,7 @@ fn params(d: &[Vec<f32>; 5], l: &CpuLayer) -> Vec<Tensor> {
 
 #[test]
 fn forward_matches_cpu_in_every_mode() {
-    let _s = serial();
+    let _s = exclusive();
     for &(rows, k, n) in &[(8, 4, 4), (33, 12, 20), (128, 256, 256)] {
         for dropout in [None, Some((0.1f32, 77u32))] {
             let l = CpuLayer { rows, k, n, eps: EPS, dropout };
@@ -89,8 +72,8 @@ fn forward_matches_cpu_in_every_mode() {
             let d64: Vec<Vec<f64>> = d.iter().map(|e| to64(e)).collect();
             let want = l.forward(&d64[0], &d64[1], &d64[2], &d64[3], &d64[4], None);
             let what = format!("[{rows}x{k}] -> {n}, dropout {dropout:?}");
-            assert_close_f64(&format!("{what}: y"), &v(&out.y), &want.y, 1e-4, 1e-4);
-            let stats = v(&out.stats);
+            assert_close_f64(&format!("{what}: y"), &values(&out.y), &want.y, 1e-4, 1e-4);
+            let stats = values(&out.stats);
             assert_close_f64(&format!("{what}: mean"), &stats[..n], &want.mean, 1e-5, 1e-4);
             assert_close_f64(&format!("{what}: variance"), &stats[n..], &want.var, 1e-5, 1e-4);
             if dropout.is_some() {
@@ -111,7 +94,7 @@ fn forward_matches_cpu_in_every_mode() {
         let d64: Vec<Vec<f64>> = d.iter().map(|e| to64(e)).collect();
         let (m64, v64) = (to64(&mean), to64(&var));
         let want = l.forward(&d64[0], &d64[1], &d64[2], &d64[3], &d64[4], Some((&m64, &v64)));
-        assert_close_f64(&format!("[{rows}x{k}] -> {n} stored: y"), &v(&out.y), &want.y, 1e-4, 1e-4);
+        assert_close_f64(&format!("[{rows}x{k}] -> {n} stored: y"), &values(&out.y), &want.y, 1e-4, 1e-4);
     }
     // Shapes the fused kernels do not take are refused (the model falls back).
     let p = params(&inputs(4, 3, 4, 1), &CpuLayer { rows: 4, k: 3, n: 4, eps: EPS, dropout: None });
@@ -120,7 +103,7 @@ fn forward_matches_cpu_in_every_mode() {
 
 #[test]
 fn backward_matches_cpu() {
-    let _s = serial();
+    let _s = exclusive();
     for &(rows, k, n, dropout, stored) in &[
         (16, 8, 8, None, false),
         (33, 12, 20, Some((0.2f32, 5u32)), false),
@@ -158,14 +141,14 @@ fn backward_matches_cpu() {
         ] {
             // db is a sum of values that cancel (batch norm centres z): absolute only.
             let rel = if name == "db" { 0.0 } else { 1e-3 };
-            assert_close_f64(&format!("{what}: {name}"), &v(got), want, 2e-4, rel);
+            assert_close_f64(&format!("{what}: {name}"), &values(got), want, 2e-4, rel);
         }
     }
 }
 
 #[test]
 fn gradients_match_finite_differences() {
-    let _s = serial();
+    let _s = exclusive();
     for (dropout, stored) in [(None, false), (Some((0.25f32, 11u32)), false), (None, true)] {
         let l = CpuLayer { rows: 6, k: 4, n: 8, eps: EPS, dropout };
         let (mean, var) = (randn(8, 21), randn(8, 22).iter().map(|e| 0.5 + e.abs()).collect::<Vec<f32>>());
@@ -197,7 +180,7 @@ fn gradients_match_finite_differences() {
 fn cpu_second_order_rule_matches_finite_differences() {
     // The algebra of backward2, in f64 alone: d <gg, dz(dy, z, gamma)> by central
     // differences against the closed form.
-    let _s = serial();
+    let _s = exclusive();
     let l = CpuLayer { rows: 7, k: 4, n: 4, eps: EPS, dropout: Some((0.2, 4)) };
     let d = kinkless_inputs(&l, 900, None);
     let d64: Vec<Vec<f64>> = d.iter().map(|e| to64(e)).collect();
@@ -230,7 +213,7 @@ fn gradient_of_the_input_gradient_matches_finite_differences() {
     // dx = d <dy, y> / d x with create_graph (the taped backward: z a taped linear, dz the
     // fused bn_relu_backward), then d <G, dx> / d (x, W, b, gamma, beta, dy) through
     // backward2, against central differences of the f64 reference.
-    let _s = serial();
+    let _s = exclusive();
     for dropout in [None, Some((0.2f32, 8u32))] {
         let l = CpuLayer { rows: 6, k: 4, n: 8, eps: EPS, dropout };
         let d = kinkless_inputs(&l, 1300, None);
@@ -254,7 +237,7 @@ fn gradient_of_the_input_gradient_matches_finite_differences() {
         let num = fd_grad(&|x| vec![input_grad_contraction(&l, &x[..5], &x[5], &gx64)], &all, &[1.0], 1e-5);
         for (i, name) in ["x", "W", "b", "gamma", "beta", "dy"].iter().enumerate() {
             // Tolerance: abs 2e-4 + rel 2e-3 (two f32 backward passes through batch norm).
-            assert_close_f64(&format!("dropout {dropout:?}: d<G, dx>/d {name}"), &v(&got[i]), &num[i], 2e-4, 2e-3);
+            assert_close_f64(&format!("dropout {dropout:?}: d<G, dx>/d {name}"), &values(&got[i]), &num[i], 2e-4, 2e-3);
         }
         assert!(num[1].iter().any(|e| e.abs() > 1e-3), "the gradient with respect to W should not vanish");
     }
@@ -262,7 +245,7 @@ fn gradient_of_the_input_gradient_matches_finite_differences() {
 
 #[test]
 fn fused_layer_equals_the_unfused_path_and_moves_running_averages() {
-    let _s = serial();
+    let _s = exclusive();
     let (rows, k, n) = (20, 8, 12);
     let mut rng = rng(3);
     let fc = Linear::new("fc", k, n, &mut rng).unwrap();
@@ -277,7 +260,7 @@ fn fused_layer_equals_the_unfused_path_and_moves_running_averages() {
             let unfused = nn::fc_bn_relu(&fc, &bn_u, &x, mode, drop);
             set_fused(true);
             let unfused = unfused.unwrap();
-            assert_close(&format!("step {step} {mode:?}: y"), &v(&fused), &v(&unfused), 1e-5, 1e-4);
+            assert_close(&format!("step {step} {mode:?}: y"), &values(&fused), &values(&unfused), 1e-5, 1e-4);
         }
         for (a, b, what) in [
             (&bn_f.running_mean, &bn_u.running_mean, "running mean"),
@@ -285,15 +268,15 @@ fn fused_layer_equals_the_unfused_path_and_moves_running_averages() {
             (&bn_f.batches_seen, &bn_u.batches_seen, "batches seen"),
         ] {
             // Tolerance: abs 1e-6 + rel 1e-5.
-            assert_close(&format!("step {step}: {what}"), &v(a), &v(b), 1e-6, 1e-5);
+            assert_close(&format!("step {step}: {what}"), &values(a), &values(b), 1e-6, 1e-5);
         }
     }
-    assert_eq!(v(&bn_f.batches_seen), vec![3.0]);
+    assert_eq!(values(&bn_f.batches_seen), vec![3.0]);
     // Inference mode: the stored statistics.
     let x = Tensor::from_f32(&randn(rows * k, 70), &[rows, k]).unwrap();
     let fused = nn::fc_bn_relu(&fc, &bn_f, &x, BnMode::Running, Some((0.5, 1))).unwrap();
     set_fused(false);
     let unfused = nn::fc_bn_relu(&fc, &bn_u, &x, BnMode::Running, Some((0.5, 1)));
     set_fused(true);
-    assert_close("running mode: y", &v(&fused), &v(&unfused.unwrap()), 1e-5, 1e-4);
+    assert_close("running mode: y", &values(&fused), &values(&unfused.unwrap()), 1e-5, 1e-4);
 }

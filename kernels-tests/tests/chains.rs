@@ -13,10 +13,6 @@ use logan_engine::ops::chains::{
 };
 use logan_engine::{grad, ops, Result, Tensor};
 
-fn to64(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&e| e as f64).collect()
-}
-
 /// b = a + an offset at least 0.05 from 0 (the L1 loss's kink is at a = b).
 fn apart(a: &[f32], seed: u64) -> Vec<f32> {
     a.iter().zip(away_from_zero(&randn(a.len(), seed), 0.05)).map(|(x, d)| x + d).collect()

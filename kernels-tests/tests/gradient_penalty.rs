@@ -23,7 +23,7 @@
 //! random directions and at single weights.
 
 use kernels_tests::*;
-use logan_engine::nn::{fc_bn_relu, BatchNorm, BnMode, Linear};
+use logan_engine::nn::{batch_stats_cpu, fc_bn_relu, BatchNorm, BnMode, Linear};
 use logan_engine::ops::elementwise::dropout_keep_cpu;
 use logan_engine::{grad, ops, Tensor};
 
@@ -45,10 +45,6 @@ fn init() -> (Vec<f32>, Vec<Vec<f32>>) {
     let w2 = randn(H, SEED + 5);
     let b2 = randn(1, SEED + 6);
     (xhat, vec![w1, b1, gamma, beta, w2, b2])
-}
-
-fn to64(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&e| e as f64).collect()
 }
 
 /// A critic's shape for the f64 reference: batch, input and hidden width, dropout
@@ -88,14 +84,8 @@ impl Net {
 
     /// Per hidden column: (mean, 1 / sqrt(var + eps)) of z.
     fn stats(&self, z: &[f64]) -> Vec<(f64, f64)> {
-        let (b, h) = (self.b, self.h);
-        (0..h)
-            .map(|j| {
-                let mean = (0..b).map(|s| z[s * h + j]).sum::<f64>() / b as f64;
-                let var = (0..b).map(|s| (z[s * h + j] - mean).powi(2)).sum::<f64>() / b as f64;
-                (mean, 1.0 / (var + EPS).sqrt())
-            })
-            .collect()
+        let (mean, var) = batch_stats_cpu(z, self.b, self.h);
+        mean.into_iter().zip(var).map(|(m, v)| (m, 1.0 / (v + EPS).sqrt())).collect()
     }
 }
 

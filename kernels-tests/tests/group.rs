@@ -16,67 +16,6 @@ fn rand_idx(len: usize, n: usize, seed: u64) -> Vec<u32> {
     (0..len).map(|_| r.random_range(0..n as u32)).collect()
 }
 
-// f64 references for the finite differences.
-fn gather64(x: &[f64], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f64> {
-    let mut out = vec![0.0; b * l * c];
-    for bb in 0..b {
-        for e in 0..l {
-            let s = idx[bb * l + e] as usize;
-            for ch in 0..c {
-                out[(bb * l + e) * c + ch] = x[(bb * n + s) * c + ch];
-            }
-        }
-    }
-    out
-}
-
-fn scatter64(g: &[f64], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f64> {
-    let mut out = vec![0.0; b * n * c];
-    for bb in 0..b {
-        for e in 0..l {
-            let s = idx[bb * l + e] as usize;
-            for ch in 0..c {
-                out[(bb * n + s) * c + ch] += g[(bb * l + e) * c + ch];
-            }
-        }
-    }
-    out
-}
-
-/// group in f64: rows [B*M*k, 3 + C].
-#[allow(clippy::too_many_arguments)]
-fn group64(
-    xyz: &[f64],
-    feats: Option<&[f64]>,
-    cen: &[f64],
-    idx: &[u32],
-    b: usize,
-    n: usize,
-    m: usize,
-    k: usize,
-    c: usize,
-) -> Vec<f64> {
-    let w = 3 + c;
-    let mut out = vec![0.0; b * m * k * w];
-    for bb in 0..b {
-        for cm in 0..m {
-            for j in 0..k {
-                let r = (bb * m + cm) * k + j;
-                let s = idx[r] as usize;
-                for d in 0..3 {
-                    out[r * w + d] = xyz[(bb * n + s) * 3 + d] - cen[(bb * m + cm) * 3 + d];
-                }
-                if let Some(f) = feats {
-                    for ch in 0..c {
-                        out[r * w + 3 + ch] = f[(bb * n + s) * c + ch];
-                    }
-                }
-            }
-        }
-    }
-    out
-}
-
 #[test]
 fn gather_matches_cpu() {
     device();
@@ -167,7 +106,7 @@ fn gather_and_scatter_gradients() {
         &[vec![b, n, c]],
         20,
         &|p| gather_points(&p[0], &Tensor::from_u32(&i2, &[b, l])?),
-        &|x| gather64(&x[0], &idx, b, n, c, l),
+        &|x| gather_points_cpu(&x[0], &idx, b, n, c, l),
         1e-4,
         1e-3,
     );
@@ -177,7 +116,7 @@ fn gather_and_scatter_gradients() {
         &[vec![b, l, c]],
         21,
         &|p| scatter_add(&p[0], &GatherIndex::new(&Tensor::from_u32(&i3, &[b, l])?, n)?),
-        &|g| scatter64(&g[0], &idx, b, n, c, l),
+        &|g| scatter_add_cpu(&g[0], &idx, b, n, c, l),
         1e-4,
         1e-3,
     );
@@ -203,9 +142,9 @@ fn second_order_through_gather() {
             Ok(logan_engine::grad(&inner, &[&p[0]], true)?.remove(0))
         },
         &|x| {
-            let g = gather64(&x[0], &idx, b, n, c, l);
+            let g = gather_points_cpu(&x[0], &idx, b, n, c, l);
             let t: Vec<f64> = g.iter().zip(&w).map(|(g, w)| 2.0 * g * *w as f64).collect();
-            scatter64(&t, &idx, b, n, c, l)
+            scatter_add_cpu(&t, &idx, b, n, c, l)
         },
         1e-4,
         1e-3,
@@ -242,7 +181,7 @@ fn group_gradient() {
         &[vec![b, n, 3], vec![b, n, c], vec![b, m, 3]],
         51,
         &|p| group(&p[0], Some(&p[1]), &p[2], &Tensor::from_u32(&i2, &[b, m, k])?),
-        &|x| group64(&x[0], Some(&x[1]), &x[2], &idx, b, n, m, k, c),
+        &|x| group_cpu(&x[0], Some(&x[1]), &x[2], &idx, b, n, m, k, c),
         1e-4,
         1e-3,
     );
@@ -287,8 +226,8 @@ fn group_linear_max_chain() {
         66,
         &|p| sa(&p[0], &p[1], &p[2], &p[3]),
         &|x| {
-            let cen = gather64(&x[0], &cidx2, b, n, 3, m);
-            let rows = group64(&x[0], Some(&x[1]), &cen, &idx2, b, n, m, k, c);
+            let cen = gather_points_cpu(&x[0], &cidx2, b, n, 3, m);
+            let rows = group_cpu(&x[0], Some(&x[1]), &cen, &idx2, b, n, m, k, c);
             let mut out = vec![f64::NEG_INFINITY; b * m * h];
             for r in 0..b * m * k {
                 for o in 0..h {

@@ -30,21 +30,9 @@ use logan_engine::ops::{self, chains};
 use logan_engine::optim::{adam_cpu, Adam, AdamConfig};
 use logan_engine::{gpu, grad, EngineError, Result, Tensor};
 use rand::Rng;
-use std::sync::{Mutex, MutexGuard};
-
-static LOCK: Mutex<()> = Mutex::new(());
-
-fn serial() -> MutexGuard<'static, ()> {
-    device();
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// A binding of 1 KiB (256 values) and 64 loop trips (a K range of 252).
 const TINY: SplitLimits = SplitLimits { binding_bytes: 1024, loop_trips: 64 };
-
-fn t(data: &[f32], shape: &[usize]) -> Tensor {
-    Tensor::from_f32(data, shape).unwrap()
-}
 
 fn dispatches() -> u64 {
     gpu().unwrap().stats().dispatches
@@ -71,7 +59,7 @@ fn bitwise(what: &str, a: &[f32], b: &[f32]) {
 
 #[test]
 fn elementwise_ops_split_bitwise() {
-    let _s = serial();
+    let _s = exclusive();
     // 70 x 37: rows of 148 bytes, so pieces of rows start at offsets the binding
     // alignment does not allow (32 bytes on lavapipe: pieces of 6 rows go through
     // scratch copies); 2,590 values is not a multiple of 4.
@@ -88,7 +76,7 @@ fn elementwise_ops_split_bitwise() {
     ];
     for (name, bc, yv, ys) in cases {
         for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div] {
-            let f = || binary_raw(&t(&x, &[r, c]), &t(&yv, &ys), op, bc)?.to_vec_f32();
+            let f = || binary_raw(&tensor(&x, &[r, c]), &tensor(&yv, &ys), op, bc)?.to_vec_f32();
             let (whole, split) = both(&format!("binary {op:?} {name}"), TINY, &f);
             bitwise(&format!("binary {op:?} {name}"), &whole, &split);
         }
@@ -97,7 +85,7 @@ fn elementwise_ops_split_bitwise() {
     for n in [r * c, r * c + 2] {
         let xv = randn(n, 5);
         for op in [Unary::Relu, Unary::Sigmoid, Unary::Step, Unary::Affine] {
-            let f = || unary_raw(&t(&xv, &[n]), op, 2.0, -1.0)?.to_vec_f32();
+            let f = || unary_raw(&tensor(&xv, &[n]), op, 2.0, -1.0)?.to_vec_f32();
             let (whole, split) = both(&format!("unary {op:?} n={n}"), TINY, &f);
             bitwise(&format!("unary {op:?}"), &whole, &split);
             let want: Vec<f32> = xv.iter().map(|&v| op.cpu(v, 2.0, -1.0)).collect();
@@ -112,15 +100,15 @@ fn elementwise_ops_split_bitwise() {
 
 #[test]
 fn column_copies_split_bitwise() {
-    let _s = serial();
+    let _s = exclusive();
     let (r, a, b) = (90, 5, 11);
     let xa = randn(r * a, 10);
     let xb = randn(r * b, 11);
     let f = || {
-        let cat = ops::concat_cols(&[&t(&xa, &[r, a]), &t(&xb, &[r, b])])?;
+        let cat = ops::concat_cols(&[&tensor(&xa, &[r, a]), &tensor(&xb, &[r, b])])?;
         let mut v = cat.to_vec_f32()?;
         v.extend(ops::slice_cols(&cat, 3, 9)?.to_vec_f32()?);
-        v.extend(ops::pad_cols(&t(&xa, &[r, a]), 4, 13)?.to_vec_f32()?);
+        v.extend(ops::pad_cols(&tensor(&xa, &[r, a]), 4, 13)?.to_vec_f32()?);
         Ok(v)
     };
     let (whole, split) = both("concat/slice/pad", TINY, &f);
@@ -133,12 +121,12 @@ fn column_copies_split_bitwise() {
 
 #[test]
 fn reductions_split_bitwise() {
-    let _s = serial();
+    let _s = exclusive();
     // [a, k, i] with a > 1 (pieces of slabs), a = 1 (pieces of the long axis's chunks of
     // 64) and slabs larger than a binding (each in chunks): bitwise the one-dispatch sums.
     for &(a, k, i) in &[(12, 30, 7), (1, 3000, 3), (1, 1500, 4), (3, 1500, 1)] {
         let x = randn(a * k * i, 20 + k as u64);
-        let f = || sum_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
+        let f = || sum_mid(&tensor(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
         let (whole, split) = both(&format!("sum [{a},{k},{i}]"), TINY, &f);
         bitwise(&format!("sum [{a},{k},{i}]"), &whole, &split);
         // Tolerance: f32 sums against f64, 1e-6 per added value.
@@ -148,7 +136,7 @@ fn reductions_split_bitwise() {
     // that passes the binding is summed in chunks, another order; against the CPU only.
     for &(a, k, i) in &[(1, 700, 4), (3, 500, 1)] {
         let x = randn(a * k * i, 20 + k as u64);
-        let f = || sum_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
+        let f = || sum_mid(&tensor(&x, &[a * k * i]), a, k, i)?.to_vec_f32();
         let (_, split) = both(&format!("sum [{a},{k},{i}]"), TINY, &f);
         assert_close("sum vs cpu", &split, &sum_mid_cpu(&x, a, k, i), 1e-6 * k as f32, 1e-5);
     }
@@ -156,11 +144,11 @@ fn reductions_split_bitwise() {
     // summation order than one dispatch's; against the CPU only.
     let (a, k, i) = (1, 700, 40);
     let x = randn(a * k * i, 25);
-    let got = with_split_limits(TINY, || sum_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_f32()).unwrap();
+    let got = with_split_limits(TINY, || sum_mid(&tensor(&x, &[a * k * i]), a, k, i)?.to_vec_f32()).unwrap();
     assert_close("wide sum vs cpu", &got, &sum_mid_cpu(&x, a, k, i), 1e-6 * k as f32, 1e-5);
     for &(a, k, i) in &[(9, 40, 6), (1, 500, 3)] {
         let x = randn(a * i, 30);
-        let f = || expand_mid(&t(&x, &[a, i]), a, k, i)?.to_vec_f32();
+        let f = || expand_mid(&tensor(&x, &[a, i]), a, k, i)?.to_vec_f32();
         let (whole, split) = both(&format!("expand [{a},{k},{i}]"), TINY, &f);
         bitwise("expand", &whole, &split);
         let want: Vec<f32> = (0..a)
@@ -176,10 +164,10 @@ fn reductions_split_bitwise() {
     let f = || {
         let xt = Tensor::param(&x, &[a * k, i])?;
         let (m, _) = ops::max_mid(&xt, a, k, i)?;
-        let loss = ops::sum_all(&ops::mul(&m, &t(&gw, &[a, i]))?)?;
+        let loss = ops::sum_all(&ops::mul(&m, &tensor(&gw, &[a, i]))?)?;
         let mut v = m.to_vec_f32()?;
         v.extend(grad(&loss, &[&xt], false)?[0].to_vec_f32()?);
-        v.extend(argmax_mid(&t(&x, &[a * k * i]), a, k, i)?.to_vec_u32()?.iter().map(|&u| u as f32));
+        v.extend(argmax_mid(&tensor(&x, &[a * k * i]), a, k, i)?.to_vec_u32()?.iter().map(|&u| u as f32));
         Ok(v)
     };
     let (whole, split) = both("max_mid fwd+bwd", TINY, &f);
@@ -192,7 +180,7 @@ fn reductions_split_bitwise() {
 
 #[test]
 fn gathers_and_their_adjoint_split_bitwise() {
-    let _s = serial();
+    let _s = exclusive();
     let (b, n, c, m, k) = (6, 50, 7, 12, 8);
     let mut r = rng(50);
     let xyz: Vec<f32> = (0..b * n * 3).map(|_| r.random_range(-0.5..0.5)).collect();
@@ -207,7 +195,7 @@ fn gathers_and_their_adjoint_split_bitwise() {
         let ft = Tensor::param(&feats, &[b, n, c])?;
         let cen = gather_points(&xt, &Tensor::from_u32(&cen_idx, &[b, m])?)?;
         let rows = group(&xt, Some(&ft), &cen, &Tensor::from_u32(&ball, &[b, m, k])?)?;
-        let loss = ops::sum_all(&ops::mul(&rows, &t(&g_out, &[b * m * k, 3 + c]))?)?;
+        let loss = ops::sum_all(&ops::mul(&rows, &tensor(&g_out, &[b * m * k, 3 + c]))?)?;
         let gs = grad(&loss, &[&xt, &ft], false)?;
         let mut v = rows.to_vec_f32()?;
         v.extend(gs[0].to_vec_f32()?);
@@ -228,7 +216,7 @@ fn gathers_and_their_adjoint_split_bitwise() {
     let g2 = randn(b * m * k * 4, 53);
     let f = || {
         let index = GatherIndex::new(&Tensor::from_u32(&ball, &[b, m * k])?, n)?;
-        scatter_add(&t(&g2, &[b, m * k, 4]), &index)?.to_vec_f32()
+        scatter_add(&tensor(&g2, &[b, m * k, 4]), &index)?.to_vec_f32()
     };
     let (whole, split) = both("scatter_add", limits, &f);
     bitwise("scatter_add", &whole, &split);
@@ -237,7 +225,7 @@ fn gathers_and_their_adjoint_split_bitwise() {
 
 #[test]
 fn products_split_by_rows_bitwise() {
-    let _s = serial();
+    let _s = exclusive();
     // Aligned shapes (matmul_sg.wgsl on llvmpipe) and odd ones (matmul.wgsl), with and
     // without bias and ReLU; A not transposed, so C splits into row blocks.
     // (B, bound whole in every piece, within the lowered binding: larger ones split over K.)
@@ -247,9 +235,10 @@ fn products_split_by_rows_bitwise() {
         let bias = randn(n, m as u64 + 2);
         for (use_bias, relu) in [(false, false), (true, true)] {
             let f = || {
-                let bt = t(&b, &if tb { [n, k] } else { [k, n] });
-                let biast = t(&bias, &[n]);
-                matmul_planned(&t(&a, &[m, k]), &bt, use_bias.then_some(&biast), false, tb, relu, None)?.to_vec_f32()
+                let bt = tensor(&b, &if tb { [n, k] } else { [k, n] });
+                let biast = tensor(&bias, &[n]);
+                matmul_planned(&tensor(&a, &[m, k]), &bt, use_bias.then_some(&biast), false, tb, relu, None)?
+                    .to_vec_f32()
             };
             let what = format!("{m}x{k}x{n} tb={tb} bias={use_bias} relu={relu}");
             let (whole, split) = both(&what, TINY, &f);
@@ -262,13 +251,14 @@ fn products_split_by_rows_bitwise() {
 
 #[test]
 fn weight_gradients_split_over_k() {
-    let _s = serial();
+    let _s = exclusive();
     // x^T g with K past the lowered loop limit (64 trips: ranges of 252) and past the
     // lowered binding: aligned (matmul_sg.wgsl) and odd (matmul.wgsl) shapes.
     for &(k, m, n) in &[(1000, 8, 32), (777, 3, 5), (2048, 16, 64)] {
         let x = randn(k * m, k as u64);
         let g = randn(k * n, k as u64 + 1);
-        let f = || matmul_planned(&t(&x, &[k, m]), &t(&g, &[k, n]), None, true, false, false, None)?.to_vec_f32();
+        let f =
+            || matmul_planned(&tensor(&x, &[k, m]), &tensor(&g, &[k, n]), None, true, false, false, None)?.to_vec_f32();
         let what = format!("({k}x{m})^T {k}x{n}");
         let (whole, split) = both(&what, TINY, &f);
         let want = matmul_cpu(&x, &g, None, m, n, k, true, false, false);
@@ -282,7 +272,8 @@ fn weight_gradients_split_over_k() {
     let (k, m, n) = (600, 4, 8);
     let (x, g, bias) = (randn(k * m, 60), randn(k * n, 61), randn(n, 62));
     let got = with_split_limits(TINY, || {
-        matmul_planned(&t(&x, &[k, m]), &t(&g, &[k, n]), Some(&t(&bias, &[n])), true, false, true, None)?.to_vec_f32()
+        matmul_planned(&tensor(&x, &[k, m]), &tensor(&g, &[k, n]), Some(&tensor(&bias, &[n])), true, false, true, None)?
+            .to_vec_f32()
     })
     .unwrap();
     let want = matmul_cpu(&x, &g, Some(&bias), m, n, k, true, false, true);
@@ -291,13 +282,13 @@ fn weight_gradients_split_over_k() {
 
 #[test]
 fn weight_gradient_past_the_real_loop_limit() {
-    let _s = serial();
+    let _s = exclusive();
     // K = 300,000 rows: 75,000 loop trips in one dispatch, past llvmpipe's 65,535; the
     // product splits over K on its own (on adapters without the limit it is one dispatch).
     let (k, m, n) = (300_000, 4, 4);
     let x = randn(k * m, 70);
     let g = randn(k * n, 71);
-    let got = ops::matmul(&t(&x, &[k, m]), &t(&g, &[k, n]), true, false).unwrap().to_vec_f32().unwrap();
+    let got = ops::matmul(&tensor(&x, &[k, m]), &tensor(&g, &[k, n]), true, false).unwrap().to_vec_f32().unwrap();
     let want = matmul_cpu(&x, &g, None, m, n, k, true, false, false);
     // Tolerance: 1e-5 per 1,000 added products (the sums are ~sqrt(K) ~ 550).
     assert_close("x^T g, K = 300,000", &got, &want, 1e-5 * (k as f32 / 1000.0 + 1.0), 1e-4);
@@ -305,7 +296,7 @@ fn weight_gradient_past_the_real_loop_limit() {
 
 #[test]
 fn products_split_over_k_by_copies_and_transposed_rows() {
-    let _s = serial();
+    let _s = exclusive();
     // K past the lowered loop limit where A's or B's K ranges are not contiguous (copied
     // out per range), and A transposed with C past the lowered binding (row blocks of C
     // from copies of A's columns). 4 KiB bindings: a row of A or B (up to 900 values)
@@ -322,9 +313,9 @@ fn products_split_over_k_by_copies_and_transposed_rows() {
         let b = randn(k * n, 111 + m as u64);
         let bias = randn(n, 112);
         let f = || {
-            let at = t(&a, &if ta { [k, m] } else { [m, k] });
-            let bt = t(&b, &if tb { [n, k] } else { [k, n] });
-            matmul_planned(&at, &bt, Some(&t(&bias, &[n])), ta, tb, true, None)?.to_vec_f32()
+            let at = tensor(&a, &if ta { [k, m] } else { [m, k] });
+            let bt = tensor(&b, &if tb { [n, k] } else { [k, n] });
+            matmul_planned(&at, &bt, Some(&tensor(&bias, &[n])), ta, tb, true, None)?.to_vec_f32()
         };
         let what = format!("{m}x{k}x{n} ta={ta} tb={tb}");
         let (whole, split) = both(&what, limits, &f);
@@ -336,9 +327,9 @@ fn products_split_over_k_by_copies_and_transposed_rows() {
 
 #[test]
 fn work_that_cannot_be_cut_small_enough_is_an_error() {
-    let _s = serial();
+    let _s = exclusive();
     // Gathers split between clouds: one cloud of 300 points (3.6 KiB) passes a 1 KiB binding.
-    let x = t(&randn(2 * 300 * 3, 120), &[2, 300, 3]);
+    let x = tensor(&randn(2 * 300 * 3, 120), &[2, 300, 3]);
     let idx = Tensor::from_u32(&vec![0u32; 2 * 300], &[2, 300]).unwrap();
     match with_split_limits(TINY, || gather_points(&x, &idx)) {
         Err(EngineError::Shape { op, msg }) => {
@@ -351,7 +342,7 @@ fn work_that_cannot_be_cut_small_enough_is_an_error() {
 
 #[test]
 fn layer_gradients_split_match_finite_differences() {
-    let _s = serial();
+    let _s = exclusive();
     // Two fully connected layers, split everywhere: row blocks forward and for dx,
     // split-K for dW, chunked sums for db. (No ReLU: central differences would straddle
     // its kink somewhere among 2,400 pre-activations; its mask is checked bitwise above.)
@@ -389,7 +380,7 @@ fn layer_gradients_split_match_finite_differences() {
 
 #[test]
 fn paper_width_layer_gradients_match_cpu() {
-    let _s = serial();
+    let _s = exclusive();
     // The first shared-MLP layer of SA2 at the paper's widths: 131 (xyz + SA1's 128
     // features) -> 128 with bias and ReLU, on 4,096 grouped rows (64 balls of 64), whole
     // and split (row blocks forward and for dx, dW over K ranges, db in chunks).
@@ -429,7 +420,7 @@ fn paper_width_layer_gradients_match_cpu() {
         let wt = Tensor::param(&w, &[i, o])?;
         let bt = Tensor::param(&bias, &[o])?;
         let y = linear(&xt, &wt, &bt, true)?;
-        let loss = ops::sum_all(&ops::mul(&y, &t(&gy, &[r, o]))?)?;
+        let loss = ops::sum_all(&ops::mul(&y, &tensor(&gy, &[r, o]))?)?;
         let gs = grad(&loss, &[&xt, &wt, &bt], false)?;
         let mut out = vec![y.to_vec_f32()?];
         for g in gs {
@@ -481,7 +472,7 @@ fn paper_width_layer_gradients_match_cpu() {
 
 #[test]
 fn fused_layer_past_a_binding_runs_the_split_unfused_ops() {
-    let _s = serial();
+    let _s = exclusive();
     // 64 x 16 -> 16: x is 4 KiB, past TINY's 1 KiB binding, so the fused layer (one
     // dispatch whole) leaves the work to the unfused ops, which split. The split result
     // is bitwise that composition, and both paths match the f64 reference.
@@ -497,7 +488,7 @@ fn fused_layer_past_a_binding_runs_the_split_unfused_ops() {
     let run = |layer: &dyn Fn(&Tensor) -> Result<Tensor>| -> Result<Vec<f32>> {
         let xt = Tensor::param(&x, &[r, k])?;
         let y = layer(&xt)?;
-        let loss = ops::sum_all(&ops::mul(&y, &t(&gy, &[r, n]))?)?;
+        let loss = ops::sum_all(&ops::mul(&y, &tensor(&gy, &[r, n]))?)?;
         let mut v = y.to_vec_f32()?;
         for g in grad(&loss, &[&xt, &fc.w, &fc.b, &bn.gamma, &bn.beta], false)? {
             v.extend(g.to_vec_f32()?);
@@ -533,7 +524,7 @@ fn fused_layer_past_a_binding_runs_the_split_unfused_ops() {
 
 #[test]
 fn fused_chains_past_a_binding_run_their_split_compositions() {
-    let _s = serial();
+    let _s = exclusive();
     // [64, 8] operands (2 KiB, past TINY's binding): the L1 loss, the norm penalty and
     // the row interpolation run their compositions, split; bitwise those, and the f64
     // references.
@@ -542,17 +533,17 @@ fn fused_chains_past_a_binding_run_their_split_compositions() {
     let b = randn(r * c, 211);
     let alpha: Vec<f32> = randn(r, 212).iter().map(|v| v.abs().min(1.0)).collect();
     let fused = || -> Result<Vec<f32>> {
-        let (at, bt) = (t(&a, &[r, c]), t(&b, &[r, c]));
+        let (at, bt) = (tensor(&a, &[r, c]), tensor(&b, &[r, c]));
         let mut v = ops::l1_loss(&at, &bt)?.to_vec_f32()?;
         v.extend(ops::norm_penalty(&at)?.to_vec_f32()?);
-        v.extend(ops::lerp_rows(&at, &bt, &t(&alpha, &[r]))?.to_vec_f32()?);
+        v.extend(ops::lerp_rows(&at, &bt, &tensor(&alpha, &[r]))?.to_vec_f32()?);
         Ok(v)
     };
     let composed = || -> Result<Vec<f32>> {
-        let (at, bt) = (t(&a, &[r, c]), t(&b, &[r, c]));
+        let (at, bt) = (tensor(&a, &[r, c]), tensor(&b, &[r, c]));
         let mut v = chains::l1_loss_composed(&at, &bt)?.to_vec_f32()?;
         v.extend(chains::norm_penalty_composed(&at)?.to_vec_f32()?);
-        v.extend(chains::lerp_rows_composed(&at, &bt, &t(&alpha, &[r]))?.to_vec_f32()?);
+        v.extend(chains::lerp_rows_composed(&at, &bt, &tensor(&alpha, &[r]))?.to_vec_f32()?);
         Ok(v)
     };
     let (whole, split) = both("chains", TINY, &fused);
@@ -569,7 +560,7 @@ fn fused_chains_past_a_binding_run_their_split_compositions() {
 
 #[test]
 fn adam_arenas_past_a_binding_update_in_pieces() {
-    let _s = serial();
+    let _s = exclusive();
     // Parameters of 300 and 200 values: arenas of 576 (2.3 KiB, past TINY's binding). The
     // first has two gradient contributions (two slots whole; summed first when split).
     // Two steps: split is bitwise the one-dispatch update (elementwise, and the slots sum
@@ -584,7 +575,7 @@ fn adam_arenas_past_a_binding_update_in_pieces() {
             vec![Param { name: "a".into(), tensor: t1.clone() }, Param { name: "b".into(), tensor: t2.clone() }];
         let mut adam = Adam::new(params, cfg)?;
         for _ in 0..2 {
-            let dot = |x: &Tensor, c: &[f32]| ops::sum_all(&ops::mul(x, &t(c, &[c.len()]))?);
+            let dot = |x: &Tensor, c: &[f32]| ops::sum_all(&ops::mul(x, &tensor(c, &[c.len()]))?);
             let loss = ops::add(&ops::add(&dot(&t1, &c1)?, &dot(&t1, &c2)?)?, &dot(&t2, &c3)?)?;
             adam.minimise(&loss)?;
         }
@@ -621,14 +612,14 @@ fn adam_arenas_past_a_binding_update_in_pieces() {
 
 #[test]
 fn split_pieces_find_their_cached_bind_groups() {
-    let _s = serial();
+    let _s = exclusive();
     // The fused path caches bind groups by (pipeline, parameters, buffer ranges): a
     // repeated split op (8 pieces of one buffer) finds all of them, and pieces of one
     // buffer at different offsets are different groups (the results say so).
     let n = 2000;
     let x = randn(n, 230);
     let made = || gpu().unwrap().stats().bind_groups;
-    let f = || unary_raw(&t(&x, &[n]), Unary::Affine, 2.0, -1.0)?.to_vec_f32();
+    let f = || unary_raw(&tensor(&x, &[n]), Unary::Affine, 2.0, -1.0)?.to_vec_f32();
     // (first result, bind groups it made; repeated result, bind groups it made)
     let ((first, made_first), (again, made_again)) = with_split_limits(TINY, || -> Result<_> {
         let b0 = made();

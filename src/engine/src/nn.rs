@@ -162,6 +162,34 @@ pub enum BnMode {
     Running,
 }
 
+/// Mean and biased variance of each column of `x [rows, cols]`, in f64.
+pub fn batch_stats_cpu(x: &[f64], rows: usize, cols: usize) -> (Vec<f64>, Vec<f64>) {
+    let mean: Vec<f64> = (0..cols).map(|j| (0..rows).map(|i| x[i * cols + j]).sum::<f64>() / rows as f64).collect();
+    let var =
+        (0..cols).map(|j| (0..rows).map(|i| (x[i * cols + j] - mean[j]).powi(2)).sum::<f64>() / rows as f64).collect();
+    (mean, var)
+}
+
+/// CPU reference of [`BatchNorm::forward_train`] in f64: (y, batch mean, biased batch
+/// variance) of `x [rows, cols]`.
+pub fn batch_norm_cpu(
+    x: &[f64],
+    rows: usize,
+    cols: usize,
+    gamma: &[f64],
+    beta: &[f64],
+    eps: f64,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (mean, var) = batch_stats_cpu(x, rows, cols);
+    let y = (0..rows * cols)
+        .map(|e| {
+            let j = e % cols;
+            (x[e] - mean[j]) / (var[j] + eps).sqrt() * gamma[j] + beta[j]
+        })
+        .collect();
+    (y, mean, var)
+}
+
 /// Linear -> batch norm -> ReLU (-> dropout, (probability, seed), with batch statistics
 /// only): the hidden layer of heads, translators and critics. One fused dispatch
 /// (`ops::bn_layer`) where the layer fits it and the fused path is on (plus one for the

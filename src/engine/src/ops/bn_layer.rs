@@ -451,10 +451,7 @@ impl CpuLayer {
 
     /// Mean and biased variance of each column of z.
     fn batch_stats(&self, z: &[f64]) -> (Vec<f64>, Vec<f64>) {
-        let (r, n) = (self.rows, self.n);
-        let mean: Vec<f64> = (0..n).map(|j| (0..r).map(|i| z[i * n + j]).sum::<f64>() / r as f64).collect();
-        let var = (0..n).map(|j| (0..r).map(|i| (z[i * n + j] - mean[j]).powi(2)).sum::<f64>() / r as f64).collect();
-        (mean, var)
+        crate::nn::batch_stats_cpu(z, self.rows, self.n)
     }
 
     /// y = dropout(relu(gamma n + beta)), z = x W + b; `stored`: (mean, var) to normalise

@@ -9,6 +9,7 @@ use crate::error::{arg_err, shape_err, Result};
 use crate::kernel;
 use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
 use crate::ops::split::{for_each_piece, Cut, Operand};
+use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 
 const UNARY: Kernel = kernel!("elementwise.wgsl", "unary");
@@ -84,6 +85,33 @@ pub enum Bcast {
     Row = 1,
     Col = 2,
     Scalar = 3,
+}
+
+impl Binary {
+    /// The CPU reference of each op.
+    pub fn cpu<T: Real>(self, a: T, b: T) -> T {
+        match self {
+            Binary::Add => a + b,
+            Binary::Sub => a - b,
+            Binary::Mul => a * b,
+            Binary::Div => a / b,
+        }
+    }
+}
+
+/// CPU reference of [`binary_raw`]: `x [rows, cols]` op `y` broadcast as `bc`.
+pub fn binary_cpu<T: Real>(x: &[T], y: &[T], rows: usize, cols: usize, op: Binary, bc: Bcast) -> Vec<T> {
+    (0..rows * cols)
+        .map(|i| {
+            let j = match bc {
+                Bcast::Same => i,
+                Bcast::Row => i % cols,
+                Bcast::Col => i / cols,
+                Bcast::Scalar => 0,
+            };
+            op.cpu(x[i], y[j])
+        })
+        .collect()
 }
 
 fn params(n: usize, cols: usize, a: f32, b: f32) -> [u32; 6] {

@@ -28,6 +28,7 @@ use crate::ops::columns::concat_cols;
 use crate::ops::elementwise::sub;
 use crate::ops::reduce::expand_mid;
 use crate::ops::split::{for_each_piece, Cut, Operand};
+use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 use std::cell::OnceCell;
 use std::rc::Rc;
@@ -236,8 +237,8 @@ pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Ten
 }
 
 /// CPU reference of [`gather_points`] (`x [b, n, c]`, `idx [b, l]`): `[b, l, c]`.
-pub fn gather_points_cpu(x: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f32> {
-    let mut out = vec![0f32; b * l * c];
+pub fn gather_points_cpu<T: Real>(x: &[T], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<T> {
+    let mut out = vec![T::ZERO; b * l * c];
     for bb in 0..b {
         for e in 0..l {
             let s = idx[bb * l + e] as usize;
@@ -250,9 +251,9 @@ pub fn gather_points_cpu(x: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l
 }
 
 /// CPU reference of [`scatter_add`] (`g [b, l, c]`, `idx [b, l]`): `[b, n, c]`, each
-/// source summed in f32 in ascending entry order, as the GPU does (bitwise equal).
-pub fn scatter_add_cpu(g: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<f32> {
-    let mut out = vec![0f32; b * n * c];
+/// source summed in ascending entry order, as the GPU does (in f32: bitwise equal).
+pub fn scatter_add_cpu<T: Real>(g: &[T], idx: &[u32], b: usize, n: usize, c: usize, l: usize) -> Vec<T> {
+    let mut out = vec![T::ZERO; b * n * c];
     for bb in 0..b {
         for e in 0..l {
             let s = idx[bb * l + e] as usize;
@@ -268,19 +269,19 @@ pub fn scatter_add_cpu(g: &[f32], idx: &[u32], b: usize, n: usize, c: usize, l: 
 
 /// CPU reference of [`group`]: `[b * m * k, 3 + c]` (`c = 0` without features).
 #[allow(clippy::too_many_arguments)]
-pub fn group_cpu(
-    xyz: &[f32],
-    feats: Option<&[f32]>,
-    centroids: &[f32],
+pub fn group_cpu<T: Real>(
+    xyz: &[T],
+    feats: Option<&[T]>,
+    centroids: &[T],
     idx: &[u32],
     b: usize,
     n: usize,
     m: usize,
     k: usize,
     c: usize,
-) -> Vec<f32> {
+) -> Vec<T> {
     let w = 3 + c;
-    let mut out = vec![0f32; b * m * k * w];
+    let mut out = vec![T::ZERO; b * m * k * w];
     for bb in 0..b {
         for cm in 0..m {
             for j in 0..k {
@@ -288,7 +289,7 @@ pub fn group_cpu(
                 let s = idx[r] as usize;
                 let row = &mut out[r * w..(r + 1) * w];
                 for d in 0..3 {
-                    let v = if s < n { xyz[(bb * n + s) * 3 + d] } else { 0.0 };
+                    let v = if s < n { xyz[(bb * n + s) * 3 + d] } else { T::ZERO };
                     row[d] = v - centroids[(bb * m + cm) * 3 + d];
                 }
                 if let (Some(f), true) = (feats, s < n) {

@@ -53,3 +53,8 @@ pub fn mse_loss(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let d = sub(a, b)?;
     mean_all(&mul(&d, &d)?)
 }
+
+/// CPU reference of [`row_norm`] in f64: the Euclidean norm of each row of `x [rows, cols]`.
+pub fn row_norm_cpu(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    (0..rows).map(|i| x[i * cols..(i + 1) * cols].iter().map(|e| e * e).sum::<f64>().sqrt()).collect()
+}

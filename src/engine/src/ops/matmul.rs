@@ -12,6 +12,7 @@ use crate::ops::columns::copy_cols;
 use crate::ops::elementwise::{binary_raw, mul, unary_raw, Bcast, Binary, Unary};
 use crate::ops::reduce::sum_rows;
 use crate::ops::split::{for_each_piece, piece_rows, Cut, Operand};
+use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 
 const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
@@ -492,31 +493,33 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> 
     ))
 }
 
-/// CPU reference of op(a) op(b) (+bias, relu) in f64 accumulation.
+/// CPU reference of op(a) op(b) (+bias, relu) in f64 accumulation, rounded to `T` before
+/// the bias is added.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul_cpu(
-    a: &[f32],
-    b: &[f32],
-    bias: Option<&[f32]>,
+pub fn matmul_cpu<T: Real>(
+    a: &[T],
+    b: &[T],
+    bias: Option<&[T]>,
     m: usize,
     n: usize,
     k: usize,
     ta: bool,
     tb: bool,
     relu: bool,
-) -> Vec<f32> {
-    let mut c = vec![0f32; m * n];
+) -> Vec<T> {
+    let mut c = vec![T::ZERO; m * n];
     for i in 0..m {
         for j in 0..n {
             let mut s = 0f64;
             for kk in 0..k {
                 let av = if ta { a[kk * m + i] } else { a[i * k + kk] };
                 let bv = if tb { b[j * k + kk] } else { b[kk * n + j] };
-                s += av as f64 * bv as f64;
+                s += av.to_f64() * bv.to_f64();
             }
-            let mut v = s as f32 + bias.map_or(0.0, |bb| bb[j]);
-            if relu {
-                v = v.max(0.0);
+            let mut v = T::from_f64(s) + bias.map_or(T::ZERO, |bb| bb[j]);
+            // max(v, 0), NaN to 0 as f32::max does.
+            if relu && v.partial_cmp(&T::ZERO) != Some(std::cmp::Ordering::Greater) {
+                v = T::ZERO;
             }
             c[i * n + j] = v;
         }

@@ -7,6 +7,7 @@ use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::scale;
 use crate::ops::split::{for_each_piece, Cut, Operand};
+use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 
 const SUM_MID: Kernel = kernel!("reduce.wgsl", "sum_mid");
@@ -274,20 +275,14 @@ pub fn max_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<(Tensor, Tens
     Ok((gather_mid(x, &idx, a, k, i)?, idx))
 }
 
-/// CPU reference of the sum over the middle axis (f64 accumulation).
-pub fn sum_mid_cpu(x: &[f32], a: usize, k: usize, i: usize) -> Vec<f32> {
-    let mut out = vec![0f32; a * i];
-    for aa in 0..a {
-        for ii in 0..i {
-            out[aa * i + ii] = (0..k).map(|kk| x[(aa * k + kk) * i + ii] as f64).sum::<f64>() as f32;
-        }
-    }
-    out
+/// CPU reference of the sum over the middle axis of `[a, k, i]` (f64 accumulation).
+pub fn sum_mid_cpu<T: Real>(x: &[T], a: usize, k: usize, i: usize) -> Vec<T> {
+    (0..a * i).map(|s| T::from_f64((0..k).map(|kk| x[((s / i) * k + kk) * i + s % i].to_f64()).sum())).collect()
 }
 
 /// CPU reference of the max over the middle axis: (values, first argmax).
-pub fn max_mid_cpu(x: &[f32], a: usize, k: usize, i: usize) -> (Vec<f32>, Vec<u32>) {
-    let mut vals = vec![0f32; a * i];
+pub fn max_mid_cpu<T: Real>(x: &[T], a: usize, k: usize, i: usize) -> (Vec<T>, Vec<u32>) {
+    let mut vals = vec![T::ZERO; a * i];
     let mut args = vec![0u32; a * i];
     for aa in 0..a {
         for ii in 0..i {
@@ -305,4 +300,28 @@ pub fn max_mid_cpu(x: &[f32], a: usize, k: usize, i: usize) -> (Vec<f32>, Vec<u3
         }
     }
     (vals, args)
+}
+
+/// CPU reference of [`expand_mid`]: `[a, i]` repeated along a middle axis of `k`.
+pub fn expand_mid_cpu<T: Real>(x: &[T], a: usize, k: usize, i: usize) -> Vec<T> {
+    (0..a * k * i).map(|t| x[(t / (k * i)) * i + t % i]).collect()
+}
+
+/// CPU reference of [`gather_mid`]: `x [a, k, i]` at `idx [a, i]` along the middle axis.
+pub fn gather_mid_cpu<T: Real>(x: &[T], idx: &[u32], a: usize, k: usize, i: usize) -> Vec<T> {
+    (0..a * i).map(|s| x[((s / i) * k + idx[s] as usize) * i + s % i]).collect()
+}
+
+/// CPU reference of [`scatter_mid`]: `y [a, i]` placed at `idx` in zeros `[a, k, i]`.
+pub fn scatter_mid_cpu<T: Real>(y: &[T], idx: &[u32], a: usize, k: usize, i: usize) -> Vec<T> {
+    (0..a * k * i)
+        .map(|t| {
+            let (aa, kk, ii) = (t / (k * i), (t / i) % k, t % i);
+            if idx[aa * i + ii] as usize == kk {
+                y[aa * i + ii]
+            } else {
+                T::ZERO
+            }
+        })
+        .collect()
 }
