@@ -90,6 +90,38 @@ pub fn chamfer_cpu(a: &[f32], b: &[f32], bsz: usize, n: usize, m: usize) -> Vec<
     chamfer_with_grad_cpu(a, b, bsz, n, m, None).0
 }
 
+/// One direction of [`chamfer_with_grad_cpu`] for cloud `c`: the f64 sum over the `ns`
+/// points of `src` of the squared distance to their nearest `nn` among the `nd` of
+/// `dst`; with the upstream gradient `g`, its gradients added to `gs` and `gd`.
+#[allow(clippy::too_many_arguments)]
+fn chamfer_term_cpu(
+    src: &[f32],
+    dst: &[f32],
+    nn: &[u32],
+    c: usize,
+    ns: usize,
+    nd: usize,
+    g: Option<f32>,
+    gs: &mut [f32],
+    gd: &mut [f32],
+) -> f64 {
+    let mut s = 0f64;
+    for i in 0..ns {
+        let p = (c * ns + i) * 3;
+        let q = (c * nd + nn[c * ns + i] as usize) * 3;
+        s += sq_dist(&src[p..p + 3], &dst[q..q + 3]) as f64;
+        if let Some(g) = g {
+            let w = 2.0 * g / ns as f32;
+            for d in 0..3 {
+                let diff = src[p + d] - dst[q + d];
+                gs[p + d] += w * diff;
+                gd[q + d] -= w * diff;
+            }
+        }
+    }
+    s
+}
+
 /// CPU reference of the loss and, given the upstream gradient `g [bsz]`, its gradients
 /// with respect to `a [bsz, n, 3]` and `b [bsz, m, 3]` (empty when `g` is `None`).
 pub fn chamfer_with_grad_cpu(
@@ -106,34 +138,9 @@ pub fn chamfer_with_grad_cpu(
     let (mut ga, mut gb) =
         if g.is_some() { (vec![0f32; a.len()], vec![0f32; b.len()]) } else { (Vec::new(), Vec::new()) };
     for c in 0..bsz {
-        let mut s1 = 0f64;
-        for i in 0..n {
-            let p = (c * n + i) * 3;
-            let q = (c * m + ab[c * n + i] as usize) * 3;
-            s1 += sq_dist(&a[p..p + 3], &b[q..q + 3]) as f64;
-            if let Some(g) = g {
-                let w = 2.0 * g[c] / n as f32;
-                for d in 0..3 {
-                    let diff = a[p + d] - b[q + d];
-                    ga[p + d] += w * diff;
-                    gb[q + d] -= w * diff;
-                }
-            }
-        }
-        let mut s2 = 0f64;
-        for j in 0..m {
-            let q = (c * m + j) * 3;
-            let p = (c * n + ba[c * m + j] as usize) * 3;
-            s2 += sq_dist(&b[q..q + 3], &a[p..p + 3]) as f64;
-            if let Some(g) = g {
-                let w = 2.0 * g[c] / m as f32;
-                for d in 0..3 {
-                    let diff = b[q + d] - a[p + d];
-                    gb[q + d] += w * diff;
-                    ga[p + d] -= w * diff;
-                }
-            }
-        }
+        let gc = g.map(|g| g[c]);
+        let s1 = chamfer_term_cpu(a, b, &ab, c, n, m, gc, &mut ga, &mut gb);
+        let s2 = chamfer_term_cpu(b, a, &ba, c, m, n, gc, &mut gb, &mut ga);
         loss[c] = (s1 / n as f64 + s2 / m as f64) as f32;
     }
     (loss, ga, gb)
