@@ -5,10 +5,11 @@
 //! (`[cols]` over `[rows, cols]`), one column (`[rows]`), or a single value.
 
 use crate::device::{gpu, grid, Kernel};
-use crate::error::{shape_err, Result};
+use crate::error::{arg_err, shape_err, Result};
 use crate::kernel;
 use crate::ops::reduce::{sum_all, sum_cols, sum_rows};
 use crate::ops::split::{for_each_piece, Cut, Operand};
+use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 
 const UNARY: Kernel = kernel!("elementwise.wgsl", "unary");
@@ -84,6 +85,33 @@ pub enum Bcast {
     Row = 1,
     Col = 2,
     Scalar = 3,
+}
+
+impl Binary {
+    /// The CPU reference of each op.
+    pub fn cpu<T: Real>(self, a: T, b: T) -> T {
+        match self {
+            Binary::Add => a + b,
+            Binary::Sub => a - b,
+            Binary::Mul => a * b,
+            Binary::Div => a / b,
+        }
+    }
+}
+
+/// CPU reference of [`binary_raw`]: `x [rows, cols]` op `y` broadcast as `bc`.
+pub fn binary_cpu<T: Real>(x: &[T], y: &[T], rows: usize, cols: usize, op: Binary, bc: Bcast) -> Vec<T> {
+    (0..rows * cols)
+        .map(|i| {
+            let j = match bc {
+                Bcast::Same => i,
+                Bcast::Row => i % cols,
+                Bcast::Col => i / cols,
+                Bcast::Scalar => 0,
+            };
+            op.cpu(x[i], y[j])
+        })
+        .collect()
 }
 
 fn params(n: usize, cols: usize, a: f32, b: f32) -> [u32; 6] {
@@ -357,7 +385,7 @@ pub fn dropout_keep_cpu(seed: u32, i: u32, p: f32) -> bool {
 /// Inverted dropout with a mask that is a pure function of (seed, element index).
 pub fn dropout(x: &Tensor, p: f32, seed: u32) -> Result<Tensor> {
     if !(0.0..1.0).contains(&p) {
-        return shape_err("dropout", format!("probability {p} not in [0, 1)"));
+        return arg_err("dropout", format!("probability {p} not in [0, 1)"));
     }
     let out = dropout_raw(x, p, seed)?;
     Ok(out.record("dropout", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(dropout(g, p, seed)?)]))))
