@@ -21,6 +21,21 @@ fn one_line(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
+/// The three finite coordinates that follow a vertex keyword (OBJ `v`, ASCII STL
+/// `vertex`); tokens after the third (OBJ's optional `w`) are ignored.
+fn vertex_coords<'a>(toks: &mut impl Iterator<Item = &'a str>, name: &str, lineno: usize) -> Result<[f32; 3]> {
+    let mut p = [0f32; 3];
+    for (k, slot) in p.iter_mut().enumerate() {
+        let t = toks.next().ok_or_else(|| ferr(name, format!("line {lineno}: vertex has {k} coordinates, want 3")))?;
+        let v: f32 = t.parse().map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
+        if !v.is_finite() {
+            return Err(ferr(name, format!("line {lineno}: non-finite vertex coordinate '{t}'")));
+        }
+        *slot = v;
+    }
+    Ok(p)
+}
+
 /// Reads a mesh, by extension: `.obj`, `.stl` (binary or ASCII), `.ply` (with faces).
 pub fn read_mesh(path: &Path) -> Result<Mesh> {
     let meta = fs::metadata(path).map_err(|e| ferr(path.display(), one_line(&e.to_string())))?;
@@ -87,20 +102,7 @@ pub fn parse_obj<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh> {
         };
         let mut toks = line.split_whitespace();
         match toks.next() {
-            Some("v") => {
-                let mut p = [0f32; 3];
-                for (k, slot) in p.iter_mut().enumerate() {
-                    let t = toks
-                        .next()
-                        .ok_or_else(|| ferr(name, format!("line {lineno}: vertex has {k} coordinates, want 3")))?;
-                    let v: f32 = t.parse().map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
-                    if !v.is_finite() {
-                        return Err(ferr(name, format!("line {lineno}: non-finite vertex coordinate '{t}'")));
-                    }
-                    *slot = v;
-                }
-                mesh.vertices.push(p);
-            }
+            Some("v") => mesh.vertices.push(vertex_coords(&mut toks, name, lineno)?),
             Some("f") | Some("fo") => {
                 corners.clear();
                 let nv = mesh.vertices.len() as i64;
@@ -200,18 +202,7 @@ fn parse_stl_ascii(bytes: &[u8], name: &str) -> Result<Mesh> {
                 if loop_start.is_none() {
                     return Err(ferr(name, format!("line {lineno}: 'vertex' outside 'outer loop'")));
                 }
-                let mut p = [0f32; 3];
-                for (k, slot) in p.iter_mut().enumerate() {
-                    let t = toks
-                        .next()
-                        .ok_or_else(|| ferr(name, format!("line {lineno}: vertex has {k} coordinates, want 3")))?;
-                    let v: f32 = t.parse().map_err(|_| ferr(name, format!("line {lineno}: '{t}' is not a number")))?;
-                    if !v.is_finite() {
-                        return Err(ferr(name, format!("line {lineno}: non-finite coordinate '{t}'")));
-                    }
-                    *slot = v;
-                }
-                mesh.vertices.push(p);
+                mesh.vertices.push(vertex_coords(&mut toks, name, lineno)?);
             }
             Some("endloop") => {
                 let s = loop_start
