@@ -298,6 +298,18 @@ struct Product {
     bias: bool,
 }
 
+impl Product {
+    /// The override constants both kernels (matmul.wgsl, matmul_sg.wgsl) take for the
+    /// product's options, followed by each kernel's own tuning constants `extra`.
+    fn constants(&self, extra: &[(&'static str, f64)]) -> Vec<(&'static str, f64)> {
+        let flag = |b: bool| b as u32 as f64;
+        let mut c =
+            vec![("TA", flag(self.ta)), ("TB", flag(self.tb)), ("BIAS", flag(self.bias)), ("RELU", flag(self.relu))];
+        c.extend_from_slice(extra);
+        c
+    }
+}
+
 /// The binding slots of each operand, per kernel (matmul.wgsl also reads vec4 views).
 struct Slots {
     a: &'static [u32],
@@ -389,7 +401,7 @@ fn row_grid(blocks: u64) -> (u32, u32) {
 }
 
 fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32, uniform_b: bool) -> Result<()> {
-    let Product { m, n, k, ta, tb, relu, bias } = p;
+    let Product { m, n, k, .. } = p;
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
     let b = binds.iter().find(|(s, _)| *s == 6).map(|(_, b)| *b).expect("B is bound at 6");
     let copy = uniform_b.then_some((b, staging, (k * n * 4) as u64));
@@ -399,15 +411,7 @@ fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32
     all.push((8, Binding::whole(staging)));
     g.dispatch_after_copy(
         &MATMUL_SG,
-        &[
-            ("TA", ta as u32 as f64),
-            ("TB", tb as u32 as f64),
-            ("BIAS", bias as u32 as f64),
-            ("RELU", relu as u32 as f64),
-            ("TQ", tq as f64),
-            ("RB", (rows / 8) as f64),
-            ("UBO", uniform_b as u32 as f64),
-        ],
+        &p.constants(&[("TQ", tq as f64), ("RB", (rows / 8) as f64), ("UBO", uniform_b as u32 as f64)]),
         &[m as u32, n as u32, k as u32],
         &all,
         [gx, gy, gz],
@@ -416,7 +420,7 @@ fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32
 }
 
 fn dispatch_tiled(g: &Gpu, binds: &[(u32, Binding)], p: Product, t: Tile) -> Result<()> {
-    let Product { m, n, k, ta, tb, relu, bias } = p;
+    let Product { m, n, k, ta, tb, .. } = p;
     // vec4 views where the 4 values they read are consecutive and aligned.
     let va = if ta { m % 4 == 0 } else { k % 4 == 0 };
     let vb = if tb { k % 4 == 0 } else { n % 4 == 0 };
@@ -427,19 +431,15 @@ fn dispatch_tiled(g: &Gpu, binds: &[(u32, Binding)], p: Product, t: Tile) -> Res
     let (gy, gz) = row_grid(m.div_ceil(rows_per_group as usize) as u64);
     g.dispatch_bound(
         &MATMUL,
-        &[
-            ("TA", ta as u32 as f64),
-            ("TB", tb as u32 as f64),
+        &p.constants(&[
             ("VA", va as u32 as f64),
             ("VB", vb as u32 as f64),
             ("VC", vc as u32 as f64),
-            ("BIAS", bias as u32 as f64),
-            ("RELU", relu as u32 as f64),
             ("TM", t.tm as f64),
             ("TQ", t.tq as f64),
             ("WG", t.wg as f64),
             ("LANES_ON_ROWS", t.lanes_on_rows as u32 as f64),
-        ],
+        ]),
         &[m as u32, n as u32, k as u32],
         binds,
         [gx, gy, gz],
