@@ -77,13 +77,13 @@ fn sum_u32(v: &[u32]) -> u64 {
 
 /// `eps: rounds r / bids n` per phase of cloud `c`.
 fn phases(run: &GpuAuction, c: usize, n: usize) -> String {
-    let parts: Vec<String> = (0..run.phase_eps[c].len())
+    let parts: Vec<String> = (0..run.stats.phase_eps[c].len())
         .map(|k| {
             format!(
                 "{:.2e}: {}r/{:.1}n",
-                run.phase_eps[c][k],
-                run.phase_rounds[c][k],
-                run.phase_bids[c][k] as f64 / n as f64
+                run.stats.phase_eps[c][k],
+                run.stats.phase_rounds[c][k],
+                run.stats.phase_bids[c][k] as f64 / n as f64
             )
         })
         .collect();
@@ -135,10 +135,10 @@ pub fn run(quick: bool) -> Vec<Row> {
                 "{:.1}x faster than exact; gap {:.2e} (n*eps_final bound {:.1e}); {} rounds, {} completed on host, {} dispatches; phases {}; cpu auction ref {:.0} ms (gap {:.2e})",
                 exact_ms / ms,
                 gap,
-                n as f64 * *run.phase_eps[0].last().unwrap_or(&0.0) as f64 / opt,
-                run.rounds[0],
-                run.repaired[0],
-                run.dispatches,
+                n as f64 * *run.stats.phase_eps[0].last().unwrap_or(&0.0) as f64 / opt,
+                run.stats.rounds[0],
+                run.stats.repaired[0],
+                run.stats.dispatches,
                 phases(&run, 0, n),
                 cpu_auction_ms,
                 (cpu_auction.cost - opt) / opt
@@ -159,8 +159,8 @@ pub fn run(quick: bool) -> Vec<Row> {
                 let gap = (auction_cost(&a2, &b, &assign) - opt2) / opt2;
                 rows.push(Row::new(format!("emd jittered a, {name} B=1 n={n}"), ms, None).note(format!(
                     "gap {gap:.2e}; {} rounds, {} completed on host; phases {}",
-                    run.rounds[0],
-                    run.repaired[0],
+                    run.stats.rounds[0],
+                    run.stats.repaired[0],
                     phases(&run, 0, n)
                 )));
             }
@@ -192,10 +192,10 @@ pub fn run(quick: bool) -> Vec<Row> {
             "gap on {checked} clouds: mean {:.2e}, worst {:.2e}; rounds {}..{}, {} completed on host in all, {} dispatches; cloud 0 phases {}; peak device memory {:.2} MiB ({:.2} MiB above the {:.2} MiB live before); exact {:.0} ms per cloud (x32 = {:.0} ms)",
             mean,
             worst,
-            run.rounds.iter().min().unwrap(),
-            run.rounds.iter().max().unwrap(),
-            sum_u32(&run.repaired),
-            run.dispatches,
+            run.stats.rounds.iter().min().unwrap(),
+            run.stats.rounds.iter().max().unwrap(),
+            sum_u32(&run.stats.repaired),
+            run.stats.dispatches,
             phases(&run, 0, n),
             peak as f64 / (1 << 20) as f64,
             (peak - live_before.min(peak)) as f64 / (1 << 20) as f64,

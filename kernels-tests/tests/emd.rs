@@ -218,10 +218,10 @@ fn launch_shapes_and_budgets_give_the_same_result() {
             let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
             println!(
                 "{launch:?} max_rounds {}: {} dispatches (default launch {})",
-                params.max_rounds, got.dispatches, base.dispatches
+                params.max_rounds, got.stats.dispatches, base.stats.dispatches
             );
-            assert_eq!(got.rounds, base.rounds, "{launch:?}: rounds");
-            assert_eq!(got.repaired, base.repaired, "{launch:?}: leftovers");
+            assert_eq!(got.stats.rounds, base.stats.rounds, "{launch:?}: rounds");
+            assert_eq!(got.stats.repaired, base.stats.repaired, "{launch:?}: leftovers");
             assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
         }
     }
@@ -456,9 +456,12 @@ fn split_layout_gives_the_same_result() {
             Launch { split: Some(2), split_min: Some(1), budget: Some(small), ..Launch::default() },
         ] {
             let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
-            println!("{launch:?}: {} dispatches (one workgroup per cloud: {})", got.dispatches, base.dispatches);
-            assert_eq!(got.rounds, base.rounds, "{launch:?}: rounds");
-            assert_eq!(got.phase_bids, base.phase_bids, "{launch:?}: bids");
+            println!(
+                "{launch:?}: {} dispatches (one workgroup per cloud: {})",
+                got.stats.dispatches, base.stats.dispatches
+            );
+            assert_eq!(got.stats.rounds, base.stats.rounds, "{launch:?}: rounds");
+            assert_eq!(got.stats.phase_bids, base.stats.phase_bids, "{launch:?}: bids");
             assert_eq!(got.assign.to_vec_u32().unwrap(), want, "{launch:?}: assignment");
             assert_eq!(got.prices.to_vec_f32().unwrap(), prices, "{launch:?}: prices");
         }

@@ -28,6 +28,7 @@
 //! is always a bijection.
 
 use super::cpu::{eps_schedule, warm_schedule, AuctionParams};
+use super::EmdStats;
 use crate::device::{gpu, grid, Kernel};
 use crate::error::{arg_err, shape_err, EngineError, Result};
 use crate::kernel;
@@ -180,20 +181,9 @@ pub struct GpuAuction {
     pub assign: Tensor,
     /// f32 `[B, n]`: the final prices of the targets (a warm start for similar clouds).
     pub prices: Tensor,
-    /// Rounds run per cloud, over all phases.
-    pub rounds: Vec<u32>,
-    /// Points per cloud left unassigned by the final phase and completed on the host
-    /// (0 for every cloud whose final phase converged).
-    pub repaired: Vec<u32>,
-    /// Auction dispatches recorded (all clouds together).
-    pub dispatches: u32,
-    /// Per cloud, the eps of each phase in cloud units (the last one gives the bound
-    /// `n * eps` of a converged cloud).
-    pub phase_eps: Vec<Vec<f32>>,
-    /// Per cloud, the rounds of each phase.
-    pub phase_rounds: Vec<Vec<u32>>,
-    /// Per cloud, the bids (full scans of the targets) of each phase.
-    pub phase_bids: Vec<Vec<u32>>,
+    /// Rounds, host repairs, dispatches and per-phase counts, as [`super::emd_with_stats`]
+    /// reports them.
+    pub stats: EmdStats,
 }
 
 /// Checks the parameters [`eps_schedule`] would assert on, as an error.
@@ -272,12 +262,14 @@ pub fn auction_gpu_from(
         return Ok(GpuAuction {
             assign: Tensor::empty(&[batch, n], DType::U32, "emd_assign")?,
             prices: Tensor::zeros(&[batch, n])?,
-            rounds: vec![0; batch],
-            repaired: vec![0; batch],
-            dispatches: 0,
-            phase_eps: vec![Vec::new(); batch],
-            phase_rounds: vec![Vec::new(); batch],
-            phase_bids: vec![Vec::new(); batch],
+            stats: EmdStats {
+                rounds: vec![0; batch],
+                repaired: vec![0; batch],
+                dispatches: 0,
+                phase_eps: vec![Vec::new(); batch],
+                phase_rounds: vec![Vec::new(); batch],
+                phase_bids: vec![Vec::new(); batch],
+            },
         });
     }
     if (batch * n) as u64 >= u32::MAX as u64 / 4 {
@@ -385,16 +377,8 @@ pub fn auction_gpu_from(
     };
     let phase_eps: Vec<Vec<f32>> = per(0).iter().map(|v| v.iter().map(|&x| f32::from_bits(x)).collect()).collect();
     let (phase_rounds, phase_bids) = (per(1), per(2));
-    let done = |assign: Tensor| GpuAuction {
-        assign,
-        prices: prices.clone(),
-        rounds: rounds.clone(),
-        repaired: left.clone(),
-        dispatches,
-        phase_eps: phase_eps.clone(),
-        phase_rounds: phase_rounds.clone(),
-        phase_bids: phase_bids.clone(),
-    };
+    let stats = EmdStats { rounds, repaired: left.clone(), dispatches, phase_eps, phase_rounds, phase_bids };
+    let done = |assign: Tensor| GpuAuction { assign, prices: prices.clone(), stats: stats.clone() };
     if left.iter().all(|&l| l == 0) {
         return Ok(done(a2b));
     }

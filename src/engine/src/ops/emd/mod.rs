@@ -98,17 +98,7 @@ pub fn emd_warm(
     let (batch, n) = gpu::pair_dims(a, b)?;
     let run = crate::tensor::no_grad(|| gpu::auction_gpu_from(a, b, params, warm, &gpu::Launch::default()))?;
     let cost = matching_cost(a, b, &run.assign, batch, n)?;
-    Ok((
-        EmdOutput { cost, assign: run.assign, prices: run.prices },
-        EmdStats {
-            rounds: run.rounds,
-            repaired: run.repaired,
-            dispatches: run.dispatches,
-            phase_eps: run.phase_eps,
-            phase_rounds: run.phase_rounds,
-            phase_bids: run.phase_bids,
-        },
-    ))
+    Ok((EmdOutput { cost, assign: run.assign, prices: run.prices }, run.stats))
 }
 
 /// `sum_i ||a[c, i] - b[c, assign[c, i]]||` per cloud, `[B]`, differentiable in `a` and
