@@ -102,22 +102,17 @@ impl Tensor {
         let n: usize = shape.iter().product();
         let bytes = n as u64 * 4;
         let buf = gpu()?.alloc(bytes, name, false)?;
-        Ok(Tensor::wrap(shape.to_vec(), dtype, Rc::new(Storage { buf: Some(buf) }), None, false))
+        let id = NEXT_ID.fetch_add(1, Ordering::Relaxed);
+        let storage = Rc::new(Storage { buf: Some(buf) });
+        Ok(Tensor(Rc::new(Inner { id, shape: shape.to_vec(), dtype, storage, node: None, param: false, view: None })))
     }
 
-    fn wrap(shape: Vec<usize>, dtype: DType, storage: Rc<Storage>, node: Option<Node>, param: bool) -> Tensor {
-        Tensor::wrap_view(shape, dtype, storage, node, param, None)
-    }
-
-    fn wrap_view(
-        shape: Vec<usize>,
-        dtype: DType,
-        storage: Rc<Storage>,
-        node: Option<Node>,
-        param: bool,
-        view: Option<u64>,
-    ) -> Tensor {
-        Tensor(Rc::new(Inner { id: NEXT_ID.fetch_add(1, Ordering::Relaxed), shape, dtype, storage, node, param, view }))
+    /// A new tensor over `self`'s storage and dtype: `shape` from byte `view`, with its
+    /// own tape `node` and `param` flag (every tensor but a fresh buffer is made here).
+    fn derive(&self, shape: Vec<usize>, view: Option<u64>, node: Option<Node>, param: bool) -> Tensor {
+        let id = NEXT_ID.fetch_add(1, Ordering::Relaxed);
+        let (dtype, storage) = (self.0.dtype, self.0.storage.clone());
+        Tensor(Rc::new(Inner { id, shape, dtype, storage, node, param, view }))
     }
 
     /// `shape` over `self`'s buffer from element `offset`: a window into an arena (Adam's
@@ -131,14 +126,7 @@ impl Tensor {
                 msg: format!("{shape:?} at {offset} of {:?}", self.shape()),
             });
         }
-        Ok(Tensor::wrap_view(
-            shape.to_vec(),
-            self.0.dtype,
-            self.0.storage.clone(),
-            None,
-            false,
-            Some(offset as u64 * 4),
-        ))
+        Ok(self.derive(shape.to_vec(), Some(offset as u64 * 4), None, false))
     }
 
     pub fn zeros(shape: &[usize]) -> Result<Tensor> {
@@ -163,13 +151,12 @@ impl Tensor {
 
     /// A trainable leaf: gradients are computed for it.
     pub fn param(data: &[f32], shape: &[usize]) -> Result<Tensor> {
-        let t = Tensor::from_f32(data, shape)?;
-        Ok(Tensor::wrap(t.0.shape.clone(), DType::F32, t.0.storage.clone(), None, true))
+        Ok(Tensor::from_f32(data, shape)?.leaf())
     }
 
     /// A trainable leaf over the same data (the point at which a gradient is wanted).
     pub fn leaf(&self) -> Tensor {
-        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, true, self.0.view)
+        self.derive(self.0.shape.clone(), self.0.view, None, true)
     }
 
     /// Overwrites the contents in place (checkpoint loading, data batches).
@@ -238,7 +225,7 @@ impl Tensor {
 
     /// The same data, cut off from the tape.
     pub fn detach(&self) -> Tensor {
-        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), None, false, self.0.view)
+        self.derive(self.0.shape.clone(), self.0.view, None, false)
     }
 
     /// Wraps an op's freshly written output, recording the op when any input is tracked.
@@ -252,7 +239,7 @@ impl Tensor {
             return self;
         }
         let node = Node { op, inputs, backward };
-        Tensor::wrap_view(self.0.shape.clone(), self.0.dtype, self.0.storage.clone(), Some(node), false, self.0.view)
+        self.derive(self.0.shape.clone(), self.0.view, Some(node), false)
     }
 
     /// The same data viewed with another shape of equal size.
@@ -265,7 +252,7 @@ impl Tensor {
             });
         }
         let old = self.shape().to_vec();
-        let view = Tensor::wrap_view(shape.to_vec(), self.0.dtype, self.0.storage.clone(), None, false, self.0.view);
+        let view = self.derive(shape.to_vec(), self.0.view, None, false);
         Ok(view.record("reshape", vec![self.clone()], Box::new(move |_, g| Ok(vec![Some(g.reshape(&old)?)]))))
     }
 }
