@@ -9,11 +9,17 @@ use logan_engine::ops::loss::row_norm_cpu;
 use logan_engine::ops::matmul::matmul_cpu;
 use logan_engine::{grad, ops, Result, Tensor};
 
+/// The f64 CPU side of a check: dF/d inputs[x_index] written by hand, or only F (its
+/// gradient then by central differences, [`fd_scalar_grad`]).
+enum Cpu<'a> {
+    Grad(&'a dyn Fn(&[Vec<f64>]) -> Vec<f64>),
+    Forward(&'a dyn Fn(&[Vec<f64>]) -> f64),
+}
+
 /// For a scalar F(inputs): g = dF/d inputs[x_index] on the GPU with `create_graph`,
 /// then L = sum(g * v) for a random v and h = dL/d every input, checked against
-/// central differences of the f64 CPU gradient `cpu_grad` (dF/d inputs[x_index]).
-/// Also checks g itself against `cpu_grad`. Tolerance: abs `tol_abs` + rel `tol_rel`.
-#[allow(clippy::too_many_arguments)]
+/// central differences of the f64 CPU gradient (dF/d inputs[x_index], from `cpu`).
+/// Also checks g itself against the CPU gradient. Tolerance: abs [`ABS2`] + rel [`REL2`].
 fn check_second_order(
     what: &str,
     shapes: &[Vec<usize>],
@@ -21,10 +27,14 @@ fn check_second_order(
     x_index: usize,
     seed: u64,
     gpu_f: &dyn Fn(&[Tensor]) -> Result<Tensor>,
-    cpu_grad: &dyn Fn(&[Vec<f64>]) -> Vec<f64>,
-    tol_abs: f64,
-    tol_rel: f64,
+    cpu: Cpu,
 ) {
+    let cpu_grad = |x: &[Vec<f64>]| -> Vec<f64> {
+        match cpu {
+            Cpu::Grad(g) => g(x),
+            Cpu::Forward(f) => fd_scalar_grad(f, x, x_index),
+        }
+    };
     device();
     let params: Vec<Tensor> = inputs.iter().zip(shapes).map(|(d, s)| Tensor::param(d, s).unwrap()).collect();
     let f = gpu_f(&params).unwrap();
@@ -38,17 +48,11 @@ fn check_second_order(
 
     let in64: Vec<Vec<f64>> = inputs.iter().map(|d| d.iter().map(|&e| e as f64).collect()).collect();
     let g64 = cpu_grad(&in64);
-    assert_close_f64(&format!("{what}: first-order gradient"), &g.to_vec_f32().unwrap(), &g64, tol_abs, tol_rel);
+    assert_close_f64(&format!("{what}: first-order gradient"), &g.to_vec_f32().unwrap(), &g64, ABS2, REL2);
     let v64: Vec<f64> = v.iter().map(|&e| e as f64).collect();
     let num = fd_grad(&|x| cpu_grad(x), &in64, &v64, 1e-4);
     for (i, (hi, ni)) in h.iter().zip(&num).enumerate() {
-        assert_close_f64(
-            &format!("{what}: d/d input {i} of sum(grad * v)"),
-            &hi.to_vec_f32().unwrap(),
-            ni,
-            tol_abs,
-            tol_rel,
-        );
+        assert_close_f64(&format!("{what}: d/d input {i} of sum(grad * v)"), &hi.to_vec_f32().unwrap(), ni, ABS2, REL2);
     }
 }
 
@@ -57,6 +61,34 @@ fn check_second_order(
 /// by hand. Nested inside `fd_grad` (h = 1e-4) the total error stays below ~1e-6.
 fn fd_scalar_grad(f: &dyn Fn(&[Vec<f64>]) -> f64, x: &[Vec<f64>], x_index: usize) -> Vec<f64> {
     fd_grad(&|p| vec![f(p)], x, &[1.0], 1e-4).swap_remove(x_index)
+}
+
+/// z = x W with x [b, i] and W [i, o], the product most composites below start from
+/// (inputs 0 and 1).
+#[derive(Clone, Copy)]
+struct Xw {
+    b: usize,
+    i: usize,
+    o: usize,
+}
+
+impl Xw {
+    fn shapes(&self) -> Vec<Vec<usize>> {
+        vec![vec![self.b, self.i], vec![self.i, self.o]]
+    }
+
+    /// x from `seed`, W from `seed + 1`.
+    fn data(&self, seed: u64) -> Vec<Vec<f32>> {
+        vec![randn(self.b * self.i, seed), randn(self.i * self.o, seed + 1)]
+    }
+
+    fn gpu(p: &[Tensor]) -> Result<Tensor> {
+        ops::matmul(&p[0], &p[1], false, false)
+    }
+
+    fn cpu(&self, x: &[f64], w: &[f64]) -> Vec<f64> {
+        matmul_cpu(x, w, None, self.b, self.o, self.i, false, false, false)
+    }
 }
 
 // Second-order tolerance: abs 1e-4 + rel 1e-3 (two f32 backward passes).
@@ -68,93 +100,79 @@ fn second_order_sigmoid_square_matmul() {
     // F(x, W) = sum(sigmoid(x W)^2); dF/dx = (2 s^2 (1 - s)) W^T with s = sigmoid(x W),
     // written by hand in f64.
     let (b, i, o) = (3, 4, 2);
+    let xw = Xw { b, i, o };
     check_second_order(
         "sum(sigmoid(x W)^2)",
-        &[vec![b, i], vec![i, o]],
-        &[randn(b * i, 200), randn(i * o, 201)],
+        &xw.shapes(),
+        &xw.data(200),
         0,
         202,
-        &|p| ops::sum_all(&ops::square(&ops::sigmoid(&ops::matmul(&p[0], &p[1], false, false)?)?)?),
-        &|p| {
-            let z = matmul_cpu(&p[0], &p[1], None, b, o, i, false, false, false);
+        &|p| ops::sum_all(&ops::square(&ops::sigmoid(&Xw::gpu(p)?)?)?),
+        Cpu::Grad(&|p| {
+            let z = xw.cpu(&p[0], &p[1]);
             let dz: Vec<f64> = z.iter().map(|&v| 2.0 * sigmoid64(v) * sigmoid64(v) * (1.0 - sigmoid64(v))).collect();
             matmul_cpu(&dz, &p[1], None, b, i, o, false, true, false)
-        },
-        ABS2,
-        REL2,
+        }),
     );
-}
-
-/// Second order through a composite given only its f64 forward (gradient by FD).
-#[allow(clippy::too_many_arguments)]
-fn second_order_fd(
-    what: &str,
-    shapes: &[Vec<usize>],
-    inputs: &[Vec<f32>],
-    x_index: usize,
-    seed: u64,
-    gpu_f: &dyn Fn(&[Tensor]) -> Result<Tensor>,
-    cpu_f: &dyn Fn(&[Vec<f64>]) -> f64,
-) {
-    check_second_order(what, shapes, inputs, x_index, seed, gpu_f, &|p| fd_scalar_grad(cpu_f, p, x_index), ABS2, REL2);
 }
 
 #[test]
 fn second_order_sqrt_and_rsqrt() {
-    let (b, i, o) = (3, 4, 2);
+    let xw = Xw { b: 3, i: 4, o: 2 };
     // F = sum(sqrt((x W)^2 + 1)) + sum(rsqrt((x W)^2 + 0.5) * (x W)).
-    second_order_fd(
+    check_second_order(
         "sqrt / rsqrt",
-        &[vec![b, i], vec![i, o]],
-        &[randn(b * i, 210), randn(i * o, 211)],
+        &xw.shapes(),
+        &xw.data(210),
         0,
         212,
         &|p| {
-            let z = ops::matmul(&p[0], &p[1], false, false)?;
+            let z = Xw::gpu(p)?;
             let z2 = ops::square(&z)?;
             let a = ops::sum_all(&ops::sqrt(&ops::affine(&z2, 1.0, 1.0)?)?)?;
             let c = ops::sum_all(&ops::mul(&ops::rsqrt(&ops::affine(&z2, 1.0, 0.5)?)?, &z)?)?;
             ops::add(&a, &c)
         },
-        &|p| {
-            let z = matmul_cpu(&p[0], &p[1], None, b, o, i, false, false, false);
+        Cpu::Forward(&|p| {
+            let z = xw.cpu(&p[0], &p[1]);
             z.iter().map(|v| (v * v + 1.0).sqrt() + v / (v * v + 0.5).sqrt()).sum()
-        },
+        }),
     );
 }
 
 #[test]
 fn second_order_div_and_broadcasts() {
     let (b, i, o) = (3, 4, 2);
+    let xw = Xw { b, i, o };
     let row = away_from_zero(&randn(o, 222), 0.3);
     let col = away_from_zero(&randn(b, 223), 0.3);
     // F = sum(div(sigmoid(z), z^2 + 1)) + sum(mul_col(mul_row(z, row), col)^2)
     //     + sum(sub_row(z, row)^2 * sub_col(z, col)) with z = x W, row and col trained too.
-    second_order_fd(
+    check_second_order(
         "div / row / col broadcasts",
-        &[vec![b, i], vec![i, o], vec![o], vec![b]],
-        &[randn(b * i, 220), randn(i * o, 221), row, col],
+        &[xw.shapes(), vec![vec![o], vec![b]]].concat(),
+        &[xw.data(220), vec![row, col]].concat(),
         0,
         224,
         &|p| {
-            let z = ops::matmul(&p[0], &p[1], false, false)?;
+            let z = Xw::gpu(p)?;
             let a = ops::sum_all(&ops::div(&ops::sigmoid(&z)?, &ops::affine(&ops::square(&z)?, 1.0, 1.0)?)?)?;
             let c = ops::sum_all(&ops::square(&ops::mul_col(&ops::mul_row(&z, &p[2])?, &p[3])?)?)?;
             let d = ops::sum_all(&ops::mul(&ops::square(&ops::sub_row(&z, &p[2])?)?, &ops::sub_col(&z, &p[3])?)?)?;
             ops::add(&ops::add(&a, &c)?, &d)
         },
-        &|p| {
-            let z = matmul_cpu(&p[0], &p[1], None, b, o, i, false, false, false);
+        Cpu::Forward(&|p| {
+            let z = xw.cpu(&p[0], &p[1]);
             (0..b * o)
                 .map(|e| {
                     let (r, c) = (p[2][e % o], p[3][e / o]);
                     sigmoid64(z[e]) / (z[e] * z[e] + 1.0) + (z[e] * r * c).powi(2) + (z[e] - r).powi(2) * (z[e] - c)
                 })
                 .sum()
-        },
+        }),
     );
     // Second order in the broadcast operand itself: g = dF/d row.
-    second_order_fd(
+    check_second_order(
         "d/d row of div / broadcasts",
         &[vec![b, o], vec![o]],
         &[randn(b * o, 225), away_from_zero(&randn(o, 226), 0.3)],
@@ -166,10 +184,10 @@ fn second_order_div_and_broadcasts() {
             let c = ops::sum_all(&ops::div(&p[0], &ops::affine(&ops::square(&s)?, 1.0, 1.0)?)?)?;
             ops::add(&a, &c)
         },
-        &|p| {
+        Cpu::Forward(&|p| {
             let s: f64 = p[1].iter().sum();
             (0..b * o).map(|e| (p[0][e] * p[1][e % o]).powi(2) + p[0][e] / (s * s + 1.0)).sum()
-        },
+        }),
     );
 }
 
@@ -188,7 +206,7 @@ fn second_order_linear_relu_batch_norm() {
     // The ReLU's inputs away from 0 at this seed (checked).
     let p64: Vec<Vec<f64>> =
         [&x, &w, &bias, &gamma, &beta].iter().map(|d| d.iter().map(|&v| v as f64).collect()).collect();
-    let z = matmul_cpu(&p64[0], &p64[1], None, b, o, i, false, false, false);
+    let z = Xw { b, i, o }.cpu(&p64[0], &p64[1]);
     let margin = (0..b * o).map(|e| (z[e] + p64[2][e % o]).abs()).fold(f64::INFINITY, f64::min);
     assert!(margin > 1e-2, "pre-activation within {margin} of 0: pick another seed");
     let bn_gpu = |p: &[Tensor], z: &Tensor| -> Result<Tensor> {
@@ -198,27 +216,27 @@ fn second_order_linear_relu_batch_norm() {
         bn.forward(z, true)
     };
     // F = sum(sigmoid(BN(relu(x W + b)))^2).
-    second_order_fd(
+    check_second_order(
         "BN(linear relu)",
         &[vec![b, i], vec![i, o], vec![o], vec![o], vec![o]],
         &[x, w, bias, gamma, beta],
         0,
         235,
         &|p| ops::sum_all(&ops::square(&ops::sigmoid(&bn_gpu(p, &ops::linear(&p[0], &p[1], &p[2], true)?)?)?)?),
-        &|p| forward64(p, true).iter().map(|&v| sigmoid64(v).powi(2)).sum(),
+        Cpu::Forward(&|p| forward64(p, true).iter().map(|&v| sigmoid64(v).powi(2)).sum()),
     );
 }
 
 #[test]
 fn second_order_linear_ops_and_reductions() {
     let (b, i, o) = (3, 4, 3);
+    let xw = Xw { b, i, o };
     // Distinct values for the max (the argmax must not change within the FD steps).
-    let x = randn(b * i, 240);
-    let w = randn(i * o, 241);
+    let xw_data = xw.data(240);
     // F = sum(concat(slice(z,0,1), pad(slice(z,1,2),1,4))^2 * 0.5)
     //   + sum(sum_mid(expand_mid(sigmoid(z)))^2) + sum(max_mid(z)^2) + sum(reshape(z)^3-ish)
     let f_gpu = |p: &[Tensor]| -> Result<Tensor> {
-        let z = ops::matmul(&p[0], &p[1], false, false)?;
+        let z = Xw::gpu(p)?;
         let cat = ops::concat_cols(&[&ops::slice_cols(&z, 0, 1)?, &ops::pad_cols(&ops::slice_cols(&z, 1, 2)?, 1, 4)?])?;
         let a = ops::scale(&ops::sum_all(&ops::square(&cat)?)?, 0.5)?;
         let e = ops::sum_mid(&ops::expand_mid(&ops::sigmoid(&z)?, b, 2, o)?, b, 2, o)?;
@@ -230,7 +248,7 @@ fn second_order_linear_ops_and_reductions() {
         ops::add(&ops::add(&a, &c)?, &ops::add(&d, &q)?)
     };
     let f_cpu = move |p: &[Vec<f64>]| -> f64 {
-        let z = matmul_cpu(&p[0], &p[1], None, b, o, i, false, false, false);
+        let z = xw.cpu(&p[0], &p[1]);
         let a = 0.5 * z.iter().map(|v| v * v).sum::<f64>();
         let c: f64 = z.iter().map(|&v| (2.0 * sigmoid64(v)).powi(2)).sum();
         let d: f64 =
@@ -239,52 +257,52 @@ fn second_order_linear_ops_and_reductions() {
         a + c + d + q
     };
     // Row maxima must be unique by a margin.
-    let z = matmul_cpu(&to64(&x), &to64(&w), None, b, o, i, false, false, false);
+    let z = xw.cpu(&to64(&xw_data[0]), &to64(&xw_data[1]));
     for r in 0..b {
         let mut row = z[r * o..(r + 1) * o].to_vec();
         row.sort_by(|a, b| b.partial_cmp(a).unwrap());
         assert!(row[0] - row[1] > 1e-2, "row {r}: maxima too close: {row:?}");
     }
-    second_order_fd(
+    check_second_order(
         "slice/pad/concat/expand/sum/max/reshape",
-        &[vec![b, i], vec![i, o]],
-        &[x.clone(), w.clone()],
+        &xw.shapes(),
+        &xw_data,
         0,
         242,
         &f_gpu,
-        &f_cpu,
+        Cpu::Forward(&f_cpu),
     );
-    second_order_fd("... d/dW", &[vec![b, i], vec![i, o]], &[x, w], 1, 243, &f_gpu, &f_cpu);
+    check_second_order("... d/dW", &xw.shapes(), &xw_data, 1, 243, &f_gpu, Cpu::Forward(&f_cpu));
 }
 
 #[test]
 fn second_order_row_norm_l1_dropout() {
     let (b, i, o) = (3, 4, 3);
-    let x = randn(b * i, 250);
-    let w = randn(i * o, 251);
+    let xw = Xw { b, i, o };
+    let xw_data = xw.data(250);
     let target = randn(b * o, 252);
     let tt = Tensor::from_f32(&target, &[b, o]).unwrap();
     let (p_drop, seed) = (0.3f32, 9u32);
     // |x W - target| away from 0 (checked).
-    let z = matmul_cpu(&to64(&x), &to64(&w), None, b, o, i, false, false, false);
+    let z = xw.cpu(&to64(&xw_data[0]), &to64(&xw_data[1]));
     let margin = z.iter().zip(&target).map(|(a, t)| (a - *t as f64).abs()).fold(f64::INFINITY, f64::min);
     assert!(margin > 1e-2, "l1 residual within {margin} of 0");
     // F = sum(row_norm(z)) + l1(z, t) * sum(W^2) + sum(dropout(z)^2)
-    second_order_fd(
+    check_second_order(
         "row_norm / l1 / dropout",
-        &[vec![b, i], vec![i, o]],
-        &[x, w],
+        &xw.shapes(),
+        &xw_data,
         0,
         253,
         &|p| {
-            let z = ops::matmul(&p[0], &p[1], false, false)?;
+            let z = Xw::gpu(p)?;
             let a = ops::sum_all(&ops::row_norm(&z)?)?;
             let c = ops::mul(&ops::l1_loss(&z, &tt)?, &ops::sum_all(&ops::square(&p[1])?)?)?;
             let d = ops::sum_all(&ops::square(&ops::dropout(&z, p_drop, seed)?)?)?;
             ops::add(&ops::add(&a, &c)?, &d)
         },
-        &|p| {
-            let z = matmul_cpu(&p[0], &p[1], None, b, o, i, false, false, false);
+        Cpu::Forward(&|p| {
+            let z = xw.cpu(&p[0], &p[1]);
             let a: f64 = row_norm_cpu(&z, b, o).iter().sum();
             let l1 = z.iter().zip(&target).map(|(a, t)| (a - *t as f64).abs()).sum::<f64>() / (b * o) as f64;
             let w2: f64 = p[1].iter().map(|v| v * v).sum();
@@ -300,6 +318,6 @@ fn second_order_row_norm_l1_dropout() {
                     })
                     .sum();
             a + l1 * w2 + d
-        },
+        }),
     );
 }
