@@ -200,6 +200,26 @@ fn run(args: &[&std::ffi::OsStr]) -> Outcome {
     Outcome { rc: out.status.code(), stderr: String::from_utf8_lossy(&out.stderr).into_owned() }
 }
 
+/// `sample` of 32 points from `mesh` into `out`: the same command line for the positive
+/// control and for each bad input.
+fn sample_args(mesh: &Path, out: &Path) -> Vec<OsString> {
+    vec!["sample".into(), mesh.into(), "--points".into(), "32".into(), "--out".into(), out.into()]
+}
+
+/// `translate` of one shape to `bar` with `run`'s translator, into `out`.
+fn translate_args(run: &Path, shape: &Path, out: &Path) -> Vec<OsString> {
+    vec![
+        "translate".into(),
+        "--run".into(),
+        run.into(),
+        "--to".into(),
+        "bar".into(),
+        shape.into(),
+        "--out".into(),
+        out.into(),
+    ]
+}
+
 #[test]
 fn every_command_refuses_every_bad_input() {
     let tmp = std::env::temp_dir().join(format!("logan-rel-inputs-{}", std::process::id()));
@@ -240,23 +260,10 @@ fn every_command_refuses_every_bad_input() {
     let controls: Vec<(&str, Vec<OsString>, Option<PathBuf>)> = vec![
         ("emd", vec!["emd".into(), o(&good), o(&good2)], None),
         ("chamfer", vec!["chamfer".into(), o(&good), o(&good2)], None),
-        (
-            "sample",
-            vec!["sample".into(), o(&mesh), "--points".into(), "32".into(), "--out".into(), o(&tmp.join("s.ply"))],
-            Some(tmp.join("s.ply")),
-        ),
+        ("sample", sample_args(&mesh, &tmp.join("s.ply")), Some(tmp.join("s.ply"))),
         (
             "translate",
-            vec![
-                "translate".into(),
-                "--run".into(),
-                o(&run_dir),
-                "--to".into(),
-                "bar".into(),
-                o(&good),
-                "--out".into(),
-                o(&tmp.join("tr_good")),
-            ],
+            translate_args(&run_dir, &good, &tmp.join("tr_good")),
             Some(tmp.join("tr_good").join("s000.ply")),
         ),
     ];
@@ -337,25 +344,8 @@ fn every_command_refuses_every_bad_input() {
         commands.push(("emd", vec!["emd".into(), o(&bad), o(&good)], None));
         commands.push(("emd (second argument)", vec!["emd".into(), o(&good), o(&bad)], None));
         commands.push(("chamfer", vec!["chamfer".into(), o(&bad), o(&good)], None));
-        commands.push((
-            "sample",
-            vec!["sample".into(), o(&bad), "--points".into(), "32".into(), "--out".into(), o(&out_file)],
-            Some(out_file.clone()),
-        ));
-        commands.push((
-            "translate",
-            vec![
-                "translate".into(),
-                "--run".into(),
-                o(&run_dir),
-                "--to".into(),
-                "bar".into(),
-                o(&bad),
-                "--out".into(),
-                o(&out_dir),
-            ],
-            Some(out_dir.clone()),
-        ));
+        commands.push(("sample", sample_args(&bad, &out_file), Some(out_file.clone())));
+        commands.push(("translate", translate_args(&run_dir, &bad, &out_dir), Some(out_dir.clone())));
         for (what, args, absent) in &commands {
             let before = snapshot(&run_dir);
             let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
