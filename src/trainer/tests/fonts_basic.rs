@@ -194,7 +194,8 @@ fn content_pair_layout_and_ground_truth() {
     assert_eq!(faces.len(), 1);
     let kind = PairKind::Content('G', 'R');
     // Everything in test (fraction 0.99 of one face rounds to one).
-    let rep = build_pair(&faces, &kind, &d, 64, 0.99, 3).unwrap();
+    let rep =
+        build_pair(&faces, &kind, &PairOptions { out_root: &d, points: 64, test_fraction: 0.99, seed: 3 }).unwrap();
     let pair = d.join("G-R");
     assert_eq!(rep.pair_dir, pair);
     for sub in ["G_train", "G_test", "R_train", "R_test", "gt_G_test", "gt_R_test"] {
@@ -221,7 +222,8 @@ fn content_pair_layout_and_ground_truth() {
         assert!(ink[r.min(255) * 256 + c.min(255)], "point {q:?} off the glyph image");
     }
     // Deterministic and rebuildable in place; all in train with fraction 0.
-    let rep2 = build_pair(&faces, &kind, &d, 64, 0.0, 3).unwrap();
+    let rep2 =
+        build_pair(&faces, &kind, &PairOptions { out_root: &d, points: 64, test_fraction: 0.0, seed: 3 }).unwrap();
     assert_eq!(read_points(&pair.join("G_train/DejaVuSans.ply")), g, "same seed, same samples");
     assert!(!pair.join("G_test/DejaVuSans.ply").exists(), "old build replaced");
     assert!(rep2.counts.contains(&("G_train".to_string(), 1)));
@@ -236,7 +238,12 @@ fn style_pair_needs_both_sides() {
     let p = need_font!();
     let (faces, _) = scan_faces_with(&[p], &ScanOptions { progress: false, ..ScanOptions::default() });
     let d = tmp_dir("style");
-    let e = build_pair(&faces, &PairKind::RegularItalic(vec!['A']), &d, 16, 0.2, 0).unwrap_err();
+    let e = build_pair(
+        &faces,
+        &PairKind::RegularItalic(vec!['A']),
+        &PairOptions { out_root: &d, points: 16, test_fraction: 0.2, seed: 0 },
+    )
+    .unwrap_err();
     assert!(e.to_string().contains("Regular-Italic"), "{e}");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -2,7 +2,7 @@
 
 use super::{
     build_pair_sides, classify, fetch_debian_fonts, info, read_package_list, scan_faces_with, select_faces, PairKind,
-    Report, ScanOptions,
+    PairOptions, Report, ScanOptions,
 };
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -89,7 +89,9 @@ pub fn run_fonts_command(args: &FontsArgs) -> Result<Report> {
             info(format!("selected {} of {na} / {} of {nb} faces", a.len(), b.len()));
         }
     }
-    let rep = build_pair_sides(&a, &b, &kind, &args.out, args.points, args.test_fraction, args.seed)?;
+    let opts =
+        PairOptions { out_root: &args.out, points: args.points, test_fraction: args.test_fraction, seed: args.seed };
+    let rep = build_pair_sides(&a, &b, &kind, &opts)?;
     info(format!("built {rep} (total {:.0} s)", t0.elapsed().as_secs_f64()));
     Ok(rep)
 }

@@ -226,16 +226,22 @@ fn quantile(v: &[f32], q: f32) -> f32 {
 /// Train and test never share a split group (family or look-alike set); the split and every
 /// sample are deterministic from `seed`. The pair folder is built beside its final place and
 /// then swapped in, so a failed build leaves the old one.
-pub fn build_pair(
-    faces: &[Face],
-    kind: &PairKind,
-    out_root: &Path,
-    points: usize,
-    test_fraction: f32,
-    seed: u64,
-) -> Result<Report> {
+pub fn build_pair(faces: &[Face], kind: &PairKind, opts: &PairOptions) -> Result<Report> {
     let (a, b) = classify(faces, kind);
-    build_pair_sides(&a, &b, kind, out_root, points, test_fraction, seed)
+    build_pair_sides(&a, &b, kind, opts)
+}
+
+/// Where and how [`build_pair`] and [`build_pair_sides`] write a pair.
+#[derive(Debug, Clone, Copy)]
+pub struct PairOptions<'a> {
+    /// The pair folder `<A>-<B>` is made in here.
+    pub out_root: &'a Path,
+    /// Points per shape.
+    pub points: usize,
+    /// About this share of the faces goes to test (whole split groups at a time).
+    pub test_fraction: f32,
+    /// Seeds the split and every sample.
+    pub seed: u64,
 }
 
 /// The two sides of a pair: for content pairs every face on both; for style pairs the
@@ -286,15 +292,8 @@ pub fn classify(faces: &[Face], kind: &PairKind) -> (Vec<Face>, Vec<Face>) {
 /// [`build_pair`] with the sides already chosen (e.g. by [`classify`], then
 /// [`select_faces`] on each side). For content pairs the faces of `side_a` are used for
 /// both letters and `side_b` is ignored.
-pub fn build_pair_sides(
-    side_a: &[Face],
-    side_b: &[Face],
-    kind: &PairKind,
-    out_root: &Path,
-    points: usize,
-    test_fraction: f32,
-    seed: u64,
-) -> Result<Report> {
+pub fn build_pair_sides(side_a: &[Face], side_b: &[Face], kind: &PairKind, opts: &PairOptions) -> Result<Report> {
+    let PairOptions { out_root, points, test_fraction, seed } = *opts;
     let t0 = Instant::now();
     if points == 0 {
         return Err(Error::new("build_pair: points must be at least 1"));
