@@ -70,6 +70,12 @@ fn workgroup_argmax(tid: u32, key: vec2<u32>) -> u32 {
     return ~best.y;
 }
 
+// Point i of `xyz` (the cloud's base included).
+fn point(i: u32) -> vec3<f32> {
+    let q = i * 3u;
+    return vec3<f32>(xyz[q], xyz[q + 1u], xyz[q + 2u]);
+}
+
 // The sample before step s0 (0 when starting).
 fn last_sample(b: u32) -> u32 {
     if p.s0 == 0u { return 0u; }
@@ -91,23 +97,20 @@ fn fps(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid:
         // Points past N keep distance 0 and (with !j below every real point's) never win.
         pd[t] = 0.0;
         if j < p.n {
-            let q = (base + j) * 3u;
-            px[t] = xyz[q];
-            py[t] = xyz[q + 1u];
-            pz[t] = xyz[q + 2u];
+            let v = point(base + j);
+            px[t] = v.x;
+            py[t] = v.y;
+            pz[t] = v.z;
             pd[t] = select(scratch[base + j], bitcast<f32>(FAR), p.s0 == 0u);
         }
     }
     if p.s0 == 0u && tid == 0u { out_idx[b * p.m] = 0u; }
     var last = last_sample(b);
     for (var s = max(p.s0, 1u); s < p.s1; s++) {
-        let q = (base + last) * 3u;
-        let cx = xyz[q];
-        let cy = xyz[q + 1u];
-        let cz = xyz[q + 2u];
+        let c = point(base + last);
         var key = vec2<u32>(0u, 0u);
         for (var t = 0u; t < PT; t++) {
-            let d = sqdist(px[t], py[t], pz[t], cx, cy, cz);
+            let d = sqdist(px[t], py[t], pz[t], c.x, c.y, c.z);
             if d < pd[t] { pd[t] = d; }
             let k = vec2<u32>(bitcast<u32>(pd[t]), ~(tid + t * WG));
             if better(k, key) { key = k; }
@@ -137,14 +140,11 @@ fn fps_global(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     var last = last_sample(b);
     for (var s = max(p.s0, 1u); s < p.s1; s++) {
-        let q = (base + last) * 3u;
-        let cx = xyz[q];
-        let cy = xyz[q + 1u];
-        let cz = xyz[q + 2u];
+        let c = point(base + last);
         var key = vec2<u32>(0u, 0u);
         for (var j = tid; j < p.n; j += WG) {
-            let r = (base + j) * 3u;
-            let d = sqdist(xyz[r], xyz[r + 1u], xyz[r + 2u], cx, cy, cz);
+            let r = point(base + j);
+            let d = sqdist(r.x, r.y, r.z, c.x, c.y, c.z);
             var md = scratch[base + j];
             if d < md {
                 md = d;
