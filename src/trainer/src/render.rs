@@ -227,20 +227,10 @@ impl Image {
                 self.rgb.len()
             )));
         }
-        let mut bytes = Vec::new();
-        {
-            let png_err = |e: png::EncodingError| Error::new(format!("{}: {e}", path.display()));
-            let mut enc = png::Encoder::new(&mut bytes, self.w, self.h);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc.write_header().map_err(png_err)?;
-            writer.write_image_data(&self.rgb).map_err(png_err)?;
-            writer.finish().map_err(png_err)?;
-        }
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             fs::create_dir_all(dir).ctx(format!("{}: cannot create folder", path.display()))?;
         }
-        crate::io::write_atomic(path, &bytes)
+        crate::io::write_png(path, self.w, self.h, png::ColorType::Rgb, &self.rgb)
     }
 }
 

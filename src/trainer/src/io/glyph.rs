@@ -22,17 +22,8 @@ pub fn write_mask_png(path: &Path, ink: &[bool], size: usize) -> Result<()> {
             ink.len()
         )));
     }
-    let mut bytes = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut bytes, size as u32, size as u32);
-        enc.set_color(png::ColorType::Grayscale);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut w = enc.write_header().map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
-        let px: Vec<u8> = ink.iter().map(|&b| if b { 0 } else { 255 }).collect();
-        w.write_image_data(&px).map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
-        w.finish().map_err(|e| Error::new(format!("{}: {e}", path.display())))?;
-    }
-    crate::io::write_atomic(path, &bytes)
+    let px: Vec<u8> = ink.iter().map(|&b| if b { 0 } else { 255 }).collect();
+    crate::io::write_png(path, size as u32, size as u32, png::ColorType::Grayscale, &px)
 }
 
 /// Reads a glyph PNG as a mask: a pixel is ink when darker than mid-grey (any colour type

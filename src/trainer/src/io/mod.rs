@@ -24,6 +24,22 @@ fn temp_path(path: &Path) -> Result<PathBuf> {
     })
 }
 
+/// Encodes an 8-bit PNG (`data` row-major, top row first, in `color`'s layout) and writes
+/// it with [`write_atomic`]: the one PNG writer of pictures and glyph images.
+pub fn write_png(path: &Path, w: u32, h: u32, color: png::ColorType, data: &[u8]) -> Result<()> {
+    let png_err = |e: png::EncodingError| Error::new(format!("{}: {e}", path.display()));
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, w, h);
+        enc.set_color(color);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(png_err)?;
+        writer.write_image_data(data).map_err(png_err)?;
+        writer.finish().map_err(png_err)?;
+    }
+    write_atomic(path, &bytes)
+}
+
 /// Writes `bytes` to `path` atomically: a temp file in the same folder, fsync, rename.
 /// A reader sees the old file or the whole new one, never a part. The folder must exist.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
