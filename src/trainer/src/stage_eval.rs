@@ -152,21 +152,12 @@ fn summary(chamfer: &[f32], emd: &[f32], images: &ImageScores, glyph: &ImageScor
     v
 }
 
-/// Image scores of `clouds[i]` against `targets[i]` at every radius (empty when `on` is false).
-fn score_images(on: bool, clouds: &[Vec<[f32; 3]>], targets: &[Vec<bool>], radii: &[f32]) -> ImageScores {
-    if !on {
-        return Vec::new();
-    }
-    radii
-        .iter()
-        .map(|&r| {
-            let v = clouds.iter().zip(targets).map(|(c, t)| mse_iou(&cloud_to_image(c, IMAGE_SIZE, r), t)).collect();
-            (radius_key(r), v)
-        })
-        .collect()
+/// (MSE, IOU) of each image against its target.
+fn scores(images: &[Vec<bool>], targets: &[Vec<bool>]) -> Vec<(f32, f32)> {
+    images.iter().zip(targets).map(|(i, t)| mse_iou(i, t)).collect()
 }
 
-/// Every cloud rendered at each radius the same way as the outputs.
+/// Every cloud rendered as the outputs are, at radius `r`.
 fn render_all(clouds: &[Vec<[f32; 3]>], r: f32) -> Vec<Vec<bool>> {
     clouds.iter().map(|c| cloud_to_image(c, IMAGE_SIZE, r)).collect()
 }
@@ -312,23 +303,30 @@ pub fn evaluate(run_dir: &Path, opts: &EvalOptions) -> Result<Value> {
             if is_flat { (load_glyphs(gts)?, load_glyphs(inputs)?) } else { (None, None) };
         let glyphs = target_glyphs.zip(own_glyphs);
         all_glyphs &= glyphs.is_some();
+        let has_glyphs = glyphs.is_some();
+        // Each cloud is rendered once a radius and scored against both targets: the
+        // ground-truth cloud rendered the same way, and the real glyphs where they exist.
         let (mut img_t, mut img_i, mut img_r) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut glyph_t, mut glyph_i, mut glyph_r) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut glyph_gt, mut own_r, mut own_in) = (Vec::new(), Vec::new(), Vec::new());
         if is_flat {
             for &r in &radii {
-                let gi = render_all(&gt, r);
-                img_t.extend(score_images(true, &outputs, &gi, &[r]));
-                img_i.extend(score_images(true, &clouds, &gi, &[r]));
-                img_r.extend(score_images(true, &recon, &gi, &[r]));
+                let k = radius_key(r);
+                let (gi, oi) = (render_all(&gt, r), render_all(&outputs, r));
+                let (ii, ri) = (render_all(&clouds, r), render_all(&recon, r));
+                img_t.push((k.clone(), scores(&oi, &gi)));
+                img_i.push((k.clone(), scores(&ii, &gi)));
+                img_r.push((k.clone(), scores(&ri, &gi)));
+                if let Some((tg, og)) = &glyphs {
+                    glyph_t.push((k.clone(), scores(&oi, tg)));
+                    glyph_i.push((k.clone(), scores(&ii, tg)));
+                    glyph_r.push((k.clone(), scores(&ri, tg)));
+                    glyph_gt.push((k.clone(), scores(&gi, tg)));
+                    own_r.push((k.clone(), scores(&ri, og)));
+                    own_in.push((k, scores(&ii, og)));
+                }
             }
         }
-        let has_glyphs = glyphs.is_some();
-        let (tg, og) = glyphs.unwrap_or_default();
-        let glyph_t = score_images(has_glyphs, &outputs, &tg, &radii);
-        let glyph_i = score_images(has_glyphs, &clouds, &tg, &radii);
-        let glyph_r = score_images(has_glyphs, &recon, &tg, &radii);
-        let glyph_gt = score_images(has_glyphs, &gt, &tg, &radii);
-        let own_r = score_images(has_glyphs, &recon, &og, &radii);
-        let own_in = score_images(has_glyphs, &clouds, &og, &radii);
         let per_shape = |i: usize, ch: &[f32], em: &[f32], img: &ImageScores, glyph: &ImageScores| -> Value {
             let mut e = json!({"chamfer": ch[i], "emd_per_point": em[i]});
             for (k, v) in img {
