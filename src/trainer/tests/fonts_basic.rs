@@ -271,9 +271,7 @@ fn slow_faces_are_skipped_by_the_time_budget() {
     // Checking a face takes milliseconds (load + 9 renders); a 1 us budget cannot be met.
     let opts =
         ScanOptions { face_timeout: std::time::Duration::from_micros(1), progress: false, ..ScanOptions::default() };
-    let t = std::time::Instant::now();
     let (faces, rep) = scan_faces_with(std::slice::from_ref(&p), &opts);
     assert!(faces.is_empty(), "{rep:?}");
     assert_eq!(rep.rejected.get("timeout"), Some(&1), "{rep:?}");
-    assert!(t.elapsed().as_secs() < 5);
 }

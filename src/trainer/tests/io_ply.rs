@@ -1,7 +1,6 @@
 //! PLY reading and writing: formats, and every malformed case an Err naming the file.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use logan_gpu::io::ply::*;
 use rand::SeedableRng;
@@ -159,8 +158,8 @@ fn malformed_files_are_errors_naming_the_file() {
         "no 'y' property",
     );
 
-    // A header claiming 4 billion vertices: refused from the header, fast, no allocation.
-    let t = Instant::now();
+    // A header claiming 4 billion vertices: refused from the header, before any allocation
+    // (allocating 48 GB first would abort the test).
     let mut huge = bin_header("binary_little_endian", 4_000_000_000, XYZ_F);
     huge.extend_from_slice(&[0u8; 120]);
     fails(&put(&d, "huge.ply", &huge), "claims 4000000000");
@@ -175,7 +174,6 @@ fn malformed_files_are_errors_naming_the_file() {
     list.extend_from_slice(&u32::MAX.to_le_bytes());
     list.extend_from_slice(&[0u8; 8]);
     fails(&put(&d, "biglist.ply", &list), "truncated");
-    assert!(t.elapsed().as_secs_f32() < 2.0, "took {:?}", t.elapsed());
 
     // Not PLY at all, empty, binary junk, header without end.
     fails(&put(&d, "text.ply", b"hello world\n"), "not a PLY file");

@@ -144,6 +144,9 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
     let mut kills = Vec::new();
     let mut finished = false;
     for attempt in 0..20 {
+        // Only a child that starts from nothing tells how long a whole run takes: a resumed
+        // one (say after a kill that landed past the last checkpoint) may end at once.
+        let fresh = !ck.exists();
         let started = Instant::now();
         let mut child = spawn_child(&data, &killed);
         if kills.len() >= 5 {
@@ -153,7 +156,7 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
             finished = true;
             break;
         }
-        let delay = Duration::from_secs_f64(rng.random_range(0.2..span));
+        let delay = Duration::from_secs_f64(rng.random_range(0.05..span));
         let mut exited = None;
         while started.elapsed() < delay {
             if let Some(st) = child.try_wait().unwrap() {
@@ -168,8 +171,11 @@ fn sigkill_keeps_checkpoint_and_resume_is_bitwise_identical() {
                 finished = true;
                 break;
             }
-            // It finished before enough kills: start over, killing sooner.
-            span = span.min(started.elapsed().as_secs_f64() * 0.9);
+            // It finished before enough kills: start over, killing sooner (the floor keeps
+            // the range non-empty however fast the machine).
+            if fresh {
+                span = span.min(started.elapsed().as_secs_f64() * 0.9).max(0.1);
+            }
             println!(
                 "child {attempt} finished in {:?} before enough kills; again with kills within {span:.1} s",
                 started.elapsed()
