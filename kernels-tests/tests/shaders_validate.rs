@@ -258,3 +258,24 @@ fn every_entry_point_validates_with_overrides_resolved() {
     assert!(checked > 0, "nothing was checked");
     assert!(failures.is_empty(), "{} specialisation(s) failed:\n{}", failures.len(), failures.join("\n\n"));
 }
+
+/// On llvmpipe the device reads every kernel's parameters from a storage buffer
+/// (`device::params_as_storage`): each module must declare binding 0 in the one form
+/// that rewrite knows, and validate after it.
+#[test]
+fn every_shader_validates_with_parameters_in_storage() {
+    use logan_engine::device::{params_as_storage, PARAMS_UNIFORM};
+    let mut failures = Vec::new();
+    for (name, src) in &modules() {
+        if !src.contains(PARAMS_UNIFORM) {
+            failures.push(format!("{name}: binding 0 is not declared as `{PARAMS_UNIFORM}`"));
+            continue;
+        }
+        let storage = params_as_storage(src);
+        assert!(!storage.contains(PARAMS_UNIFORM) && storage.contains("var<storage, read> p: Params"), "{name}");
+        if let Err(e) = parse_and_validate(name, &storage) {
+            failures.push(e);
+        }
+    }
+    assert!(failures.is_empty(), "{} shader(s) failed:\n{}", failures.len(), failures.join("\n\n"));
+}

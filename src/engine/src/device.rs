@@ -330,7 +330,7 @@ impl Gpu {
         let params = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("params-ring"),
             size: PARAM_SLOT * PARAM_RING_SLOTS,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         // A fixed 64 KiB uniform buffer that small operands are copied into, for kernels
@@ -479,6 +479,14 @@ impl Gpu {
         self.pool.lock().unwrap().entry((size, readback)).or_default().insert(buf);
     }
 
+    /// Whether kernels read their parameters (binding 0) as a read-only storage buffer:
+    /// on llvmpipe. lavapipe inlines uniform values that steer loops and compiles the
+    /// shader again at dispatches (Mesa 22.3: 10-30 ms each for the fused layer at 4-24
+    /// rows, against 0.2 ms from storage; the same speed at large shapes).
+    pub(crate) fn params_in_storage(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
     fn pipeline(&self, k: &Kernel, constants: &[(&str, f64)]) -> Arc<wgpu::ComputePipeline> {
         let mut key = k.name.to_string();
         for (n, v) in constants {
@@ -494,9 +502,14 @@ impl Gpu {
             .unwrap()
             .entry(file.to_string())
             .or_insert_with(|| {
+                let source = if self.params_in_storage() {
+                    std::borrow::Cow::Owned(params_as_storage(k.source))
+                } else {
+                    std::borrow::Cow::Borrowed(k.source)
+                };
                 Arc::new(self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
                     label: Some(file),
-                    source: wgpu::ShaderSource::Wgsl(k.source.into()),
+                    source: wgpu::ShaderSource::Wgsl(source),
                 }))
             })
             .clone();
@@ -667,7 +680,7 @@ impl Gpu {
                     pending.reuse.pages.push(self.device.create_buffer(&wgpu::BufferDescriptor {
                         label: Some("param-slots"),
                         size: PARAM_SLOT * SLOTS_PER_PAGE,
-                        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
                         mapped_at_creation: false,
                     }));
                 }
@@ -814,4 +827,13 @@ pub fn grid(n: u64, wg: u32) -> [u32; 3] {
         let y = groups.div_ceil(65535);
         [groups.div_ceil(y) as u32, y as u32, 1]
     }
+}
+
+/// The declaration every kernel gives its parameters at binding 0.
+pub const PARAMS_UNIFORM: &str = "@group(0) @binding(0) var<uniform> p: Params;";
+
+/// A kernel's source with its parameters read from a read-only storage buffer instead of
+/// a uniform one (the same bytes bound; see [`Gpu::params_in_storage`]).
+pub fn params_as_storage(source: &str) -> String {
+    source.replace(PARAMS_UNIFORM, "@group(0) @binding(0) var<storage, read> p: Params;")
 }

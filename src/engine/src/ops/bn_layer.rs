@@ -81,9 +81,9 @@ fn geometry(g: &Gpu) -> (u32, bool) {
 }
 
 /// Whether the fused kernels take this layer on this device: aligned widths, a batch,
-/// eight storage bindings, every binding within [`Gpu::split_binding`] (the kernels bind
-/// whole tensors; a layer past it is left to the unfused ops, which split their work),
-/// and loops within llvmpipe's trip limit (an invocation of the forward loops rows k / 64
+/// eight storage bindings (nine where the parameters are one), every binding within
+/// [`Gpu::split_binding`] (the kernels bind whole tensors; a layer past it is left to the
+/// unfused ops, which split their work), and loops within llvmpipe's trip limit (an invocation of the forward loops rows k / 64
 /// times over k, rows / 16 over row blocks, rows storing z and twice rows over z; the
 /// backward passes twice rows).
 pub fn fits(x: &Tensor, w: &Tensor) -> Result<bool> {
@@ -99,7 +99,7 @@ pub fn fits(x: &Tensor, w: &Tensor) -> Result<bool> {
         && n > 0
         && k.is_multiple_of(4)
         && n.is_multiple_of(4)
-        && g.limits.max_storage_buffers_per_shader_stage >= 8
+        && g.limits.max_storage_buffers_per_shader_stage >= 8 + g.params_in_storage() as u32
         && [rows * k, k * n, 2 * rows * n + n].iter().all(|&v| (v * 4) as u64 <= g.split_binding())
         && within)
 }
