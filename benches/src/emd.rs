@@ -62,9 +62,14 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn settings() -> [(&'static str, AuctionParams); 3] {
+fn settings() -> [(&'static str, AuctionParams); 5] {
     [
         ("default", AuctionParams::default()),
+        // The round cap per phase either side of the default's 100: the former default's
+        // 1000 runs more of each phase's tail on the device, 30 leaves more of it to the
+        // host completion.
+        ("1000 rounds/phase", AuctionParams { max_rounds: 1000, ..AuctionParams::default() }),
+        ("30 rounds/phase", AuctionParams { max_rounds: 30, ..AuctionParams::default() }),
         ("fast", AuctionParams::fast()),
         // The defaults before eps became relative: 6 absolute phases 0.1 .. 1e-4.
         ("absolute", AuctionParams::absolute(0.1, 1e-4, 0.25, 1000)),

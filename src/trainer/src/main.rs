@@ -116,7 +116,7 @@ enum Cmd {
         /// The auction's final epsilon (1e-4): the cost is within n * eps of the optimum.
         #[arg(long)]
         eps: Option<f32>,
-        /// At most this many auction rounds per epsilon phase (1,000).
+        /// At most this many auction rounds per epsilon phase (100; a capped last phase is completed on the host by shortest augmenting paths).
         #[arg(long)]
         max_rounds: Option<u32>,
     },

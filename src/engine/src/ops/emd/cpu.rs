@@ -54,9 +54,12 @@
 //! Why a cap plus repair: the Jacobi auction has a long serial tail. At n = 2048 a phase
 //! takes 300..9000 rounds; after the first few dozen rounds only 1..3% of the points bid,
 //! and the last thousands of rounds have 1..5 bidders, each evicting the next. Capping
-//! each phase at a few hundred to a thousand rounds and repairing the 0..20 leftovers is
-//! far cheaper on a GPU than running the tail. ([`greedy_fill`], nearest free target, is a GPU-only
-//! alternative but costs 0.5..13% gap per leftover chain; not used.)
+//! each phase (100 rounds by default) and completing the leftovers on the host is far
+//! cheaper than running the tail: in the bench (uniform clouds, n = 2048, lavapipe) the
+//! cap of 100 against 1000 took B = 1 from 188 to 84 ms and B = 32 from 3.6 to 1.5 s, with
+//! about 7 leftovers a cloud and a smaller gap (2e-5 against 6e-5: the host's augmenting
+//! paths are exact). ([`greedy_fill`], nearest free target, is a GPU-only alternative but
+//! costs 0.5..13% gap per leftover chain; not used.)
 //!
 //! Requirements: finite coordinates, equal sizes, `eps_final` well above the f32 ulp of
 //! the prices (prices are of the order of the cloud diameter, so `eps_final >= 1e-6 *
@@ -115,13 +118,13 @@ pub struct AuctionParams {
 
 impl Default for AuctionParams {
     /// Relative eps: `eps_start = 1`, `eps_final = 0.01`, `eps_factor = 0.25`,
-    /// `max_rounds = 1000`, `eps_warm = 0.04`.
+    /// `max_rounds = 100`, `eps_warm = 0.04`.
     fn default() -> Self {
         AuctionParams {
             eps_start: 1.0,
             eps_final: 0.01,
             eps_factor: 0.25,
-            max_rounds: 1000,
+            max_rounds: 100,
             relative: true,
             eps_warm: 0.04,
         }
