@@ -112,7 +112,8 @@ pub struct AeTrainConfig {
     pub checkpoint_every: usize,
     /// Auction EMD during training: the final epsilon, relative to each pair's mean
     /// nearest-neighbour distance (a bound of that fraction of the optimum), and the round
-    /// cap per phase (leftovers completed exactly on the host).
+    /// cap per phase (a capped last phase is completed on the host by shortest augmenting
+    /// paths).
     pub emd_eps: f32,
     pub emd_rounds: u32,
     /// Weight of an added Chamfer term, per decoding: `chamfer_weight * n * Chamfer`

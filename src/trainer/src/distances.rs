@@ -53,7 +53,12 @@ pub fn emd_command(a: &Path, b: &Path, exact: bool, eps: Option<f32>, max_rounds
         params.eps_factor,
         params.max_rounds,
         n as f64 * eps_abs as f64,
-        if stats.repaired.iter().any(|&k| k > 0) { " (not converged: leftovers completed exactly)" } else { "" }
+        match stats.repaired.iter().sum::<u32>() {
+            0 => String::new(),
+            k => format!(
+                " (not converged: the last phase's {k} leftovers completed on the host by shortest augmenting paths; the bound is then not guaranteed)"
+            ),
+        }
     );
     if exact {
         let t1 = std::time::Instant::now();

@@ -66,8 +66,8 @@ pub fn load_train_set(data: &Path, points: usize, skip_bad: bool, seed: u64, lim
 
 /// The auction settings of autoencoder training: eps relative to each pair's mean
 /// nearest-neighbour distance (`AuctionParams::relative`, the default), ending at
-/// `emd_eps`, at most `emd_rounds` rounds per phase (leftovers are completed exactly on
-/// the host).
+/// `emd_eps`, at most `emd_rounds` rounds per phase (a capped last phase's leftovers are
+/// completed on the host by shortest augmenting paths).
 pub fn emd_params(train: &AeTrainConfig) -> AuctionParams {
     AuctionParams { eps_final: train.emd_eps, max_rounds: train.emd_rounds, ..AuctionParams::default() }
 }
