@@ -1,7 +1,7 @@
 //! The `emd` command: what it says about the bound. A run whose last phase hit the round
 //! cap names the leftovers the host completed and says the bound is then not guaranteed;
-//! a run that converged says neither; both stay within 1% of the exact optimum here (down to -0.01%: the
-//! command sums its cost in f32, the exact solver in f64).
+//! a run that converged says neither. Both stay within 1% of the exact optimum here
+//! (and above -0.01%: the command sums its cost in f32, the exact solver in f64).
 
 use rand::{Rng, SeedableRng};
 use std::path::Path;
