@@ -1,14 +1,13 @@
 //! Issue #8, part 6: the PLY reader on random bytes and on random mutations of valid
 //! files (ASCII, binary little and big endian, with and without faces) never panics and
-//! only answers Ok or Err. Bounded: 3,000 inputs or 20 seconds, whichever comes first.
+//! only answers Ok or Err. 3,000 seeded inputs (the same ones every run; about 0.5 s).
 
 use logan_gpu::io::ply::{read_ply, read_ply_mesh};
 use rand::{Rng, SeedableRng};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
-const MAX_INPUTS: usize = 3000;
-const MAX_TIME: Duration = Duration::from_secs(20);
+const INPUTS: usize = 3000;
 
 fn seeds() -> Vec<Vec<u8>> {
     let mut out = Vec::new();
@@ -149,7 +148,7 @@ fn ply_reader_never_panics_on_random_or_mutated_input() {
     let mut rng = rand::rngs::StdRng::seed_from_u64(0xf022);
     let t0 = Instant::now();
     let (mut tried, mut ok, mut err) = (0usize, 0usize, 0usize);
-    while tried < MAX_INPUTS && t0.elapsed() < MAX_TIME {
+    while tried < INPUTS {
         let input: Vec<u8> = match tried % 10 {
             // Pure random bytes.
             0 => (0..rng.random_range(0..512)).map(|_| rng.random()).collect(),
@@ -187,6 +186,6 @@ fn ply_reader_never_panics_on_random_or_mutated_input() {
         "PLY fuzz: {tried} inputs tried in {:.1} s ({ok} read, {err} refused), no panic",
         t0.elapsed().as_secs_f64()
     );
-    assert!(tried >= 500, "only {tried} inputs in the time allowed");
+    assert!(ok > 0 && err > 0, "the inputs should include both readable and refused files");
     let _ = std::fs::remove_dir_all(&tmp);
 }
