@@ -65,7 +65,7 @@
 //! the prices (prices are of the order of the cloud diameter, so `eps_final >= 1e-6 *
 //! diameter`), `0 < eps_factor < 1`.
 //!
-//! Where the rounds go (uniform clouds, n = 2048, default settings, the bench's notes):
+//! Where the rounds go (uniform clouds, n = 2048, uncapped phases: the bench's 1000-round rows):
 //! each phase places 3-6 n bids, most of them in its first few dozen rounds, then runs a
 //! tail of hundreds to a thousand rounds with 1-3 bidders, each evicting the next (the
 //! search for the last free targets, one step a round); a larger eps does not shorten it
