@@ -118,7 +118,7 @@ struct Params {
     inv_n: f32,      // 1 / n in f32 (computed by the host)
 }
 
-@group(0) @binding(0) var<uniform> p: Params; // only p.zero is read from here (see cfg)
+@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> xa: array<f32>; // [B, n, 3]
 @group(0) @binding(2) var<storage, read> xb: array<f32>; // [B, n, 3]
 @group(0) @binding(3) var<storage, read_write> bp: array<vec4<f32>>; // [B, n]
@@ -131,16 +131,13 @@ struct Params {
 @group(0) @binding(10) var<storage, read_write> st: array<atomic<u32>>; // [B, st_words], zeroed by the host
 @group(0) @binding(11) var<storage, read> eps_schedule: array<f32>; // [phases]
 @group(0) @binding(12) var<storage, read_write> prices: array<f32>; // [B, n]
-// The same words as p, from a storage buffer: lavapipe inlines uniform values that steer
-// loops and branches into the shader and recompiles it whenever the uniform block
-// changes (every dispatch here: each has its own slot of the engine's parameter ring),
-// which was measured to cost ~0.5 s per dispatch of this kernel. Values read from storage
-// are not inlined. p.zero stays a uniform (part_sqdist.wgsl reads it).
-@group(0) @binding(13) var<storage, read> cfg: array<u32>; // the words of Params
+// A private copy of the parameters, read once per invocation. (On llvmpipe the device
+// binds them as storage: lavapipe recompiled this kernel at every dispatch while its
+// loop-steering words came from a uniform, ~0.5 s each; see Gpu::params_in_storage.)
 var<private> q: Params;
 
 fn load_params() {
-    q = Params(cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5], cfg[6], cfg[7], cfg[8], cfg[9], bitcast<f32>(cfg[10]));
+    q = p;
 }
 
 // Workgroup copies of the cloud's progress (uniform through workgroupUniformLoad).

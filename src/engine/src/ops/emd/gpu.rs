@@ -17,10 +17,9 @@
 //! one dispatch instead (a display watchdog, ~2 s on Windows, would otherwise kill long
 //! dispatches at large `max_rounds * n`). The host records a batch of dispatches, reads
 //! the per-cloud progress, and records more until every cloud is done: a few syncs per
-//! call. The kernel reads its parameters from a storage copy (`cfg`): lavapipe inlines
-//! uniform values that steer loops and recompiles the shader whenever the uniform block
-//! changes, which with the engine's parameter ring meant every dispatch (~0.5 s each,
-//! measured).
+//! call. On llvmpipe the parameters are bound as storage, like every kernel's there
+//! ([`crate::device::Gpu`]'s `params_in_storage`): lavapipe recompiled this kernel at
+//! every dispatch while they came from a uniform (~0.5 s each, measured).
 //!
 //! Clouds whose final phase hit `max_rounds` with points still unassigned are completed
 //! on the host exactly as [`super::cpu::auction_cpu`] does ([`super::cpu::repair`]: one
@@ -329,13 +328,8 @@ pub fn auction_gpu_from(
         (1.0 / n as f32).to_bits(),
     ];
     // auction_bids binds only what it uses (wgpu's layout from the shader leaves the rest out).
-    // The same words again as a storage buffer, which the kernel reads them from (see
-    // `cfg` in the shader: lavapipe recompiles shaders whose uniforms steer loops).
-    let cfg = Tensor::from_u32(&p, &[p.len()])?;
-    let mut buffers = buffers.to_vec();
-    buffers.push((13, cfg.buffer()));
     let bid_buffers: Vec<(u32, &wgpu::Buffer)> =
-        buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10, 13].contains(k)).copied().collect();
+        buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10].contains(k)).copied().collect();
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
