@@ -172,6 +172,8 @@ pub fn run(quick: bool) -> Vec<Row> {
         }
     }
 
+    rows.push(completion_row(&mut rng));
+
     // B = 32, n = 2048: time, gap on the first clouds, peak device memory.
     let (batch, n) = (32usize, 2048usize);
     let checked = if quick { 2 } else { 8 };
@@ -214,4 +216,45 @@ pub fn run(quick: bool) -> Vec<Row> {
         r.headline = true;
     }
     rows
+}
+
+/// The host completion of a capped auction (`exact::complete_assignment`, f32, vectorized)
+/// against the f64 search it replaced, on the same leftovers: the default auction's state
+/// at n = 2048 when its final phase runs out of rounds (CPU reference, three clouds).
+fn completion_row(rng: &mut rand::rngs::StdRng) -> Row {
+    use logan_engine::ops::emd::cpu::{nn_scale, phase_eps, round, start_phase, AuctionState, NONE};
+    use logan_engine::ops::emd::exact::{complete_assignment, complete_assignment_f64};
+    let n = 2048;
+    let p = AuctionParams::default();
+    let (mut new_ms, mut old_ms, mut left, mut worst) = (0.0, 0.0, 0usize, 0.0f64);
+    for _ in 0..3 {
+        let (a, b) = (uniform(n, rng), uniform(n, rng));
+        let (mnn, ext) = nn_scale(&a, &b);
+        let mut s = AuctionState::new(n);
+        for &eps in &phase_eps(&logan_engine::ops::emd::cpu::eps_schedule(&p), true, mnn, ext) {
+            start_phase(&mut s);
+            for _ in 0..p.max_rounds {
+                if round(&a, &b, &mut s, eps).1 == 0 {
+                    break;
+                }
+            }
+        }
+        left += s.a2b.iter().filter(|&&j| j == NONE).count();
+        let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
+        let t = Instant::now();
+        complete_assignment(&a, &b, &mut x, &s.price);
+        new_ms += ms_since(t);
+        let t = Instant::now();
+        complete_assignment_f64(&a, &b, &mut y, &s.price);
+        old_ms += ms_since(t);
+        let (cx, cy) = (auction_cost(&a, &b, &x), auction_cost(&a, &b, &y));
+        worst = worst.max((cx - cy).abs() / cy);
+    }
+    Row::new("emd host completion n=2048", new_ms / 3.0, Some(old_ms / 3.0)).note(format!(
+        "f32 vectorized search {:.1}x faster than the f64 one (cpu ms) on the same states; {:.1} leftovers a cloud, {:.2} ms each; costs differ by at most {:.1e} (relative)",
+        old_ms / new_ms,
+        left as f64 / 3.0,
+        new_ms / left.max(1) as f64,
+        worst
+    ))
 }

@@ -317,3 +317,48 @@ fn measure() {
         }
     }
 }
+
+/// The host completion (f32 search) from nothing assigned and zero prices is the plain
+/// shortest-augmenting-path solver, so it must reach the optimum (up to f32 rounding of
+/// the path costs); and from a capped auction's state it must give a bijection as good as
+/// the f64 search it replaced. Tolerances: 1e-5 relative to the optimum from scratch,
+/// 1e-4 between the two completions.
+#[test]
+fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
+    use logan_engine::ops::emd::exact::{complete_assignment, complete_assignment_f64};
+    let mut rng = StdRng::seed_from_u64(31);
+    for &n in &[1usize, 2, 7, 64, 200] {
+        let a = uniform(n, &mut rng);
+        let b = uniform(n, &mut rng);
+        let (_, opt) = exact_assignment(&a, &b);
+        let mut asg = vec![u32::MAX; n];
+        assert_eq!(complete_assignment(&a, &b, &mut asg, &vec![0.0; n]), n);
+        assert!(is_bijection(&asg, n), "n {n}: not a bijection");
+        let cost = auction_cost(&a, &b, &asg);
+        assert!((cost - opt).abs() <= 1e-5 * opt.max(1e-9), "n {n}: {cost} against optimum {opt}");
+    }
+    for cap in [0u32, 2, 10] {
+        let a = uniform(300, &mut rng);
+        let b = clustered(300, &[[0.2, 0.0, 0.0], [-0.2, 0.1, 0.0]], 0.05, &mut rng);
+        let p = AuctionParams { max_rounds: cap, ..AuctionParams::default() };
+        // The capped state: the reference's phases without its completion.
+        let (mnn, ext) = logan_engine::ops::emd::cpu::nn_scale(&a, &b);
+        let eps = logan_engine::ops::emd::cpu::phase_eps(&eps_schedule(&p), true, mnn, ext);
+        let mut s = AuctionState::new(300);
+        for &e in &eps {
+            start_phase(&mut s);
+            for _ in 0..cap {
+                if round(&a, &b, &mut s, e).1 == 0 {
+                    break;
+                }
+            }
+        }
+        let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
+        let free = complete_assignment(&a, &b, &mut x, &s.price);
+        assert!(free > 0, "cap {cap}: expected leftovers");
+        assert_eq!(complete_assignment_f64(&a, &b, &mut y, &s.price), free);
+        assert!(is_bijection(&x, 300) && is_bijection(&y, 300), "cap {cap}");
+        let (cx, cy) = (auction_cost(&a, &b, &x), auction_cost(&a, &b, &y));
+        assert!((cx - cy).abs() <= 1e-4 * cy, "cap {cap}: f32 {cx} against f64 {cy}");
+    }
+}

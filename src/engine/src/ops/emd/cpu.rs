@@ -415,7 +415,8 @@ pub fn round(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState, eps: f32) -> 
 /// [`exact::complete_assignment`](super::exact::complete_assignment)) starting from the
 /// auction's prices as duals. Keeps a bijection; since the prices are eps-optimal, the
 /// result stays close to the optimum (measured: gaps like a converged run even when
-/// phases are cut at a few hundred rounds). Cost O(k * n * rows visited) for k leftovers;
+/// phases are cut at a few hundred rounds). Cost O(k * n * rows visited) for k leftovers
+/// (each search settles most rows: 7-14 ms a leftover at n = 2048 on 2 CI-class cores);
 /// O(n) memory. Updates `a2b` and `b2a` (prices untouched). Returns k.
 pub fn repair(a: &[[f32; 3]], b: &[[f32; 3]], s: &mut AuctionState) -> u32 {
     let k = super::exact::complete_assignment(a, b, &mut s.a2b, &s.price) as u32;

@@ -206,8 +206,10 @@ fn augment_rows<C: CostRows>(
 /// eps-optimal prices (an auction cut short) the result is within about the auction's
 /// bound; in every case it is a bijection that keeps the given pairs unless an augmenting
 /// path reroutes them. Rows are computed on the fly (O(n) memory). Returns the number of
-/// points that were free.
-pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+/// points that were free. This is the f64 version over the exact solver's search, kept to
+/// measure [`complete_assignment`] against (benches, tests).
+#[doc(hidden)]
+pub fn complete_assignment_f64(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     let n = a.len();
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
     let mut col4row = vec![NONE; n];
@@ -238,4 +240,116 @@ pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], pric
         *o = j as u32;
     }
     free
+}
+
+/// Completes a partial assignment (`a2b[i] = j` or `u32::MAX` for free; injective) into
+/// a bijection by one shortest augmenting path per free `a_i` (in increasing i), using
+/// `price` (the auction's prices, duals `v_j = -price_j`) as the starting duals, matched
+/// pairs made tight. With eps-optimal prices (an auction cut short) the result is within
+/// about the auction's bound; in every case it is a bijection that keeps the given pairs
+/// unless an augmenting path reroutes them. O(n) memory. Returns the number of points
+/// that were free.
+///
+/// Each search from a free point settles most of the cloud before it reaches a free
+/// target (the auction leaves nearly every pair tight, and the free targets are the ones
+/// nobody wanted), so the cost is about n row scans per free point. The scans are in f32
+/// over the targets by axis, a loop the compiler vectorizes, and the settled targets are
+/// masked rather than removed: several times faster than [`complete_assignment_f64`]
+/// (bench `--only emd`), with the same gaps. Ties between equal path costs go to a free
+/// target, then to the lowest index: deterministic.
+pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    let n = a.len();
+    assert!(b.len() == n && a2b.len() == n && price.len() == n);
+    const FREE: u32 = u32::MAX;
+    let mut row4col = vec![FREE; n];
+    for &j in a2b.iter() {
+        if j != FREE {
+            let j = j as usize;
+            assert!(j < n && row4col[j] == FREE, "complete_assignment: not injective");
+        }
+    }
+    for (i, &j) in a2b.iter().enumerate() {
+        if j != FREE {
+            row4col[j as usize] = i as u32;
+        }
+    }
+    let free: Vec<usize> = (0..n).filter(|&i| a2b[i] == FREE).collect();
+    if free.is_empty() {
+        return 0;
+    }
+    let (bx, by, bz): (Vec<f32>, Vec<f32>, Vec<f32>) =
+        (b.iter().map(|q| q[0]).collect(), b.iter().map(|q| q[1]).collect(), b.iter().map(|q| q[2]).collect());
+    let d = |i: usize, j: usize| {
+        let (dx, dy, dz) = (a[i][0] - bx[j], a[i][1] - by[j], a[i][2] - bz[j]);
+        (dx * dx + dy * dy + dz * dz).sqrt()
+    };
+    let mut v: Vec<f32> = price.iter().map(|&p| -p).collect();
+    let mut u: Vec<f32> =
+        (0..n).map(|i| if a2b[i] == FREE { 0.0 } else { d(i, a2b[i] as usize) - v[a2b[i] as usize] }).collect();
+    let inf = f32::INFINITY;
+    let mut spc = vec![inf; n]; // shortest path cost to each target
+    let mut shut = vec![0.0f32; n]; // +inf once a target is settled
+    let mut path = vec![0u32; n]; // predecessor row of each target
+    let mut rows: Vec<usize> = Vec::new();
+    let mut cols: Vec<usize> = Vec::new();
+    for &cur in &free {
+        spc.fill(inf);
+        shut.fill(0.0);
+        rows.clear();
+        cols.clear();
+        let mut min_val = 0.0f32;
+        let mut i = cur;
+        let sink = loop {
+            rows.push(i);
+            let base = min_val - u[i];
+            let (px, py, pz) = (a[i][0], a[i][1], a[i][2]);
+            let row = i as u32;
+            for (((((s, p), &x), &y), &z), (&vj, &sh)) in
+                spc.iter_mut().zip(path.iter_mut()).zip(&bx).zip(&by).zip(&bz).zip(v.iter().zip(&shut))
+            {
+                let (dx, dy, dz) = (px - x, py - y, pz - z);
+                let r = base + (dx * dx + dy * dy + dz * dz).sqrt() - vj + sh;
+                let better = r < *s;
+                *s = if better { r } else { *s };
+                *p = if better { row } else { *p };
+            }
+            let mut lowest = inf;
+            let mut index = usize::MAX;
+            for (j, (&s, &sh)) in spc.iter().zip(&shut).enumerate() {
+                let s = s + sh;
+                if s < lowest || (s == lowest && row4col[j] == FREE && row4col[index] != FREE) {
+                    lowest = s;
+                    index = j;
+                }
+            }
+            assert!(index != usize::MAX, "complete_assignment: non-finite costs");
+            min_val = lowest;
+            shut[index] = inf;
+            cols.push(index);
+            if row4col[index] == FREE {
+                break index;
+            }
+            i = row4col[index] as usize;
+        };
+        // Dual update, then the augmentation back to `cur`.
+        u[cur] += min_val;
+        for &r in &rows[1..] {
+            u[r] += min_val - spc[a2b[r] as usize];
+        }
+        for &j in &cols {
+            v[j] -= min_val - spc[j];
+        }
+        let mut j = sink;
+        loop {
+            let r = path[j] as usize;
+            row4col[j] = r as u32;
+            let prev = a2b[r];
+            a2b[r] = j as u32;
+            if r == cur {
+                break;
+            }
+            j = prev as usize;
+        }
+    }
+    free.len()
 }
