@@ -304,6 +304,13 @@ impl Gpu {
         });
         let adapter = adapters.remove(0);
         let info = adapter.get_info();
+        if info.device_type == wgpu::DeviceType::Cpu && info.backend == wgpu::Backend::Gl {
+            // Measured: the EMD bench 2-3x slower than on lavapipe (Vulkan) on the same cores.
+            eprintln!(
+                "warning: running on {} through OpenGL (no Vulkan driver found), 2-3x slower than lavapipe: install it with `apt-get install mesa-vulkan-drivers libvulkan1`",
+                info.name
+            );
+        }
         let limits = adapter.limits();
         // SUBGROUP: the CPU matmul kernel shares loads across lanes (ops/matmul.rs).
         let features = adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP);
