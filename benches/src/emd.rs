@@ -62,7 +62,7 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn settings() -> [(&'static str, AuctionParams); 5] {
+fn settings() -> [(&'static str, AuctionParams); 6] {
     [
         ("default", AuctionParams::default()),
         // The round cap per phase either side of the default's 100: the former default's
@@ -71,6 +71,9 @@ fn settings() -> [(&'static str, AuctionParams); 5] {
         ("1000 rounds/phase", AuctionParams { max_rounds: 1000, ..AuctionParams::default() }),
         ("30 rounds/phase", AuctionParams { max_rounds: 30, ..AuctionParams::default() }),
         ("fast", AuctionParams::fast()),
+        // Two phases (0.3 and 0.01 of the mean nearest distance) instead of five: fewer
+        // rounds and bids, the same bound; more leftovers for the host.
+        ("2 phases", AuctionParams { eps_start: 0.3, eps_factor: 0.03, ..AuctionParams::default() }),
         // The defaults before eps became relative: 6 absolute phases 0.1 .. 1e-4.
         ("absolute", AuctionParams::absolute(0.1, 1e-4, 0.25, 1000)),
     ]
@@ -218,12 +221,12 @@ pub fn run(quick: bool) -> Vec<Row> {
     rows
 }
 
-/// The host completion of a capped auction (`exact::complete_assignment`, f32, vectorized)
+/// The host completion of a capped auction (`exact::complete_assignment_f32`, vectorized)
 /// against the f64 search it replaced, on the same leftovers: the default auction's state
 /// at n = 2048 when its final phase runs out of rounds (CPU reference, three clouds).
 fn completion_row(rng: &mut rand::rngs::StdRng) -> Row {
     use logan_engine::ops::emd::cpu::{nn_scale, phase_eps, round, start_phase, AuctionState, NONE};
-    use logan_engine::ops::emd::exact::{complete_assignment, complete_assignment_f64};
+    use logan_engine::ops::emd::exact::{complete_assignment_f32, complete_assignment_f64};
     let n = 2048;
     let p = AuctionParams::default();
     let (mut new_ms, mut old_ms, mut left, mut worst) = (0.0, 0.0, 0usize, 0.0f64);
@@ -242,7 +245,7 @@ fn completion_row(rng: &mut rand::rngs::StdRng) -> Row {
         left += s.a2b.iter().filter(|&&j| j == NONE).count();
         let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
         let t = Instant::now();
-        complete_assignment(&a, &b, &mut x, &s.price);
+        complete_assignment_f32(&a, &b, &mut x, &s.price);
         new_ms += ms_since(t);
         let t = Instant::now();
         complete_assignment_f64(&a, &b, &mut y, &s.price);

@@ -325,14 +325,14 @@ fn measure() {
 /// 1e-4 between the two completions.
 #[test]
 fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
-    use logan_engine::ops::emd::exact::{complete_assignment, complete_assignment_f64};
+    use logan_engine::ops::emd::exact::{complete_assignment_f32, complete_assignment_f64};
     let mut rng = StdRng::seed_from_u64(31);
     for &n in &[1usize, 2, 7, 64, 200] {
         let a = uniform(n, &mut rng);
         let b = uniform(n, &mut rng);
         let (_, opt) = exact_assignment(&a, &b);
         let mut asg = vec![u32::MAX; n];
-        assert_eq!(complete_assignment(&a, &b, &mut asg, &vec![0.0; n]), n);
+        assert_eq!(complete_assignment_f32(&a, &b, &mut asg, &vec![0.0; n]), n);
         assert!(is_bijection(&asg, n), "n {n}: not a bijection");
         let cost = auction_cost(&a, &b, &asg);
         assert!((cost - opt).abs() <= 1e-5 * opt.max(1e-9), "n {n}: {cost} against optimum {opt}");
@@ -354,7 +354,7 @@ fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
             }
         }
         let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
-        let free = complete_assignment(&a, &b, &mut x, &s.price);
+        let free = complete_assignment_f32(&a, &b, &mut x, &s.price);
         assert!(free > 0, "cap {cap}: expected leftovers");
         assert_eq!(complete_assignment_f64(&a, &b, &mut y, &s.price), free);
         assert!(is_bijection(&x, 300) && is_bijection(&y, 300), "cap {cap}");

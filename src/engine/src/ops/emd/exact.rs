@@ -206,9 +206,7 @@ fn augment_rows<C: CostRows>(
 /// eps-optimal prices (an auction cut short) the result is within about the auction's
 /// bound; in every case it is a bijection that keeps the given pairs unless an augmenting
 /// path reroutes them. Rows are computed on the fly (O(n) memory). Returns the number of
-/// points that were free. This is the f64 version over the exact solver's search, kept to
-/// measure [`complete_assignment`] against (benches, tests).
-#[doc(hidden)]
+/// points that were free. The f64 search of the exact solver.
 pub fn complete_assignment_f64(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     let n = a.len();
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
@@ -242,6 +240,24 @@ pub fn complete_assignment_f64(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
     free
 }
 
+/// Clouds from this many points on are completed by [`complete_assignment_f32`]; smaller
+/// ones by [`complete_assignment_f64`].
+pub const F32_COMPLETION_MIN: usize = 1024;
+
+/// Completes a partial assignment into a bijection (the auction's host completion): see
+/// [`complete_assignment_f32`] and [`complete_assignment_f64`], which differ only in
+/// precision and speed. The f32 search from [`F32_COMPLETION_MIN`] points on, where the
+/// completion costs milliseconds per leftover (n = 2048: 7-14 ms in f64, half in f32);
+/// below it the f64 search costs well under a millisecond and keeps the small presets'
+/// training (256 points) bit for bit as it was validated.
+pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    if a.len() >= F32_COMPLETION_MIN {
+        complete_assignment_f32(a, b, a2b, price)
+    } else {
+        complete_assignment_f64(a, b, a2b, price)
+    }
+}
+
 /// Completes a partial assignment (`a2b[i] = j` or `u32::MAX` for free; injective) into
 /// a bijection by one shortest augmenting path per free `a_i` (in increasing i), using
 /// `price` (the auction's prices, duals `v_j = -price_j`) as the starting duals, matched
@@ -254,10 +270,10 @@ pub fn complete_assignment_f64(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
 /// target (the auction leaves nearly every pair tight, and the free targets are the ones
 /// nobody wanted), so the cost is about n row scans per free point. The scans are in f32
 /// over the targets by axis, a loop the compiler vectorizes, and the settled targets are
-/// masked rather than removed: several times faster than [`complete_assignment_f64`]
-/// (bench `--only emd`), with the same gaps. Ties between equal path costs go to a free
+/// masked rather than removed: about 2x faster than [`complete_assignment_f64`] (bench
+/// `--only emd`), with the same gaps. Ties between equal path costs go to a free
 /// target, then to the lowest index: deterministic.
-pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     let n = a.len();
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
     const FREE: u32 = u32::MAX;

@@ -23,8 +23,9 @@
 //!
 //! Clouds whose final phase hit `max_rounds` with points still unassigned are completed
 //! on the host exactly as [`super::cpu::auction_cpu`] does ([`super::cpu::repair`]: one
-//! shortest augmenting path per leftover, the auction's prices as duals, searched in f32
-//! by [`super::exact::complete_assignment`]), so the result is always a bijection.
+//! shortest augmenting path per leftover, the auction's prices as duals,
+//! [`super::exact::complete_assignment`]: in f32 from 1,024 points on), so the result is
+//! always a bijection.
 
 use super::cpu::{eps_schedule, warm_schedule, AuctionParams};
 use super::EmdStats;
