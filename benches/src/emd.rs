@@ -225,23 +225,13 @@ pub fn run(quick: bool) -> Vec<Row> {
 /// against the f64 search it replaced, on the same leftovers: the default auction's state
 /// at n = 2048 when its final phase runs out of rounds (CPU reference, three clouds).
 fn completion_row(rng: &mut rand::rngs::StdRng) -> Row {
-    use logan_engine::ops::emd::cpu::{nn_scale, phase_eps, round, start_phase, AuctionState, NONE};
+    use logan_engine::ops::emd::cpu::{run_phases, NONE};
     use logan_engine::ops::emd::exact::{complete_assignment_f32, complete_assignment_f64};
     let n = 2048;
-    let p = AuctionParams::default();
     let (mut new_ms, mut old_ms, mut left, mut worst) = (0.0, 0.0, 0usize, 0.0f64);
     for _ in 0..3 {
         let (a, b) = (uniform(n, rng), uniform(n, rng));
-        let (mnn, ext) = nn_scale(&a, &b);
-        let mut s = AuctionState::new(n);
-        for &eps in &phase_eps(&logan_engine::ops::emd::cpu::eps_schedule(&p), true, mnn, ext) {
-            start_phase(&mut s);
-            for _ in 0..p.max_rounds {
-                if round(&a, &b, &mut s, eps).1 == 0 {
-                    break;
-                }
-            }
-        }
+        let (s, _) = run_phases(&a, &b, AuctionParams::default(), None);
         left += s.a2b.iter().filter(|&&j| j == NONE).count();
         let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
         let t = Instant::now();

@@ -342,17 +342,7 @@ fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
         let b = clustered(300, &[[0.2, 0.0, 0.0], [-0.2, 0.1, 0.0]], 0.05, &mut rng);
         let p = AuctionParams { max_rounds: cap, ..AuctionParams::default() };
         // The capped state: the reference's phases without its completion.
-        let (mnn, ext) = logan_engine::ops::emd::cpu::nn_scale(&a, &b);
-        let eps = logan_engine::ops::emd::cpu::phase_eps(&eps_schedule(&p), true, mnn, ext);
-        let mut s = AuctionState::new(300);
-        for &e in &eps {
-            start_phase(&mut s);
-            for _ in 0..cap {
-                if round(&a, &b, &mut s, e).1 == 0 {
-                    break;
-                }
-            }
-        }
+        let (s, _) = logan_engine::ops::emd::cpu::run_phases(&a, &b, p, None);
         let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
         let free = complete_assignment_f32(&a, &b, &mut x, &s.price);
         assert!(free > 0, "cap {cap}: expected leftovers");

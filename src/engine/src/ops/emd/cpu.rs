@@ -447,10 +447,7 @@ pub fn auction_cpu_from(
     warm: Option<&[f32]>,
 ) -> (AuctionResult, AuctionStats) {
     assert_eq!(a.len(), b.len(), "auction_cpu: clouds must have equal size");
-    let n = a.len();
-    let schedule = if warm.is_some() { warm_schedule(&params) } else { eps_schedule(&params) };
-    let mut stats = AuctionStats::default();
-    if n == 0 {
+    if a.is_empty() {
         let r = AuctionResult {
             assign: Vec::new(),
             cost: 0.0,
@@ -459,10 +456,34 @@ pub fn auction_cpu_from(
             prices: Vec::new(),
             eps_final: 0.0,
         };
-        return (r, stats);
+        return (r, AuctionStats::default());
     }
+    let (mut s, mut stats) = run_phases(a, b, params, warm);
+    let rounds = stats.phase_rounds.iter().sum();
+    let eps_final = *stats.phase_eps.last().expect("a phase");
+    // The final phase's leftovers, if any, are completed on the host.
+    let converged = s.a2b.iter().all(|&j| j != NONE);
+    if !converged {
+        stats.fallback_assigned = repair(a, b, &mut s);
+    }
+    let cost = auction_cost(a, b, &s.a2b);
+    let r = AuctionResult { assign: s.a2b, cost, rounds, converged, prices: s.price, eps_final };
+    (r, stats)
+}
+
+/// The phases of [`auction_cpu_from`] without its host completion ([`repair`]): the state
+/// when the final phase ends (converged, or out of rounds with leftovers), and the
+/// per-phase statistics. For `n >= 1`.
+pub fn run_phases(
+    a: &[[f32; 3]],
+    b: &[[f32; 3]],
+    params: AuctionParams,
+    warm: Option<&[f32]>,
+) -> (AuctionState, AuctionStats) {
+    let n = a.len();
+    let schedule = if warm.is_some() { warm_schedule(&params) } else { eps_schedule(&params) };
+    let mut stats = AuctionStats::default();
     let (mnn, ext) = if params.relative { nn_scale(a, b) } else { (0.0, 0.0) };
-    let eps_all = phase_eps(&schedule, params.relative, mnn, ext);
     let mut s = AuctionState::new(n);
     if let Some(p) = warm {
         assert_eq!(p.len(), n, "auction_cpu: one warm price per target");
@@ -471,11 +492,9 @@ pub fn auction_cpu_from(
             *d = x - low;
         }
     }
-    let mut rounds = 0u32;
-    let mut unassigned = n as u32;
-    for &eps in &eps_all {
+    for eps in phase_eps(&schedule, params.relative, mnn, ext) {
         start_phase(&mut s);
-        unassigned = n as u32;
+        let mut unassigned = n as u32;
         let mut phase_rounds = 0u32;
         let mut phase_bids = 0u64;
         while unassigned > 0 && phase_rounds < params.max_rounds {
@@ -484,20 +503,11 @@ pub fn auction_cpu_from(
             unassigned = left;
             phase_rounds += 1;
         }
-        rounds += phase_rounds;
         stats.phase_eps.push(eps);
         stats.phase_rounds.push(phase_rounds);
         stats.phase_bids.push(phase_bids);
     }
-    // `unassigned` is now the final phase's leftover count.
-    let converged = unassigned == 0;
-    if !converged {
-        stats.fallback_assigned = repair(a, b, &mut s);
-    }
-    let cost = auction_cost(a, b, &s.a2b);
-    let eps_final = *eps_all.last().expect("a phase");
-    let r = AuctionResult { assign: s.a2b, cost, rounds, converged, prices: s.price, eps_final };
-    (r, stats)
+    (s, stats)
 }
 
 /// Total Euclidean cost `sum_i ||a[i] - b[assign[i]]||` in f64.

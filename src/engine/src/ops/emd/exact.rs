@@ -278,15 +278,11 @@ pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
     const FREE: u32 = u32::MAX;
     let mut row4col = vec![FREE; n];
-    for &j in a2b.iter() {
+    for (i, &j) in a2b.iter().enumerate() {
         if j != FREE {
             let j = j as usize;
             assert!(j < n && row4col[j] == FREE, "complete_assignment: not injective");
-        }
-    }
-    for (i, &j) in a2b.iter().enumerate() {
-        if j != FREE {
-            row4col[j as usize] = i as u32;
+            row4col[j] = i as u32;
         }
     }
     let free: Vec<usize> = (0..n).filter(|&i| a2b[i] == FREE).collect();
