@@ -20,27 +20,33 @@ struct Params {
 
 @compute @workgroup_size(64)
 fn ball_query(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    sqdist_init();
     let t = gid.x + gid.y * nwg.x * 64u;
     if t >= p.b * p.m { return; }
+    // Read once: on llvmpipe `p` is a storage buffer, and a read in the loop is a load
+    // per lane and iteration.
+    let n = p.n;
+    let k = p.k;
+    let r2 = p.r2;
     let b = t / p.m;
     let cx = centroids[t * 3u];
     let cy = centroids[t * 3u + 1u];
     let cz = centroids[t * 3u + 2u];
-    let o = t * p.k;
-    let base = b * p.n;
+    let o = t * k;
+    let base = b * n;
     var cnt = 0u;
     var first = 0u;
-    for (var j = 0u; j < p.n; j++) {
+    for (var j = 0u; j < n; j++) {
         let q = (base + j) * 3u;
         let d = sqdist(xyz[q], xyz[q + 1u], xyz[q + 2u], cx, cy, cz);
-        if d < p.r2 {
+        if d < r2 {
             if cnt == 0u { first = j; }
             out_idx[o + cnt] = j;
             cnt++;
-            if cnt == p.k { break; }
+            if cnt == k { break; }
         }
     }
-    for (var i = cnt; i < p.k; i++) {
+    for (var i = cnt; i < k; i++) {
         out_idx[o + i] = first;
     }
 }

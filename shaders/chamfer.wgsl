@@ -18,16 +18,20 @@ struct Params {
 
 @compute @workgroup_size(64)
 fn nn_index(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    sqdist_init();
     let t = gid.x + gid.y * nwg.x * 64u;
     if t >= p.b * p.n { return; }
     let b = t / p.n;
+    // Read once: on llvmpipe `p` is a storage buffer, and a read in the loop is a load
+    // per lane and iteration.
+    let m = p.m;
     let qx = a[t * 3u];
     let qy = a[t * 3u + 1u];
     let qz = a[t * 3u + 2u];
-    let base = b * p.m;
+    let base = b * m;
     var best = bitcast<f32>(0x7f800000u); // +inf
     var arg = 0u;
-    for (var j = 0u; j < p.m; j++) {
+    for (var j = 0u; j < m; j++) {
         let r = (base + j) * 3u;
         let d = sqdist(qx, qy, qz, bs[r], bs[r + 1u], bs[r + 2u]);
         if d < best {

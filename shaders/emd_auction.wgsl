@@ -138,6 +138,7 @@ var<private> q: Params;
 
 fn load_params() {
     q = p;
+    sqdist_init();
 }
 
 // Workgroup copies of the cloud's progress (uniform through workgroupUniformLoad).
@@ -209,11 +210,14 @@ fn scan0() -> Scan {
 }
 
 // Target j of value v: the best and second best values of a sequential scan
-// (cpu::bid_phase) by max / min / select, no branch and no tie key.
+// (cpu::bid_phase) by compares and selects, no branch and no tie key. Selects, not
+// max / min: llvmpipe gives WGSL's max and min their NaN rules (two more instructions
+// each), and the values here are finite, where both forms agree.
 fn take(s: Scan, j: u32, v: f32) -> Scan {
     let gt = v > s.best;
     let eq = v == s.best;
-    return Scan(max(s.best, v), max(s.second, min(v, s.best)), select(s.bj, j, gt), select(select(s.tie, 1u, eq), 0u, gt));
+    let second = select(s.second, v, v > s.second);
+    return Scan(select(s.best, v, gt), select(second, s.best, gt), select(s.bj, j, gt), select(select(s.tie, 1u, eq), 0u, gt));
 }
 
 // The scans of two disjoint parts of the targets, combined: the same best and second best

@@ -85,6 +85,7 @@ fn last_sample(b: u32) -> u32 {
 // N <= WG * PT: coordinates and distances in registers.
 @compute @workgroup_size(WG)
 fn fps(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    sqdist_init();
     let tid = lid.x;
     let b = wid.x;
     let base = b * p.n;
@@ -129,9 +130,11 @@ fn fps(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid:
 // Any N: distances in `scratch`, coordinates read from memory every step.
 @compute @workgroup_size(WG)
 fn fps_global(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    sqdist_init();
     let tid = lid.x;
     let b = wid.x;
-    let base = b * p.n;
+    let n = p.n; // read once (a storage load per lane on llvmpipe)
+    let base = b * n;
     if p.s0 == 0u {
         for (var j = tid; j < p.n; j += WG) {
             scratch[base + j] = bitcast<f32>(FAR);
@@ -142,7 +145,7 @@ fn fps_global(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     for (var s = max(p.s0, 1u); s < p.s1; s++) {
         let c = point(base + last);
         var key = vec2<u32>(0u, 0u);
-        for (var j = tid; j < p.n; j += WG) {
+        for (var j = tid; j < n; j += WG) {
             let r = point(base + j);
             let d = sqdist(r.x, r.y, r.z, c.x, c.y, c.z);
             var md = scratch[base + j];
