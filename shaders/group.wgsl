@@ -19,6 +19,21 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+// Private copies of p's fields, set once per invocation (read_params, first in every
+// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
+// per lane (inside a loop: per lane and trip).
+var<private> p_b: u32;
+var<private> p_n: u32;
+var<private> p_c: u32;
+var<private> p_l: u32;
+
+fn read_params() {
+    p_b = p.b;
+    p_n = p.n;
+    p_c = p.c;
+    p_l = p.l;
+}
+
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> idx: array<u32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
@@ -33,26 +48,28 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 
 @compute @workgroup_size(256)
 fn gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    read_params();
     let t = index(gid, nwg);
-    if t >= p.b * p.l * p.c { return; }
-    let ch = t % p.c;
-    let e = t / p.c; // b * L + l
-    let b = e / p.l;
+    if t >= p_b * p_l * p_c { return; }
+    let ch = t % p_c;
+    let e = t / p_c; // b * L + l
+    let b = e / p_l;
     let s = idx[e];
     var v = 0.0;
-    if s < p.n {
-        v = x[(b * p.n + s) * p.c + ch];
+    if s < p_n {
+        v = x[(b * p_n + s) * p_c + ch];
     }
     out[t] = v;
 }
 
 @compute @workgroup_size(256)
 fn inv_count(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    read_params();
     let e = index(gid, nwg);
-    if e >= p.b * p.l { return; }
+    if e >= p_b * p_l { return; }
     let s = idx[e];
-    if s < p.n {
-        atomicAdd(&counts[(e / p.l) * p.n + s], 1u);
+    if s < p_n {
+        atomicAdd(&counts[(e / p_l) * p_n + s], 1u);
     }
 }
 
@@ -61,14 +78,15 @@ var<workgroup> partial: array<u32, 256>;
 // One workgroup per cloud; invocation t owns a contiguous chunk of sources.
 @compute @workgroup_size(256)
 fn inv_scan(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    read_params();
     let t = lid.x;
     let b = wid.x;
-    let chunk = (p.n + 255u) / 256u;
-    let s0 = min(p.n, t * chunk);
-    let s1 = min(p.n, s0 + chunk);
+    let chunk = (p_n + 255u) / 256u;
+    let s0 = min(p_n, t * chunk);
+    let s1 = min(p_n, s0 + chunk);
     var sum = 0u;
     for (var s = s0; s < s1; s++) {
-        sum += atomicLoad(&counts[b * p.n + s]);
+        sum += atomicLoad(&counts[b * p_n + s]);
     }
     partial[t] = sum;
     workgroupBarrier();
@@ -76,63 +94,66 @@ fn inv_scan(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id)
     for (var i = 0u; i < t; i++) {
         run += partial[i];
     }
-    let ob = b * (p.n + 1u);
+    let ob = b * (p_n + 1u);
     for (var s = s0; s < s1; s++) {
-        let c = atomicLoad(&counts[b * p.n + s]);
+        let c = atomicLoad(&counts[b * p_n + s]);
         offsets[ob + s] = run;
         run += c;
-        atomicStore(&counts[b * p.n + s], 0u);
+        atomicStore(&counts[b * p_n + s], 0u);
     }
     if t == 255u {
-        offsets[ob + p.n] = run;
+        offsets[ob + p_n] = run;
     }
 }
 
 @compute @workgroup_size(256)
 fn inv_fill(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    read_params();
     let e = index(gid, nwg);
-    if e >= p.b * p.l { return; }
+    if e >= p_b * p_l { return; }
     let s = idx[e];
-    if s >= p.n { return; }
-    let b = e / p.l;
-    let pos = atomicAdd(&counts[b * p.n + s], 1u);
-    unsorted[b * p.l + offsets[b * (p.n + 1u) + s] + pos] = e - b * p.l;
+    if s >= p_n { return; }
+    let b = e / p_l;
+    let pos = atomicAdd(&counts[b * p_n + s], 1u);
+    unsorted[b * p_l + offsets[b * (p_n + 1u) + s] + pos] = e - b * p_l;
 }
 
 @compute @workgroup_size(256)
 fn inv_rank(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    read_params();
     let e = index(gid, nwg);
-    if e >= p.b * p.l { return; }
-    let b = e / p.l;
-    let q = e - b * p.l;
-    let ob = b * (p.n + 1u);
-    if q >= offsets[ob + p.n] { return; } // entries whose index was out of range
+    if e >= p_b * p_l { return; }
+    let b = e / p_l;
+    let q = e - b * p_l;
+    let ob = b * (p_n + 1u);
+    if q >= offsets[ob + p_n] { return; } // entries whose index was out of range
     let l = unsorted[e];
-    let s = idx[b * p.l + l];
+    let s = idx[b * p_l + l];
     let s0 = offsets[ob + s];
     let s1 = offsets[ob + s + 1u];
     var rank = 0u;
     for (var i = s0; i < s1; i++) {
-        rank += select(0u, 1u, unsorted[b * p.l + i] < l);
+        rank += select(0u, 1u, unsorted[b * p_l + i] < l);
     }
-    sorted[b * p.l + s0 + rank] = l;
+    sorted[b * p_l + s0 + rank] = l;
 }
 
 // x is the gradient g [B, L, C] here; out is [B, N, C].
 @compute @workgroup_size(256)
 fn scatter_add(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    read_params();
     let t = index(gid, nwg);
-    if t >= p.b * p.n * p.c { return; }
-    let ch = t % p.c;
-    let e = t / p.c; // b * N + s
-    let b = e / p.n;
-    let s = e - b * p.n;
-    let ob = b * (p.n + 1u);
+    if t >= p_b * p_n * p_c { return; }
+    let ch = t % p_c;
+    let e = t / p_c; // b * N + s
+    let b = e / p_n;
+    let s = e - b * p_n;
+    let ob = b * (p_n + 1u);
     let s0 = offsets[ob + s];
     let s1 = offsets[ob + s + 1u];
     var sum = 0.0;
     for (var i = s0; i < s1; i++) {
-        sum += x[(b * p.l + sorted[b * p.l + i]) * p.c + ch];
+        sum += x[(b * p_l + sorted[b * p_l + i]) * p_c + ch];
     }
     out[t] = sum;
 }
