@@ -30,7 +30,8 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     var a5 = a0 + 20.0;
     var a6 = a0 + 24.0;
     var a7 = a0 + 28.0;
-    for (var it = 0u; it < p.iters; it++) {
+    let iters = p.iters; // read once (on llvmpipe a storage load per lane)
+    for (var it = 0u; it < iters; it++) {
         // ROUNDS rounds of 8 vec4 FMAs (64 flops each) a trip.
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d); a3 = fma(a3, m, d);
         a4 = fma(a4, m, d); a5 = fma(a5, m, d); a6 = fma(a6, m, d); a7 = fma(a7, m, d);
