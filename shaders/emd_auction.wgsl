@@ -48,9 +48,10 @@
 //     only (max / min / select; an exact tie on the best is noted) and a second pass
 //     finds the tie key's choice only for batches where a bidder tied. In batches, in
 //     uniform control flow: 4 points per lane (one load of b_j for four distances) while
-//     more than WG are left, 1 per lane while more than WG / 2 are left, else g = WG /
-//     2^ceil(log2(left)) lanes per point, each scanning every g-th target, the partial
-//     scans merged in workgroup memory (merge: same result as one sequential scan).
+//     more than WG are left, 1 per lane while more than WG / 2 are left (with SHARE:
+//     while more than one is left, see one_per_lane), else g = WG / 2^ceil(log2(left))
+//     lanes per point, each scanning every g-th target, the partial scans merged in
+//     workgroup memory (merge: same result as one sequential scan).
 //     A dispatch may stop between two batches: the bids so far stay in bid / maxbid.
 // (2) resolve: each point whose bid equals the max takes part in atomicMin on winner;
 // (3) assign: the winner of each target evicts the owner (who joins the next list),
@@ -431,12 +432,21 @@ fn coop_lanes(rem: u32) -> u32 {
     return WG >> (32u - countLeadingZeros(rem - 1u));
 }
 
+// Whether a batch of rem <= WG entries scans one entry per lane (lanes past rem repeat the
+// last entry). With SHARE (llvmpipe) from 2 entries on: there every storage load is a
+// loop over the 8 lanes, costing about as much as 11 distances (JIT code under perf), and
+// the shared scan loads once per 8 targets for all its bidders, where g lanes per entry
+// load once per g targets of each entry.
+fn one_per_lane(rem: u32) -> bool {
+    return 2u * rem > WG || (SHARE && SHARE_AVAILABLE && rem > 1u);
+}
+
 fn batch_worst(start: u32, end: u32) -> u32 {
     let rem = end - start;
     if rem > WG {
         return scan4_cost() + key4_cost() + 16u;
     }
-    if 2u * rem > WG {
+    if one_per_lane(rem) {
         return 2u * scang_cost(1u) + 16u;
     }
     return 2u * scang_cost(coop_lanes(rem)) + 16u;
@@ -549,7 +559,7 @@ fn batch(jb: Job, lid: u32) -> u32 {
         }
         return used;
     }
-    if 2u * rem > WG {
+    if one_per_lane(rem) {
         // One entry per lane.
         let k = jb.start + lid;
         let i = entry(jb, min(k, jb.end - 1u));
@@ -575,7 +585,7 @@ fn batch(jb: Job, lid: u32) -> u32 {
         }
         return used;
     }
-    // rem <= WG / 2: g >= 2 lanes per entry.
+    // rem <= WG / 2 (with SHARE: rem = 1): g >= 2 lanes per entry.
     let g = coop_lanes(rem);
     let slot = lid / g;
     let lane = lid % g;
