@@ -13,6 +13,11 @@
 //!   submit + wait.
 //!
 //! Each figure is the median of five runs of N dispatches.
+//!
+//! Then what a lane's load of a vec4 costs from each kind of binding (storage buffer,
+//! uniform array, sampled texture), lane-varying addresses, in a loop of 2,048 loads a
+//! lane over 512 workgroups of 8: the kernel's time per lane-load, best of five, beside
+//! the same loop with no load. On llvmpipe a storage load is a loop over the lanes.
 
 use crate::row::Row;
 use logan_engine::device::{Gpu, Kernel, NOOP};
@@ -245,6 +250,160 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         us(h),
         us(d)
     )));
+    rows.extend(load_rows(g, reps)?);
+    Ok(rows)
+}
+
+/// The load probe's loop; `LOAD` is the expression of one vec4 at `idx`.
+const LOAD_BODY: &str = r#"
+@group(0) @binding(1) var<storage, read_write> out: array<f32>;
+@compute @workgroup_size(8)
+fn main(@builtin(global_invocation_id) g: vec3<u32>, @builtin(local_invocation_index) l: u32) {
+    var acc = vec4<f32>(0.0);
+    for (var j = 0u; j < 2048u; j += 1u) {
+        let idx = (j * 8u + l * 5u + g.x) & 4095u;
+        acc += LOAD;
+    }
+    out[g.x] = acc.x + acc.y + acc.z + acc.w;
+}
+"#;
+
+/// Seconds per lane-load of a vec4 from each binding kind (see the module doc).
+fn load_rows(g: &Gpu, reps: usize) -> Result<Vec<Row>> {
+    use wgpu::util::DeviceExt;
+    let dev = &g.device;
+    let data: Vec<f32> = (0..4096 * 4).map(|i| (i % 97) as f32 * 0.01).collect();
+    let bytes: &[u8] = bytemuck::cast_slice(&data);
+    let init =
+        |usage| dev.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: None, contents: bytes, usage });
+    let (sbuf, ubuf) = (init(wgpu::BufferUsages::STORAGE), init(wgpu::BufferUsages::UNIFORM));
+    let out = Tensor::empty(&[8 * 512], DType::F32, "bench")?;
+    let tex = dev.create_texture_with_data(
+        &g.queue,
+        &wgpu::TextureDescriptor {
+            label: None,
+            size: wgpu::Extent3d { width: 64, height: 64, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING,
+            view_formats: &[],
+        },
+        wgpu::util::TextureDataOrder::LayerMajor,
+        bytes,
+    );
+    let view = tex.create_view(&Default::default());
+    let storage = wgpu::BindingType::Buffer {
+        ty: wgpu::BufferBindingType::Storage { read_only: true },
+        has_dynamic_offset: false,
+        min_binding_size: None,
+    };
+    let cases: [(&str, &str, &str, wgpu::BindingType, wgpu::BindingResource); 5] = [
+        ("none (the loop alone)", "", "vec4<f32>(f32(idx))", storage, sbuf.as_entire_binding()),
+        (
+            "storage buffer",
+            "@group(0) @binding(0) var<storage, read> src: array<vec4<f32>>;",
+            "src[idx]",
+            storage,
+            sbuf.as_entire_binding(),
+        ),
+        (
+            "storage buffer, same address in all lanes",
+            "@group(0) @binding(0) var<storage, read> src: array<vec4<f32>>;",
+            "src[(j * 8u) & 4095u]",
+            storage,
+            sbuf.as_entire_binding(),
+        ),
+        (
+            "uniform array (64 KiB)",
+            "@group(0) @binding(0) var<uniform> src: array<vec4<f32>, 4096>;",
+            "src[idx]",
+            wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            ubuf.as_entire_binding(),
+        ),
+        (
+            "sampled texture (textureLoad)",
+            "@group(0) @binding(0) var src: texture_2d<f32>;",
+            "textureLoad(src, vec2<i32>(i32(idx & 63u), i32(idx >> 6u)), 0)",
+            wgpu::BindingType::Texture {
+                sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                view_dimension: wgpu::TextureViewDimension::D2,
+                multisampled: false,
+            },
+            wgpu::BindingResource::TextureView(&view),
+        ),
+    ];
+    let loads = 512.0 * 8.0 * 2048.0;
+    let mut rows = Vec::new();
+    for (name, decl, load, ty, res) in cases {
+        let src = format!("{decl}\n{}", LOAD_BODY.replace("LOAD", load));
+        let module = dev.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("bench load"),
+            source: wgpu::ShaderSource::Wgsl(src.into()),
+        });
+        let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty,
+            count: None,
+        };
+        let out_ty = wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only: false },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        };
+        let bgl = dev.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: None,
+            entries: &[entry(0, ty), entry(1, out_ty)],
+        });
+        let layout = dev.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: None,
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
+        let pipe = dev.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("bench load"),
+            layout: Some(&layout),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        let bg = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &bgl,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: res },
+                wgpu::BindGroupEntry { binding: 1, resource: out.buffer().as_entire_binding() },
+            ],
+        });
+        let mut best = f64::INFINITY;
+        // The first run compiles the pipeline.
+        for rep in 0..=reps {
+            let mut enc = dev.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                pass.set_pipeline(&pipe);
+                pass.set_bind_group(0, &bg, &[]);
+                pass.dispatch_workgroups(512, 1, 1);
+            }
+            let t = Instant::now();
+            g.queue.submit([enc.finish()]);
+            g.sync()?;
+            if rep > 0 {
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+        }
+        rows.push(Row::new(format!("load vec4: {name}"), best * 1e3, None).note(format!(
+            "{:.2} ns per lane-load (lane-varying address unless said), 512 workgroups of 8, 2,048 loads a lane; one dispatch",
+            best * 1e9 / loads
+        )));
+    }
     Ok(rows)
 }
 
