@@ -19,31 +19,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_start: u32;
-var<private> p_n: u32;
-var<private> p_total: u32;
-var<private> p_slots: u32;
-var<private> p_lr: f32;
-var<private> p_beta1: f32;
-var<private> p_beta2: f32;
-var<private> p_eps: f32;
-var<private> p_bc1: f32;
-var<private> p_bc2: f32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_start = p.start;
-    p_n = p.n;
-    p_total = p.total;
-    p_slots = p.slots;
-    p_lr = p.lr;
-    p_beta1 = p.beta1;
-    p_beta2 = p.beta2;
-    p_eps = p.eps;
-    p_bc1 = p.bc1;
-    p_bc2 = p.bc2;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> grad: array<vec4<f32>>;
@@ -53,17 +35,17 @@ fn read_params() {
 
 @compute @workgroup_size(256)
 fn adam(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let i = gid.x + gid.y * nwg.x * 256u;
-    if i >= p_n { return; }
-    let e = p_start + i;
+    if i >= q.n { return; }
+    let e = q.start + i;
     var g = vec4<f32>(0.0);
-    for (var s = 0u; s < p_slots; s++) {
-        g += grad[s * p_total + e];
+    for (var s = 0u; s < q.slots; s++) {
+        g += grad[s * q.total + e];
     }
-    let mi = p_beta1 * m[e] + (1.0 - p_beta1) * g;
-    let vi = p_beta2 * v[e] + (1.0 - p_beta2) * g * g;
+    let mi = q.beta1 * m[e] + (1.0 - q.beta1) * g;
+    let vi = q.beta2 * v[e] + (1.0 - q.beta2) * g * g;
     m[e] = mi;
     v[e] = vi;
-    param[e] -= p_lr * (mi / p_bc1) / (sqrt(vi / p_bc2) + p_eps);
+    param[e] -= q.lr * (mi / q.bc1) / (sqrt(vi / q.bc2) + q.eps);
 }

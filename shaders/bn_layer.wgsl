@@ -34,27 +34,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_rows: u32;
-var<private> p_k: u32;
-var<private> p_n: u32;
-var<private> p_seed: u32;
-var<private> p_p_drop: f32;
-var<private> p_eps: f32;
-var<private> p_cap: f32;
-var<private> p_unbiased: f32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_rows = p.rows;
-    p_k = p.k;
-    p_n = p.n;
-    p_seed = p.seed;
-    p_p_drop = p.p_drop;
-    p_eps = p.eps;
-    p_cap = p.cap;
-    p_unbiased = p.unbiased;
+fn load_params() {
+    q = p;
 }
 
 // forward
@@ -108,11 +94,11 @@ fn keep4(i: u32, hs: u32) -> vec4<f32> {
         return vec4<f32>(1.0);
     }
     var k: vec4<f32>;
-    let s = 1.0 / (1.0 - p_p_drop);
-    k.x = select(0.0, 1.0, f32(hash(i ^ hs) >> 8u) / 16777216.0 >= p_p_drop);
-    k.y = select(0.0, 1.0, f32(hash((i + 1u) ^ hs) >> 8u) / 16777216.0 >= p_p_drop);
-    k.z = select(0.0, 1.0, f32(hash((i + 2u) ^ hs) >> 8u) / 16777216.0 >= p_p_drop);
-    k.w = select(0.0, 1.0, f32(hash((i + 3u) ^ hs) >> 8u) / 16777216.0 >= p_p_drop);
+    let s = 1.0 / (1.0 - q.p_drop);
+    k.x = select(0.0, 1.0, f32(hash(i ^ hs) >> 8u) / 16777216.0 >= q.p_drop);
+    k.y = select(0.0, 1.0, f32(hash((i + 1u) ^ hs) >> 8u) / 16777216.0 >= q.p_drop);
+    k.z = select(0.0, 1.0, f32(hash((i + 2u) ^ hs) >> 8u) / 16777216.0 >= q.p_drop);
+    k.w = select(0.0, 1.0, f32(hash((i + 3u) ^ hs) >> 8u) / 16777216.0 >= q.p_drop);
     return k * s;
 }
 
@@ -121,7 +107,7 @@ fn dropped(h: vec4<f32>, keep: vec4<f32>) -> vec4<f32> {
     if !DROPOUT {
         return h;
     }
-    return select(vec4<f32>(0.0), h / (1.0 - p_p_drop), keep > vec4<f32>(0.0));
+    return select(vec4<f32>(0.0), h / (1.0 - q.p_drop), keep > vec4<f32>(0.0));
 }
 
 // ---------------------------------------------------------------------------------
@@ -129,8 +115,8 @@ fn dropped(h: vec4<f32>, keep: vec4<f32>) -> vec4<f32> {
 
 // Rows r0 .. r0 + 8 of x at k = 4 kq .. 4 kq + 4 (rows past the end repeat the last).
 fn load_rows(kq: u32, r0: u32, lane: u32) -> array<vec4<f32>, 8> {
-    let k4 = p_k / 4u;
-    let last = p_rows - 1u;
+    let k4 = q.k / 4u;
+    let last = q.rows - 1u;
     if SHARE_AVAILABLE && SHARE {
         return share8(x4[min(r0 + lane, last) * k4 + kq]);
     }
@@ -169,7 +155,7 @@ fn fma8(acc: array<vec4<f32>, 8>, x: array<vec4<f32>, 8>, b0: vec4<f32>, b1: vec
 
 // Stores z for rows r0 .. r0 + 8 (those that exist) and returns their sum.
 fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) -> vec4<f32> {
-    let n4 = p_n / 4u;
+    let n4 = q.n / 4u;
     var sum = vec4<f32>(0.0);
     for (var j = 0u; j < 8u; j++) {
         let r = r0 + j;
@@ -185,7 +171,7 @@ fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) 
             default: { v = acc[7]; }
         }
         v += b;
-        if r < p_rows {
+        if r < q.rows {
             if live {
                 zout4[r * n4 + cq] = v;
             }
@@ -197,18 +183,18 @@ fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) 
 
 @compute @workgroup_size(WG)
 fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    read_params();
+    load_params();
     let lane = lid.x;
-    let n4 = p_n / 4u;
+    let n4 = q.n / 4u;
     let cq_raw = wid.x * WG + lane;
     // Lanes past the last column group compute a copy of it (subgroup broadcasts need
     // every lane in the same loops) and store nothing.
     let live = cq_raw < n4;
     let cq = min(cq_raw, n4 - 1u);
     let b = bias4[cq];
-    let k4 = p_k / 4u;
+    let k4 = q.k / 4u;
     var sum = vec4<f32>(0.0);
-    for (var r0 = 0u; r0 < p_rows; r0 += 8u * RB) {
+    for (var r0 = 0u; r0 < q.rows; r0 += 8u * RB) {
         var acc0: array<vec4<f32>, 8>;
         var acc1: array<vec4<f32>, 8>;
         var acc2: array<vec4<f32>, 8>;
@@ -238,11 +224,11 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
     }
     var mean: vec4<f32>;
     var variance: vec4<f32>;
-    let inv_rows = 1.0 / f32(p_rows);
+    let inv_rows = 1.0 / f32(q.rows);
     if BATCH {
         mean = sum * inv_rows;
         var sq = vec4<f32>(0.0);
-        for (var r = 0u; r < p_rows; r++) {
+        for (var r = 0u; r < q.rows; r++) {
             let d = zout4[r * n4 + cq] - mean;
             sq += d * d;
         }
@@ -253,11 +239,11 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
         mean = stats4[cq];
         variance = stats4[n4 + cq];
     }
-    let inv = inverseSqrt(variance + p_eps);
+    let inv = inverseSqrt(variance + q.eps);
     let g = gamma4[cq];
     let be = beta4[cq];
-    let hs = hash(p_seed);
-    for (var r = 0u; r < p_rows; r++) {
+    let hs = hash(q.seed);
+    for (var r = 0u; r < q.rows; r++) {
         let o = r * n4 + cq;
         let n = (zout4[o] - mean) * inv;
         let h = max(n * g + be, vec4<f32>(0.0));
@@ -276,10 +262,10 @@ struct Column {
 }
 
 fn column(cq: u32) -> Column {
-    let n4 = p_n / 4u;
+    let n4 = q.n / 4u;
     var c: Column;
     c.mean = stats4[cq];
-    c.inv = inverseSqrt(stats4[n4 + cq] + p_eps);
+    c.inv = inverseSqrt(stats4[n4 + cq] + q.eps);
     c.gamma = gamma4[cq];
     c.beta = beta4[cq];
     return c;
@@ -294,18 +280,18 @@ fn grad_h(o: u32, n: vec4<f32>, c: Column, hs: u32) -> vec4<f32> {
 
 @compute @workgroup_size(WG)
 fn backward(@builtin(global_invocation_id) gid: vec3<u32>) {
-    read_params();
-    let n4 = p_n / 4u;
+    load_params();
+    let n4 = q.n / 4u;
     let cq = gid.x;
     if cq >= n4 {
         return;
     }
     let c = column(cq);
-    let hs = hash(p_seed);
-    let inv_rows = 1.0 / f32(p_rows);
+    let hs = hash(q.seed);
+    let inv_rows = 1.0 / f32(q.rows);
     var s_gh = vec4<f32>(0.0);
     var s_ghn = vec4<f32>(0.0);
-    for (var r = 0u; r < p_rows; r++) {
+    for (var r = 0u; r < q.rows; r++) {
         let o = r * n4 + cq;
         let n = (z4[o] - c.mean) * c.inv;
         let gh = grad_h(o, n, c, hs);
@@ -315,7 +301,7 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>) {
     let m_gh = s_gh * inv_rows;
     let m_ghn = s_ghn * inv_rows;
     var s_dz = vec4<f32>(0.0);
-    for (var r = 0u; r < p_rows; r++) {
+    for (var r = 0u; r < q.rows; r++) {
         let o = r * n4 + cq;
         let n = (z4[o] - c.mean) * c.inv;
         let gh = grad_h(o, n, c, hs);
@@ -335,22 +321,22 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(WG)
 fn backward2(@builtin(global_invocation_id) gid: vec3<u32>) {
-    read_params();
-    let n4 = p_n / 4u;
+    load_params();
+    let n4 = q.n / 4u;
     let cq = gid.x;
     if cq >= n4 {
         return;
     }
     let c = column(cq);
-    let hs = hash(p_seed);
-    let rows = f32(p_rows);
+    let hs = hash(q.seed);
+    let rows = f32(q.rows);
     // Pass 1: S1 = sum gh, S2 = sum gh n, T = sum gg n, SG = sum gg, Q = sum gg gh.
     var s1 = vec4<f32>(0.0);
     var s2 = vec4<f32>(0.0);
     var t = vec4<f32>(0.0);
     var sg = vec4<f32>(0.0);
-    var q = vec4<f32>(0.0);
-    for (var r = 0u; r < p_rows; r++) {
+    var qgh = vec4<f32>(0.0);
+    for (var r = 0u; r < q.rows; r++) {
         let o = r * n4 + cq;
         let n = (z4[o] - c.mean) * c.inv;
         let gh = grad_h(o, n, c, hs);
@@ -359,18 +345,18 @@ fn backward2(@builtin(global_invocation_id) gid: vec3<u32>) {
         s2 += gh * n;
         t += gg * n;
         sg += gg;
-        q += gg * gh;
+        qgh += gg * gh;
     }
     // sum gg u, u = gh - S1 / R - n S2 / R (dz = inv gamma u).
-    let sgu = q - s1 * sg / rows - s2 * t / rows;
+    let sgu = qgh - s1 * sg / rows - s2 * t / rows;
     let dgamma = c.inv * sgu;
     let dinv = c.gamma * sgu;
     // n-hat = -gamma inv (gh T + S2 gg) / R; its sum and its sum against n, in closed form.
     let gi = c.gamma * c.inv;
     let s_nhat = -gi * (t * s1 + s2 * sg) / rows;
     let s_nhat_n = -2.0 * gi * s2 * t / rows;
-    let rn4 = p_rows * n4;
-    for (var r = 0u; r < p_rows; r++) {
+    let rn4 = q.rows * n4;
+    for (var r = 0u; r < q.rows; r++) {
         let o = r * n4 + cq;
         let n = (z4[o] - c.mean) * c.inv;
         let a = n * c.gamma + c.beta;
@@ -394,20 +380,20 @@ fn backward2(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(64)
 fn running(@builtin(local_invocation_id) lid: vec3<u32>) {
-    read_params();
+    load_params();
     let s1 = seen[0] + 1.0;
-    let capped = p_cap - max(p_cap - s1, 0.0);
+    let capped = q.cap - max(q.cap - s1, 0.0);
     let m = 1.0 / capped;
-    let n4 = p_n / 4u;
+    let n4 = q.n / 4u;
     // A uniform trip count, so the barrier below is in uniform control flow.
-    for (var i = 0u; i < (p_n + 63u) / 64u; i++) {
+    for (var i = 0u; i < (q.n + 63u) / 64u; i++) {
         let c = i * 64u + lid.x;
-        if c < p_n {
+        if c < q.n {
             let cq = c / 4u;
             let mean = stats4[cq][c % 4u];
             let variance = stats4[n4 + cq][c % 4u];
             run_mean[c] = run_mean[c] + (mean - run_mean[c]) * m;
-            run_var[c] = run_var[c] + (p_unbiased * variance - run_var[c]) * m;
+            run_var[c] = run_var[c] + (q.unbiased * variance - run_var[c]) * m;
         }
     }
     storageBarrier();

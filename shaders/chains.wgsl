@@ -18,19 +18,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_n: u32;
-var<private> p_cols: u32;
-var<private> p_chunk: u32;
-var<private> p_scale: f32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_n = p.n;
-    p_cols = p.cols;
-    p_chunk = p.chunk;
-    p_scale = p.scale;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> a: array<f32>;
@@ -49,11 +43,11 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 
 @compute @workgroup_size(256)
 fn absdiff_sum(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    let e0 = t * p_chunk;
-    if e0 >= p_n { return; }
-    let e1 = min(p_n, e0 + p_chunk);
+    let e0 = t * q.chunk;
+    if e0 >= q.n { return; }
+    let e1 = min(q.n, e0 + q.chunk);
     var s = 0.0;
     for (var e = e0; e < e1; e++) {
         s += abs(a[e] - b[e]);
@@ -63,10 +57,10 @@ fn absdiff_sum(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
 
 @compute @workgroup_size(256)
 fn absdiff_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_n { return; }
-    let d = (g[0] * p_scale) * sign(a[e] - b[e]);
+    if e >= q.n { return; }
+    let d = (g[0] * q.scale) * sign(a[e] - b[e]);
     out[e] = d;
     if WITH_B {
         out2[e] = -d;
@@ -75,12 +69,12 @@ fn absdiff_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
 
 @compute @workgroup_size(256)
 fn row_penalty(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let r = index(gid, nwg);
-    if r >= p_n { return; }
+    if r >= q.n { return; }
     var s = 0.0;
-    for (var c = 0u; c < p_cols; c++) {
-        let v = a[r * p_cols + c];
+    for (var c = 0u; c < q.cols; c++) {
+        let v = a[r * q.cols + c];
         s += v * v;
     }
     let nrm = sqrt(max(s, 0.0));
@@ -91,19 +85,19 @@ fn row_penalty(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
 
 @compute @workgroup_size(256)
 fn row_penalty_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_n { return; }
-    let nrm = aux[e / p_cols];
-    let t = ((g[0] * p_scale) * (nrm - 1.0)) * 2.0;
+    if e >= q.n { return; }
+    let nrm = aux[e / q.cols];
+    let t = ((g[0] * q.scale) * (nrm - 1.0)) * 2.0;
     let w = select(0.0, t * (1.0 / nrm), nrm != 0.0);
     out[e] = a[e] * w;
 }
 
 @compute @workgroup_size(256)
 fn lerp_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_n { return; }
-    out[e] = a[e] + (b[e] - a[e]) * aux[e / p_cols];
+    if e >= q.n { return; }
+    out[e] = a[e] + (b[e] - a[e]) * aux[e / q.cols];
 }

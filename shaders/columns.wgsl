@@ -12,23 +12,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_rows: u32;
-var<private> p_src_cols: u32;
-var<private> p_dst_cols: u32;
-var<private> p_src_off: u32;
-var<private> p_dst_off: u32;
-var<private> p_len: u32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_rows = p.rows;
-    p_src_cols = p.src_cols;
-    p_dst_cols = p.dst_cols;
-    p_src_off = p.src_off;
-    p_dst_off = p.dst_off;
-    p_len = p.len;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> src: array<f32>;
@@ -36,10 +26,10 @@ fn read_params() {
 
 @compute @workgroup_size(256)
 fn copy_cols(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = gid.x + gid.y * nwg.x * 256u;
-    if t >= p_rows * p_len { return; }
-    let r = t / p_len;
-    let c = t % p_len;
-    dst[r * p_dst_cols + p_dst_off + c] = src[r * p_src_cols + p_src_off + c];
+    if t >= q.rows * q.len { return; }
+    let r = t / q.len;
+    let c = t % q.len;
+    dst[r * q.dst_cols + q.dst_off + c] = src[r * q.src_cols + q.src_off + c];
 }

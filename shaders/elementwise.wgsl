@@ -11,23 +11,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_n: u32;
-var<private> p_cols: u32;
-var<private> p_a: f32;
-var<private> p_b: f32;
-var<private> p_seed: u32;
-var<private> p_p_drop: f32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_n = p.n;
-    p_cols = p.cols;
-    p_a = p.a;
-    p_b = p.b;
-    p_seed = p.seed;
-    p_p_drop = p.p_drop;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -66,8 +56,8 @@ fn unary_map(v: vec4<f32>) -> vec4<f32> {
         case 7u: { return 1.0 / v; }                             // recip
         case 8u: { return select(z, 1.0 / v, v != z); }          // recip, 0 at 0
         case 9u: { return inverseSqrt(v); }                      // rsqrt
-        case 10u: { return p_a * v + p_b; }                      // affine
-        default: { return vec4<f32>(p_a); }                      // fill
+        case 10u: { return q.a * v + q.b; }                      // affine
+        default: { return vec4<f32>(q.a); }                      // fill
     }
 }
 
@@ -82,40 +72,40 @@ fn binary_map(a: vec4<f32>, b: vec4<f32>) -> vec4<f32> {
 
 @compute @workgroup_size(256)
 fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let i = index(gid, nwg);
     if V4 {
-        if i < p_n / 4u {
+        if i < q.n / 4u {
             out4[i] = unary_map(x4[i]);
         }
         return;
     }
-    if i >= p_n { return; }
+    if i >= q.n { return; }
     out[i] = unary_map(vec4<f32>(x[i])).x;
 }
 
 @compute @workgroup_size(256)
 fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let i = index(gid, nwg);
     if V4 {
-        if i >= p_n / 4u { return; }
+        if i >= q.n / 4u { return; }
         var b: vec4<f32>;
         switch BROADCAST {
             case 0u: { b = y4[i]; }
-            case 1u: { b = y4[i % (p_cols / 4u)]; }
-            case 2u: { b = vec4<f32>(y[i * 4u / p_cols]); }
+            case 1u: { b = y4[i % (q.cols / 4u)]; }
+            case 2u: { b = vec4<f32>(y[i * 4u / q.cols]); }
             default: { b = vec4<f32>(y[0]); }
         }
         out4[i] = binary_map(x4[i], b);
         return;
     }
-    if i >= p_n { return; }
+    if i >= q.n { return; }
     var j: u32;
     switch BROADCAST {
         case 0u: { j = i; }
-        case 1u: { j = i % p_cols; }
-        case 2u: { j = i / p_cols; }
+        case 1u: { j = i % q.cols; }
+        case 2u: { j = i / q.cols; }
         default: { j = 0u; }
     }
     out[i] = binary_map(vec4<f32>(x[i]), vec4<f32>(y[j])).x;
@@ -130,17 +120,17 @@ fn hash(v: u32) -> u32 {
 
 @compute @workgroup_size(256)
 fn dropout(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let i = index(gid, nwg);
-    if i >= p_n { return; }
-    let u = f32(hash(i ^ hash(p_seed)) >> 8u) / 16777216.0;
-    out[i] = select(0.0, x[i] / (1.0 - p_p_drop), u >= p_p_drop);
+    if i >= q.n { return; }
+    let u = f32(hash(i ^ hash(q.seed)) >> 8u) / 16777216.0;
+    out[i] = select(0.0, x[i] / (1.0 - q.p_drop), u >= q.p_drop);
 }
 
 @compute @workgroup_size(256)
 fn fill(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let i = index(gid, nwg);
-    if i >= p_n { return; }
-    out[i] = p_a;
+    if i >= q.n { return; }
+    out[i] = q.a;
 }

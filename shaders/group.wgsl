@@ -19,19 +19,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_b: u32;
-var<private> p_n: u32;
-var<private> p_c: u32;
-var<private> p_l: u32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_b = p.b;
-    p_n = p.n;
-    p_c = p.c;
-    p_l = p.l;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -48,28 +42,28 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 
 @compute @workgroup_size(256)
 fn gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_b * p_l * p_c { return; }
-    let ch = t % p_c;
-    let e = t / p_c; // b * L + l
-    let b = e / p_l;
+    if t >= q.b * q.l * q.c { return; }
+    let ch = t % q.c;
+    let e = t / q.c; // b * L + l
+    let b = e / q.l;
     let s = idx[e];
     var v = 0.0;
-    if s < p_n {
-        v = x[(b * p_n + s) * p_c + ch];
+    if s < q.n {
+        v = x[(b * q.n + s) * q.c + ch];
     }
     out[t] = v;
 }
 
 @compute @workgroup_size(256)
 fn inv_count(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_b * p_l { return; }
+    if e >= q.b * q.l { return; }
     let s = idx[e];
-    if s < p_n {
-        atomicAdd(&counts[(e / p_l) * p_n + s], 1u);
+    if s < q.n {
+        atomicAdd(&counts[(e / q.l) * q.n + s], 1u);
     }
 }
 
@@ -78,15 +72,15 @@ var<workgroup> partial: array<u32, 256>;
 // One workgroup per cloud; invocation t owns a contiguous chunk of sources.
 @compute @workgroup_size(256)
 fn inv_scan(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-    read_params();
+    load_params();
     let t = lid.x;
     let b = wid.x;
-    let chunk = (p_n + 255u) / 256u;
-    let s0 = min(p_n, t * chunk);
-    let s1 = min(p_n, s0 + chunk);
+    let chunk = (q.n + 255u) / 256u;
+    let s0 = min(q.n, t * chunk);
+    let s1 = min(q.n, s0 + chunk);
     var sum = 0u;
     for (var s = s0; s < s1; s++) {
-        sum += atomicLoad(&counts[b * p_n + s]);
+        sum += atomicLoad(&counts[b * q.n + s]);
     }
     partial[t] = sum;
     workgroupBarrier();
@@ -94,66 +88,66 @@ fn inv_scan(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id)
     for (var i = 0u; i < t; i++) {
         run += partial[i];
     }
-    let ob = b * (p_n + 1u);
+    let ob = b * (q.n + 1u);
     for (var s = s0; s < s1; s++) {
-        let c = atomicLoad(&counts[b * p_n + s]);
+        let c = atomicLoad(&counts[b * q.n + s]);
         offsets[ob + s] = run;
         run += c;
-        atomicStore(&counts[b * p_n + s], 0u);
+        atomicStore(&counts[b * q.n + s], 0u);
     }
     if t == 255u {
-        offsets[ob + p_n] = run;
+        offsets[ob + q.n] = run;
     }
 }
 
 @compute @workgroup_size(256)
 fn inv_fill(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_b * p_l { return; }
+    if e >= q.b * q.l { return; }
     let s = idx[e];
-    if s >= p_n { return; }
-    let b = e / p_l;
-    let pos = atomicAdd(&counts[b * p_n + s], 1u);
-    unsorted[b * p_l + offsets[b * (p_n + 1u) + s] + pos] = e - b * p_l;
+    if s >= q.n { return; }
+    let b = e / q.l;
+    let pos = atomicAdd(&counts[b * q.n + s], 1u);
+    unsorted[b * q.l + offsets[b * (q.n + 1u) + s] + pos] = e - b * q.l;
 }
 
 @compute @workgroup_size(256)
 fn inv_rank(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let e = index(gid, nwg);
-    if e >= p_b * p_l { return; }
-    let b = e / p_l;
-    let q = e - b * p_l;
-    let ob = b * (p_n + 1u);
-    if q >= offsets[ob + p_n] { return; } // entries whose index was out of range
+    if e >= q.b * q.l { return; }
+    let b = e / q.l;
+    let pos = e - b * q.l;
+    let ob = b * (q.n + 1u);
+    if pos >= offsets[ob + q.n] { return; } // entries whose index was out of range
     let l = unsorted[e];
-    let s = idx[b * p_l + l];
+    let s = idx[b * q.l + l];
     let s0 = offsets[ob + s];
     let s1 = offsets[ob + s + 1u];
     var rank = 0u;
     for (var i = s0; i < s1; i++) {
-        rank += select(0u, 1u, unsorted[b * p_l + i] < l);
+        rank += select(0u, 1u, unsorted[b * q.l + i] < l);
     }
-    sorted[b * p_l + s0 + rank] = l;
+    sorted[b * q.l + s0 + rank] = l;
 }
 
 // x is the gradient g [B, L, C] here; out is [B, N, C].
 @compute @workgroup_size(256)
 fn scatter_add(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_b * p_n * p_c { return; }
-    let ch = t % p_c;
-    let e = t / p_c; // b * N + s
-    let b = e / p_n;
-    let s = e - b * p_n;
-    let ob = b * (p_n + 1u);
+    if t >= q.b * q.n * q.c { return; }
+    let ch = t % q.c;
+    let e = t / q.c; // b * N + s
+    let b = e / q.n;
+    let s = e - b * q.n;
+    let ob = b * (q.n + 1u);
     let s0 = offsets[ob + s];
     let s1 = offsets[ob + s + 1u];
     var sum = 0.0;
     for (var i = s0; i < s1; i++) {
-        sum += x[(b * p_l + sorted[b * p_l + i]) * p_c + ch];
+        sum += x[(b * q.l + sorted[b * q.l + i]) * q.c + ch];
     }
     out[t] = sum;
 }

@@ -28,11 +28,15 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation: on llvmpipe `p` is a storage
-// buffer, and a read of it inside the k loop is a load per lane and trip.
-var<private> dm: u32;
-var<private> dn: u32;
-var<private> dk: u32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
+
+fn load_params() {
+    q = p;
+}
+
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
@@ -60,8 +64,8 @@ override LANES_ON_ROWS: bool = false;
 
 // B for 4 consecutive k at k0 (kq = k0 / 4) and the invocation's columns: [kk * 2 + q].
 fn load_b(k0: u32, kq: u32, col0: u32, tail: bool) -> array<vec4<f32>, 8> {
-    let n = dn;
-    let kmax = dk - 1u;
+    let n = q.n;
+    let kmax = q.k - 1u;
     var bt: array<vec4<f32>, 8>;
     if VB && !TB {
         let c0 = min(col0, n - 4u) / 4u;
@@ -82,7 +86,7 @@ fn load_b(k0: u32, kq: u32, col0: u32, tail: bool) -> array<vec4<f32>, 8> {
         }
     } else if VB && TB {
         // Columns are rows of the stored B^T: one vec4 covers the 4 k of one column.
-        let kq4 = dk / 4u;
+        let kq4 = q.k / 4u;
         var u: array<vec4<f32>, 8>;
         u[0] = b4[min(col0, n - 1u) * kq4 + kq];
         u[1] = b4[min(col0 + 1u, n - 1u) * kq4 + kq];
@@ -117,7 +121,7 @@ fn load_b(k0: u32, kq: u32, col0: u32, tail: bool) -> array<vec4<f32>, 8> {
     if tail {
         // Rows of B past K are zero too, so 0 * inf cannot make a NaN.
         let z = vec4<f32>(0.0);
-        let live = vec4<u32>(k0, k0 + 1u, k0 + 2u, k0 + 3u) < vec4<u32>(dk);
+        let live = vec4<u32>(k0, k0 + 1u, k0 + 2u, k0 + 3u) < vec4<u32>(q.k);
         bt[0] = select(z, bt[0], live.x);
         bt[1] = select(z, bt[1], live.x);
         bt[2] = select(z, bt[2], live.y);
@@ -132,22 +136,22 @@ fn load_b(k0: u32, kq: u32, col0: u32, tail: bool) -> array<vec4<f32>, 8> {
 
 // B[k, c0 .. c0 + 4] one value at a time (unaligned shapes), indices clamped.
 fn load_b_scalar(k_: u32, c0: u32, tail: bool) -> vec4<f32> {
-    let n = dn;
-    let k = select(k_, min(k_, dk - 1u), tail);
+    let n = q.n;
+    let k = select(k_, min(k_, q.k - 1u), tail);
     let j0 = min(c0, n - 1u);
     let j1 = min(c0 + 1u, n - 1u);
     let j2 = min(c0 + 2u, n - 1u);
     let j3 = min(c0 + 3u, n - 1u);
     if TB {
-        return vec4<f32>(b[j0 * dk + k], b[j1 * dk + k], b[j2 * dk + k], b[j3 * dk + k]);
+        return vec4<f32>(b[j0 * q.k + k], b[j1 * q.k + k], b[j2 * q.k + k], b[j3 * q.k + k]);
     }
     return vec4<f32>(b[k * n + j0], b[k * n + j1], b[k * n + j2], b[k * n + j3]);
 }
 
 // A for rows r0 .. r0 + 4 at 4 consecutive k from k0: [row] = vec4 over k.
 fn load_a(k0: u32, kq: u32, r0: u32, tail: bool) -> array<vec4<f32>, 4> {
-    let m = dm;
-    let kk = dk;
+    let m = q.m;
+    let kk = q.k;
     var at: array<vec4<f32>, 4>;
     if VA && !TA {
         let kq4 = kk / 4u;
@@ -187,8 +191,8 @@ fn load_a(k0: u32, kq: u32, r0: u32, tail: bool) -> array<vec4<f32>, 4> {
 
 // A[row, k0 .. k0 + 4] one value at a time, indices clamped.
 fn load_a_scalar(k0: u32, row: u32, tail: bool) -> vec4<f32> {
-    let m = dm;
-    let kk = dk;
+    let m = q.m;
+    let kk = q.k;
     let r = min(row, m - 1u);
     let k1 = select(k0 + 1u, min(k0 + 1u, kk - 1u), tail);
     let k2 = select(k0 + 2u, min(k0 + 2u, kk - 1u), tail);
@@ -225,8 +229,8 @@ fn fma_row(acc: vec4<f32>, x: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<
 }
 
 fn store4(row: u32, col: u32, v_: vec4<f32>, bq: vec4<f32>) {
-    let m = dm;
-    let n = dn;
+    let m = q.m;
+    let n = q.n;
     if row >= m { return; }
     var v = v_ + bq;
     if RELU { v = max(v, vec4<f32>(0.0)); }
@@ -260,15 +264,13 @@ fn store_group(acc: array<vec4<f32>, 8>, r: u32, col0: u32, b0: vec4<f32>, b1: v
 
 fn bias4(col: u32) -> vec4<f32> {
     if !BIAS { return vec4<f32>(0.0); }
-    let n1 = dn - 1u;
+    let n1 = q.n - 1u;
     return vec4<f32>(bias[min(col, n1)], bias[min(col + 1u, n1)], bias[min(col + 2u, n1)], bias[min(col + 3u, n1)]);
 }
 
 @compute @workgroup_size(WG)
 fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    dm = p.m;
-    dn = p.n;
-    dk = p.k;
+    load_params();
     // Workgroups: x over column blocks, y (and z past 65,535) over row blocks.
     let wy = wid.y + wid.z * nwg.y;
     var row0: u32;
@@ -285,7 +287,7 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
     var acc1: array<vec4<f32>, 8>;
     var acc2: array<vec4<f32>, 8>;
     var acc3: array<vec4<f32>, 8>;
-    let k4 = dk / 4u;
+    let k4 = q.k / 4u;
     for (var kq = 0u; kq < k4; kq++) {
         let k0 = kq * 4u;
         let bt = load_b(k0, kq, col0, false);
@@ -294,7 +296,7 @@ fn matmul(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
         if TM > 8u { acc2 = fma_group(acc2, load_a(k0, kq, row0 + 8u, false), bt); }
         if TM > 12u { acc3 = fma_group(acc3, load_a(k0, kq, row0 + 12u, false), bt); }
     }
-    if dk % 4u != 0u {
+    if q.k % 4u != 0u {
         // The k tail: the same step with k clamped and the missing k zeroed.
         let k0 = k4 * 4u;
         let bt = load_b(k0, k4, col0, true);

@@ -20,6 +20,15 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
+
+fn load_params() {
+    q = p;
+}
+
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
@@ -46,14 +55,12 @@ fn load_b4(i: u32) -> vec4<f32> {
 
 // B at 4 consecutive k from 4 kq for one vec4 column group, whose offset at kq = 0 is
 // `base` ([K, N]: the group's index; TB, [N, K]: its first column's row index).
-// [j] = row 4 kq + j. (Bases are computed once, before the loop; so are k4 = K / 4 and
-// n4 = N / 4, passed in: on llvmpipe `p` is a storage buffer, and a read of it inside
-// the loop is a load per lane and trip.)
-fn load_b(kq: u32, base: u32, k4: u32, n4: u32) -> array<vec4<f32>, 4> {
+// [j] = row 4 kq + j. (Bases are computed once, before the loop.)
+fn load_b(kq: u32, base: u32) -> array<vec4<f32>, 4> {
     var bt: array<vec4<f32>, 4>;
     if TB {
         // One vec4 holds 4 k of one column; transpose 4 columns.
-        let kq4 = k4;
+        let kq4 = q.k / 4u;
         let u0 = load_b4(base + kq);
         let u1 = load_b4(base + kq4 + kq);
         let u2 = load_b4(base + 2u * kq4 + kq);
@@ -63,6 +70,7 @@ fn load_b(kq: u32, base: u32, k4: u32, n4: u32) -> array<vec4<f32>, 4> {
         bt[2] = vec4<f32>(u0.z, u1.z, u2.z, u3.z);
         bt[3] = vec4<f32>(u0.w, u1.w, u2.w, u3.w);
     } else {
+        let n4 = q.n / 4u;
         let o = base + kq * 4u * n4;
         bt[0] = load_b4(o);
         bt[1] = load_b4(o + n4);
@@ -74,7 +82,7 @@ fn load_b(kq: u32, base: u32, k4: u32, n4: u32) -> array<vec4<f32>, 4> {
 
 fn b_base(cq: u32) -> u32 {
     if TB {
-        return cq * 4u * (p.k / 4u);
+        return cq * 4u * (q.k / 4u);
     }
     return cq;
 }
@@ -86,19 +94,18 @@ fn b_base(cq: u32) -> u32 {
 fn a_base(h: u32, row0: u32, lane: u32) -> u32 {
     if TA {
         // Stored [K, M]: lane 4 j + i loads rows 8 h + 4 j .. + 4 at k = 4 kq + i.
-        let m4 = p.m / 4u;
+        let m4 = q.m / 4u;
         return (lane % 4u) * m4 + min(row0 / 4u + 2u * h + lane / 4u, m4 - 1u);
     }
     // Stored [M, K]: lane l loads 4 k of row 8 h + l.
-    return min(row0 + 8u * h + lane, p.m - 1u) * (p.k / 4u);
+    return min(row0 + 8u * h + lane, q.m - 1u) * (q.k / 4u);
 }
 
-// Rows 8 h .. 8 h + 8 of the block at 4 k from 4 kq: [r] = vec4 over k (m = M, read
-// once, as in load_b).
-fn load_rows(kq: u32, base: u32, m: u32) -> array<vec4<f32>, 8> {
+// Rows 8 h .. 8 h + 8 of the block at 4 k from 4 kq: [r] = vec4 over k.
+fn load_rows(kq: u32, base: u32) -> array<vec4<f32>, 8> {
     if TA {
         // Row 4 j + c gathers component c from lanes 4 j .. 4 j + 4.
-        let w = share8(a4[base + kq * m]);
+        let w = share8(a4[base + kq * q.m]);
         var x: array<vec4<f32>, 8>;
         x[0] = vec4<f32>(w[0].x, w[1].x, w[2].x, w[3].x);
         x[1] = vec4<f32>(w[0].y, w[1].y, w[2].y, w[3].y);
@@ -153,8 +160,8 @@ fn bias4(cq: u32) -> vec4<f32> {
     return vec4<f32>(bias[c], bias[c + 1u], bias[c + 2u], bias[c + 3u]);
 }
 
-fn store_row(row: u32, cq: u32, v0_: vec4<f32>, v1_: vec4<f32>, live0: bool, live1: bool, m: u32, n4: u32) {
-    if row >= m {
+fn store_row(row: u32, cq: u32, v0_: vec4<f32>, v1_: vec4<f32>, live0: bool, live1: bool) {
+    if row >= q.m {
         return;
     }
     var v0 = v0_;
@@ -163,7 +170,7 @@ fn store_row(row: u32, cq: u32, v0_: vec4<f32>, v1_: vec4<f32>, live0: bool, liv
         v0 = max(v0, vec4<f32>(0.0));
         v1 = max(v1, vec4<f32>(0.0));
     }
-    let o = row * n4 + cq;
+    let o = row * (q.n / 4u) + cq;
     if live0 {
         c4[o] = v0;
     }
@@ -173,23 +180,24 @@ fn store_row(row: u32, cq: u32, v0_: vec4<f32>, v1_: vec4<f32>, live0: bool, liv
 }
 
 // Written out rather than looped so that acc is only ever indexed by constants.
-fn store8(acc: array<vec4<f32>, 16>, row: u32, cq: u32, live0: bool, live1: bool, b0: vec4<f32>, b1: vec4<f32>, m: u32, n4: u32) {
-    store_row(row, cq, acc[0] + b0, acc[1] + b1, live0, live1, m, n4);
-    store_row(row + 1u, cq, acc[2] + b0, acc[3] + b1, live0, live1, m, n4);
-    store_row(row + 2u, cq, acc[4] + b0, acc[5] + b1, live0, live1, m, n4);
-    store_row(row + 3u, cq, acc[6] + b0, acc[7] + b1, live0, live1, m, n4);
-    store_row(row + 4u, cq, acc[8] + b0, acc[9] + b1, live0, live1, m, n4);
-    store_row(row + 5u, cq, acc[10] + b0, acc[11] + b1, live0, live1, m, n4);
-    store_row(row + 6u, cq, acc[12] + b0, acc[13] + b1, live0, live1, m, n4);
-    store_row(row + 7u, cq, acc[14] + b0, acc[15] + b1, live0, live1, m, n4);
+fn store8(acc: array<vec4<f32>, 16>, row: u32, cq: u32, live0: bool, live1: bool, b0: vec4<f32>, b1: vec4<f32>) {
+    store_row(row, cq, acc[0] + b0, acc[1] + b1, live0, live1);
+    store_row(row + 1u, cq, acc[2] + b0, acc[3] + b1, live0, live1);
+    store_row(row + 2u, cq, acc[4] + b0, acc[5] + b1, live0, live1);
+    store_row(row + 3u, cq, acc[6] + b0, acc[7] + b1, live0, live1);
+    store_row(row + 4u, cq, acc[8] + b0, acc[9] + b1, live0, live1);
+    store_row(row + 5u, cq, acc[10] + b0, acc[11] + b1, live0, live1);
+    store_row(row + 6u, cq, acc[12] + b0, acc[13] + b1, live0, live1);
+    store_row(row + 7u, cq, acc[14] + b0, acc[15] + b1, live0, live1);
 }
 
 @compute @workgroup_size(8)
 fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    load_params();
     // Workgroups: x over column blocks, y (and z past 65,535) over row blocks.
     let lane = lid.x;
     let row0 = (wid.y + wid.z * nwg.y) * 8u * RB;
-    let n4 = p.n / 4u;
+    let n4 = q.n / 4u;
     let cq = (wid.x * 8u + lane) * TQ;
     // Columns past the edge load the last column group (and are not stored).
     let cq0 = min(cq, n4 - 1u);
@@ -205,29 +213,28 @@ fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id
     var acc2: array<vec4<f32>, 16>;
     var acc3: array<vec4<f32>, 16>;
     // Uniform trip count: subgroupBroadcast needs all 8 lanes.
-    let k4 = p.k / 4u;
-    let m = p.m;
+    let k4 = q.k / 4u;
     for (var kq = 0u; kq < k4; kq++) {
-        let b0 = load_b(kq, bb0, k4, n4);
+        let b0 = load_b(kq, bb0);
         var b1 = b0;
         if TQ > 1u {
-            b1 = load_b(kq, bb1, k4, n4);
+            b1 = load_b(kq, bb1);
         }
-        acc0 = fma8(acc0, load_rows(kq, ab0, m), b0, b1);
-        acc1 = fma8(acc1, load_rows(kq, ab1, m), b0, b1);
+        acc0 = fma8(acc0, load_rows(kq, ab0), b0, b1);
+        acc1 = fma8(acc1, load_rows(kq, ab1), b0, b1);
         if RB > 2u {
-            acc2 = fma8(acc2, load_rows(kq, ab2, m), b0, b1);
-            acc3 = fma8(acc3, load_rows(kq, ab3, m), b0, b1);
+            acc2 = fma8(acc2, load_rows(kq, ab2), b0, b1);
+            acc3 = fma8(acc3, load_rows(kq, ab3), b0, b1);
         }
     }
     let live0 = cq < n4;
     let live1 = cq + 1u < n4;
     let bias0 = bias4(cq0);
     let bias1 = bias4(cq1);
-    store8(acc0, row0, cq, live0, live1, bias0, bias1, m, n4);
-    store8(acc1, row0 + 8u, cq, live0, live1, bias0, bias1, m, n4);
+    store8(acc0, row0, cq, live0, live1, bias0, bias1);
+    store8(acc1, row0 + 8u, cq, live0, live1, bias0, bias1);
     if RB > 2u {
-        store8(acc2, row0 + 16u, cq, live0, live1, bias0, bias1, m, n4);
-        store8(acc3, row0 + 24u, cq, live0, live1, bias0, bias1, m, n4);
+        store8(acc2, row0 + 16u, cq, live0, live1, bias0, bias1);
+        store8(acc3, row0 + 24u, cq, live0, live1, bias0, bias1);
     }
 }

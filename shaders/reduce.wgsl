@@ -10,21 +10,13 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// Private copies of p's fields, set once per invocation (read_params, first in every
-// entry point): on llvmpipe `p` is a storage buffer, and every read of it is a load
-// per lane (inside a loop: per lane and trip).
-var<private> p_a: u32;
-var<private> p_k: u32;
-var<private> p_i: u32;
-var<private> p_chunk: u32;
-var<private> p_scale: f32;
+// A private copy of the parameters, made once per invocation (load_params, first in every
+// entry point, as in emd_auction.wgsl): on llvmpipe `p` is a storage buffer, and every read
+// of it is a load looped over the lanes (inside a loop: once per trip).
+var<private> q: Params;
 
-fn read_params() {
-    p_a = p.a;
-    p_k = p.k;
-    p_i = p.i;
-    p_chunk = p.chunk;
-    p_scale = p.scale;
+fn load_params() {
+    q = p;
 }
 
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -39,45 +31,45 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 // out[a, c, i] = sum over k in chunk c of x[a, k, i]; with chunk = K this is the full sum.
 @compute @workgroup_size(256)
 fn sum_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    let chunks = (p_k + p_chunk - 1u) / p_chunk;
-    if t >= p_a * chunks * p_i { return; }
-    let i = t % p_i;
-    let c = (t / p_i) % chunks;
-    let a = t / (p_i * chunks);
-    let k0 = c * p_chunk;
-    let k1 = min(p_k, k0 + p_chunk);
+    let chunks = (q.k + q.chunk - 1u) / q.chunk;
+    if t >= q.a * chunks * q.i { return; }
+    let i = t % q.i;
+    let c = (t / q.i) % chunks;
+    let a = t / (q.i * chunks);
+    let k0 = c * q.chunk;
+    let k1 = min(q.k, k0 + q.chunk);
     var s = 0.0;
     for (var k = k0; k < k1; k++) {
-        s += x[(a * p_k + k) * p_i + i];
+        s += x[(a * q.k + k) * q.i + i];
     }
-    out[t] = s * p_scale;
+    out[t] = s * q.scale;
 }
 
 // out[a, k, i] = x[a, i] * scale
 @compute @workgroup_size(256)
 fn expand_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_a * p_k * p_i { return; }
-    let i = t % p_i;
-    let a = t / (p_i * p_k);
-    out[t] = x[a * p_i + i] * p_scale;
+    if t >= q.a * q.k * q.i { return; }
+    let i = t % q.i;
+    let a = t / (q.i * q.k);
+    out[t] = x[a * q.i + i] * q.scale;
 }
 
 // out_idx[a, i] = the first k with the largest x[a, k, i].
 @compute @workgroup_size(256)
 fn argmax_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_a * p_i { return; }
-    let i = t % p_i;
-    let a = t / p_i;
-    var best = x[a * p_k * p_i + i];
+    if t >= q.a * q.i { return; }
+    let i = t % q.i;
+    let a = t / q.i;
+    var best = x[a * q.k * q.i + i];
     var arg = 0u;
-    for (var k = 1u; k < p_k; k++) {
-        let v = x[(a * p_k + k) * p_i + i];
+    for (var k = 1u; k < q.k; k++) {
+        let v = x[(a * q.k + k) * q.i + i];
         if v > best {
             best = v;
             arg = k;
@@ -89,23 +81,23 @@ fn argmax_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 // out[a, i] = x[a, idx[a, i], i]
 @compute @workgroup_size(256)
 fn gather_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_a * p_i { return; }
-    let i = t % p_i;
-    let a = t / p_i;
-    out[t] = x[(a * p_k + idx[t]) * p_i + i];
+    if t >= q.a * q.i { return; }
+    let i = t % q.i;
+    let a = t / q.i;
+    out[t] = x[(a * q.k + idx[t]) * q.i + i];
 }
 
 // out[a, k, i] = x[a, i] where idx[a, i] == k, else 0 (the adjoint of gather_mid; no atomics).
 @compute @workgroup_size(256)
 fn scatter_mid(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    read_params();
+    load_params();
     let t = index(gid, nwg);
-    if t >= p_a * p_k * p_i { return; }
-    let i = t % p_i;
-    let k = (t / p_i) % p_k;
-    let a = t / (p_i * p_k);
-    let s = a * p_i + i;
+    if t >= q.a * q.k * q.i { return; }
+    let i = t % q.i;
+    let k = (t / q.i) % q.k;
+    let a = t / (q.i * q.k);
+    let s = a * q.i + i;
     out[t] = select(0.0, x[s], idx[s] == k);
 }
