@@ -45,7 +45,7 @@
 // One round, for the m points of the current list:
 // (1) bids: each point scans all b_j: value = -||a_i - b_j|| - price_j, best and second
 //     best, bid = price_best + (best - second) + eps, atomicMax. The scan keeps values
-//     only (max / min / select; an exact tie on the best is noted) and a second pass
+//     only (compares and selects; an exact tie on the best is noted) and a second pass
 //     finds the tie key's choice only for batches where a bidder tied. In batches, in
 //     uniform control flow: 4 points per lane (one load of b_j for four distances) while
 //     more than WG are left, 1 per lane while more than WG / 2 are left (with SHARE:

@@ -79,7 +79,7 @@
 //!
 //! The GPU version computes `dist` with its own sqrt (WGSL does not require correct
 //! rounding), so it matches this reference in cost and gap, not necessarily bit for bit.
-//! Its scans keep values only (max / min / select) and find the tie key's choice in a
+//! Its scans keep values only (compares and selects) and find the tie key's choice in a
 //! second pass when a bidder tied: the same result as [`bid_phase`].
 
 // Index loops on purpose: each loop body is one GPU invocation.
