@@ -11,13 +11,19 @@
 //! (`gpu().sync()`): sync-separated wall time, since the engine has no timestamp queries
 //! wired; shares are of the sum of the phases. A step slower than [`SLOW_STEP_S`] is
 //! timed once and not broken down (the paper's step on lavapipe takes minutes).
+//!
+//! Cases: the paper's network at B = 32 and 4, reduced ones, and the README main job's
+//! step (`small preset B=16`: the small preset's network, batch and EMD settings, timed
+//! against its former EMD cap). `LOGAN_AE_CASES=text` keeps the cases whose label
+//! contains it; with `LOGAN_PROFILE=1` one more step runs with every dispatch waited for
+//! alone, and its device time per kernel is listed (the 16 costliest).
 
 use crate::pointcloud::sphere;
 use crate::row::Row;
 use logan_engine::ops::emd;
 use logan_engine::optim::{Adam, AdamConfig};
 use logan_engine::{gpu, Result, Tensor};
-use logan_gpu::config::{AeConfig, AeTrainConfig};
+use logan_gpu::config::{AeConfig, AeTrainConfig, Preset};
 use logan_gpu::model::autoencoder::Autoencoder;
 use logan_gpu::stage_ae::emd_params;
 use std::time::Instant;
@@ -32,21 +38,52 @@ struct Case {
     label: String,
     cfg: AeConfig,
     b: usize,
+    train: AeTrainConfig,
+    /// Other EMD settings timed against the case's own, alternating: (what they are, them).
+    compare: Option<(&'static str, emd::AuctionParams)>,
 }
 
 fn cases(quick: bool) -> Vec<Case> {
-    let c = |label: &str, cfg: AeConfig, b: usize| Case { label: label.into(), cfg, b };
-    if quick {
+    let c = |label: &str, cfg: AeConfig, b: usize| Case {
+        label: label.into(),
+        cfg,
+        b,
+        train: AeTrainConfig::default(),
+        compare: None,
+    };
+    let all = if quick {
         vec![c("small(64,8) B=2", AeConfig::small(64, 8), 2)]
     } else {
+        let small = Preset::Small.ae_training();
         vec![
             c("paper B=32", AeConfig::default(), 32),
-            c("small(256,4) B=32", AeConfig::small(256, 4), 32),
+            Case {
+                compare: Some((
+                    "absolute eps 0.1 -> 0.005, 2000 rounds per phase (the defaults before relative eps)",
+                    emd::AuctionParams::absolute(0.1, 0.005, 0.25, 2000),
+                )),
+                ..c("small(256,4) B=32", AeConfig::small(256, 4), 32)
+            },
+            // The README main job's step: the small preset's network, batch and EMD settings.
+            Case {
+                train: small.clone(),
+                compare: Some((
+                    "100 rounds per phase (the small preset's cap before it was lowered)",
+                    emd::AuctionParams { max_rounds: 100, ..emd_params(&small) },
+                )),
+                ..c("small preset B=16", Preset::Small.autoencoder(None), small.batch)
+            },
             c("small(1024,2) B=8", AeConfig::small(1024, 2), 8),
             // Paper widths and points at a batch that lavapipe runs in seconds: the
             // phase breakdown of the paper's network there.
             c("paper B=4", AeConfig::default(), 4),
         ]
+    };
+    // LOGAN_AE_CASES=text keeps the cases whose label contains it (the paper's step takes
+    // minutes on lavapipe).
+    match std::env::var("LOGAN_AE_CASES") {
+        Ok(f) => all.into_iter().filter(|c| c.label.contains(f.as_str())).collect(),
+        Err(_) => all,
     }
 }
 
@@ -58,8 +95,8 @@ struct Model {
 }
 
 impl Model {
-    fn new(cfg: &AeConfig) -> Result<Model> {
-        let train = AeTrainConfig::default();
+    fn new(cfg: &AeConfig, train: &AeTrainConfig) -> Result<Model> {
+        let train = train.clone();
         let ae = Autoencoder::new(cfg, train.seed)?;
         let adam = Adam::new(ae.params(), AdamConfig { lr: train.lr, ..AdamConfig::default() })?;
         let emd = emd_params(&train);
@@ -126,7 +163,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     let g = gpu()?;
     let held0 = g.stats().bytes_held;
     let n = case.cfg.points;
-    let mut m = Model::new(&case.cfg)?;
+    let mut m = Model::new(&case.cfg, &case.train)?;
     let batches: Vec<Tensor> =
         (0..2).map(|s| Tensor::from_f32(&sphere(case.b, n, 100 + s), &[case.b, n, 3])).collect::<Result<_>>()?;
     // Warm-up (pipeline creation, pool fill).
@@ -148,7 +185,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     // The unfused path (`set_fused(false)`) on a twin model: its dispatches, and steps
     // alternating with the fused ones so both see the same machine load. A slow case
     // (the paper's step on lavapipe) keeps its one fused timing and has no twin.
-    let mut twin = if slow { None } else { Some(Model::new(&case.cfg)?) };
+    let mut twin = if slow { None } else { Some(Model::new(&case.cfg, &case.train)?) };
     let mut unfused_dispatches = 0;
     if let Some(twin) = twin.as_mut() {
         logan_engine::set_fused(false);
@@ -189,12 +226,10 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         }
     }
 
-    // The small preset's step with the EMD settings before eps became relative (absolute
-    // 0.1 .. 0.005, 2000 rounds per phase), alternated with the current ones.
+    // The step with the case's other EMD settings, alternated with its own.
     let mut former = None;
-    if case.label.starts_with("small(256,4)") {
+    if let Some((_, old)) = case.compare {
         let current = m.emd;
-        let old = emd::AuctionParams::absolute(0.1, 0.005, 0.25, 2000);
         let (mut best_new, mut best_old) = (f64::INFINITY, f64::INFINITY);
         for r in 0..reps {
             for (params, best) in [(current, &mut best_new), (old, &mut best_old)] {
@@ -223,6 +258,15 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         phases_unfused = best_phases(&r?);
     }
     drop(twin);
+    // LOGAN_PROFILE=1: one more step with every dispatch waited for alone: device time
+    // per kernel, for the rows below.
+    let mut kernels = Vec::new();
+    if logan_engine::device::profiling() {
+        g.reset_kernel_times();
+        m.step(&batches[0])?;
+        g.sync()?;
+        kernels = g.kernel_times();
+    }
     let outside_emd = |p: &[(&str, f64)]| -> f64 { p.iter().filter(|(n, _)| *n != "EMD+loss").map(|(_, v)| v).sum() };
     let (rest, rest_unfused) = (outside_emd(&phases), outside_emd(&phases_unfused));
 
@@ -269,10 +313,9 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
     if slow {
         return Ok(rows);
     }
-    if let Some((new, old)) = former {
+    if let (Some((new, old)), Some((what, _))) = (former, case.compare) {
         rows.push(Row::new(format!("step {} former EMD settings", case.label), old * 1e3, None).note(format!(
-            "absolute eps 0.1 -> 0.005, 2000 rounds per phase (the defaults before relative eps), alternated in this \
-             process with the current settings ({:.1} ms): {:.2}x",
+            "{what}, alternated in this process with the current settings ({:.1} ms): {:.2}x",
             new * 1e3,
             old / new
         )));
@@ -287,6 +330,14 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
             "{:.1}% of the phased step ({:.1} ms; sync-separated wall time, no timestamp queries)",
             100.0 * v / phase_sum,
             phase_sum * 1e3
+        )));
+    }
+    let kernel_sum: f64 = kernels.iter().map(|k| k.1).sum();
+    for (name, secs, count) in kernels.iter().take(16) {
+        rows.push(Row::new(format!("  {} kernel {name}", case.label), secs * 1e3, None).note(format!(
+            "{count} dispatches, {:.1}% of the profiled step's {:.1} ms (LOGAN_PROFILE: each dispatch waited for alone)",
+            100.0 * secs / kernel_sum,
+            kernel_sum * 1e3
         )));
     }
     Ok(rows)

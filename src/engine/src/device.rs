@@ -28,6 +28,14 @@ pub fn fused() -> bool {
     }
 }
 
+/// Whether `LOGAN_PROFILE=1`: every dispatch is submitted and waited for on its own, and
+/// its wall time added to its kernel's total ([`Gpu::kernel_times`]). Slower overall (no
+/// batching), but it shows which kernels a step's device time goes to.
+pub fn profiling() -> bool {
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| std::env::var("LOGAN_PROFILE").is_ok_and(|v| !v.is_empty() && v != "0"))
+}
+
 /// Chooses the fused or the unfused path from now on (see [`fused`]).
 pub fn set_fused(on: bool) {
     FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
@@ -233,6 +241,8 @@ pub struct Gpu {
     lost: Arc<Mutex<Option<String>>>,
     stats: Mutex<Stats>,
     by_kernel: Mutex<HashMap<&'static str, u64>>,
+    /// With [`profiling`]: (seconds, dispatches) per kernel.
+    kernel_secs: Mutex<HashMap<&'static str, (f64, u64)>>,
 }
 
 static GPU: OnceLock<std::result::Result<Gpu, EngineError>> = OnceLock::new();
@@ -373,6 +383,7 @@ impl Gpu {
             lost,
             stats: Mutex::new(Stats::default()),
             by_kernel: Mutex::new(HashMap::new()),
+            kernel_secs: Mutex::new(HashMap::new()),
         })
     }
 
@@ -385,6 +396,19 @@ impl Gpu {
         let mut v: Vec<_> = self.by_kernel.lock().unwrap().iter().map(|(k, n)| (*k, *n)).collect();
         v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
         v
+    }
+
+    /// With [`profiling`] on: seconds and dispatches per kernel (`file::entry`) so far,
+    /// most time first; empty otherwise.
+    pub fn kernel_times(&self) -> Vec<(&'static str, f64, u64)> {
+        let mut v: Vec<_> = self.kernel_secs.lock().unwrap().iter().map(|(k, &(t, n))| (*k, t, n)).collect();
+        v.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(b.0)));
+        v
+    }
+
+    /// Forgets the [`Gpu::kernel_times`] so far.
+    pub fn reset_kernel_times(&self) {
+        self.kernel_secs.lock().unwrap().clear();
     }
 
     pub fn reset_peak(&self) {
@@ -621,6 +645,18 @@ impl Gpu {
         pending.last_op = k.name;
         self.stats.lock().unwrap().dispatches += 1;
         *self.by_kernel.lock().unwrap().entry(k.name).or_default() += 1;
+        if profiling() {
+            // Every dispatch waits for the previous one, so this submit holds only it and
+            // the copies recorded since.
+            let t = std::time::Instant::now();
+            self.submit_locked(&mut pending);
+            drop(pending);
+            let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
+            let mut times = self.kernel_secs.lock().unwrap();
+            let e = times.entry(k.name).or_insert((0.0, 0));
+            e.0 += t.elapsed().as_secs_f64();
+            e.1 += 1;
+        }
         Ok(())
     }
 
