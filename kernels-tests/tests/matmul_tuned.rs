@@ -120,6 +120,28 @@ fn model_shapes_forward_and_backward() {
 }
 
 #[test]
+fn odd_widths_run_padded_on_the_subgroup_kernel() {
+    device();
+    let g = logan_engine::gpu().unwrap();
+    // The first layers of the encoder's levels: 3 + C inputs (3, 67, 131), forward, dx, dW.
+    for (i, &(m, k, n)) in [(96, 3, 32), (64, 67, 64), (48, 131, 128)].iter().enumerate() {
+        let products = [(m, k, n, false, false), (m, n, k, false, true), (k, m, n, true, false)];
+        for (j, &(pm, pk, pn, ta, tb)) in products.iter().enumerate() {
+            // On llvmpipe (the subgroup kernel takes the aligned sizes) these are padded,
+            // but for outputs under 32 wide (dx of the first level).
+            if logan_engine::ops::matmul::subgroup_kernel_fits(g, 64, 64, 64, false) && pn > 4 {
+                assert!(
+                    logan_engine::ops::matmul::pads_to_subgroup(g, pm, pn, pk, ta),
+                    "{pm}x{pn}x{pk} ta={ta} is padded"
+                );
+            }
+            check(pm, pk, pn, ta, tb, false, false, 9000 + 10 * (3 * i + j) as u64);
+        }
+        check(m, k, n, false, false, true, true, 9500 + i as u64);
+    }
+}
+
+#[test]
 fn more_row_blocks_than_one_grid_dimension() {
     device();
     // 16 rows a workgroup: 1,048,577 rows need 65,537 row blocks, so the grid spills into z.

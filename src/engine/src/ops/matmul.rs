@@ -191,6 +191,9 @@ pub fn matmul_planned(
         return Tensor::empty(&[m, n], DType::F32, "matmul");
     }
     let g = gpu()?;
+    if plan.is_none() && pads_to_subgroup(g, m, n, k, ta) {
+        return padded(a, b, bias, p_dims(m, n, k, ta, tb), relu);
+    }
     // Each invocation loops over K in steps of 4 (the k tail is straight code); llvmpipe
     // silently cuts a loop short past its limit, so longer K is split into ranges.
     let trips = split_loop_trips()?;
@@ -232,6 +235,76 @@ pub fn matmul_planned(
     } else {
         Ok(with_bias)
     }
+}
+
+/// Whether an `m x n x k` product that the subgroup kernel refuses only for its sizes
+/// (not multiples of 4) is better made by it on zero-padded copies (llvmpipe): the first
+/// layers of the set-abstraction levels take 3 + C channels (3, 67, 131), and there the
+/// tiled kernel ran at 1.5-4.7 GFLOP/s (the products and gradients of the small preset's
+/// step: 326 ms, a quarter of it) where the padded copies cost a memory pass each.
+#[doc(hidden)]
+pub fn pads_to_subgroup(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> bool {
+    let up = |x: usize| x.next_multiple_of(4);
+    // Only where the padded operands fit one binding each: products split into blocks
+    // of rows would pad each block again.
+    let fits = |values: usize| (values * 4) as u64 <= g.split_binding();
+    g.info.device_type == wgpu::DeviceType::Cpu
+        && !subgroup_kernel_fits(g, m, n, k, ta)
+        && up(n) >= 32
+        && subgroup_kernel_fits(g, up(m), up(n), up(k), ta)
+        && fits(up(m) * up(n))
+        && fits(up(m) * up(k))
+        && fits(up(k) * up(n))
+}
+
+fn p_dims(m: usize, n: usize, k: usize, ta: bool, tb: bool) -> Product {
+    Product { m, n, k, ta, tb, relu: false, bias: false }
+}
+
+/// `rows x cols` stored matrix `x` in the top-left corner of a `rows4 x cols4` zero one.
+fn zero_padded(x: &Tensor, rows4: usize, cols4: usize) -> Result<Tensor> {
+    let (rows, cols) = (x.dim(0), x.dim(1));
+    if (rows, cols) == (rows4, cols4) {
+        return Ok(x.clone());
+    }
+    let out = Tensor::zeros(&[rows4, cols4])?;
+    copy_cols(x, &out, 0, 0, cols)?;
+    Ok(out)
+}
+
+/// relu?(op(A) op(B) + bias) on copies padded with zeros to multiples of 4 (see
+/// [`pads_to_subgroup`]): the zero terms add nothing, the padded rows and columns of C are
+/// dropped.
+fn padded(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, p: Product, relu: bool) -> Result<Tensor> {
+    let Product { m, n, k, ta, tb, .. } = p;
+    let (m4, n4, k4) = (m.next_multiple_of(4), n.next_multiple_of(4), k.next_multiple_of(4));
+    let g = gpu()?;
+    let a4 = if ta { zero_padded(a, k4, m4)? } else { zero_padded(a, m, k4)? };
+    let b4 = if tb { zero_padded(b, n4, k4)? } else { zero_padded(b, k4, n4)? };
+    let bias4 = match bias {
+        Some(bias) if n4 != n => {
+            let t = Tensor::zeros(&[n4])?;
+            g.copy_at(bias.buffer(), 0, t.buffer(), 0, (n * 4) as u64);
+            Some(t)
+        }
+        other => other.cloned(),
+    };
+    // Rows of C are padded only with A transposed (the kernel needs M % 4 there).
+    let rows = if ta { m4 } else { m };
+    let c4 = matmul_planned(&a4, &b4, bias4.as_ref(), ta, tb, relu, None)?;
+    let c = if n4 == n {
+        c4
+    } else {
+        let c = Tensor::empty(&[rows, n], DType::F32, "matmul")?;
+        copy_cols(&c4, &c, 0, 0, n)?;
+        c
+    };
+    if rows == m {
+        return Ok(c);
+    }
+    let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
+    g.copy_at(c.buffer(), 0, out.buffer(), 0, (m * n * 4) as u64);
+    Ok(out)
 }
 
 /// C = op(A) op(B) with A transposed ([K, M]) in blocks of rows of C too large for one
