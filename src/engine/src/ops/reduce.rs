@@ -33,8 +33,20 @@ fn check(op: &str, x: &Tensor, a: usize, k: usize, i: usize) -> Result<()> {
     Ok(())
 }
 
+/// Whether the kernels take 4 consecutive i per invocation (the V4 form: vec4 loads).
+fn v4(i: usize) -> bool {
+    i.is_multiple_of(4)
+}
+
+/// Scalar and vector binding slots of each operand (the kernels declare both views).
+const X: &[u32] = &[1, 5];
+const IDX: &[u32] = &[2, 7];
+const OUT: &[u32] = &[3, 6];
+const OUT_IDX: &[u32] = &[4, 8];
+
 /// Records `kernel` on `[a, k, i]` in pieces of whole slabs of `a` (every operand split
-/// along `a`), `per_slab` invocations a slab, `scale` as the kernel's factor (expand).
+/// along `a`), `per_slab` elements a slab (an invocation each, or each 4 in the V4 form),
+/// `scale` as the kernel's factor (expand).
 fn record_slabs(
     op: &str,
     kernel: &Kernel,
@@ -44,13 +56,14 @@ fn record_slabs(
     operands: &[Operand],
 ) -> Result<()> {
     let g = gpu()?;
+    let lanes = if v4(i) { per_slab / 4 } else { per_slab };
     for_each_piece(op, a, Cut::ANY, operands, |p, binds| {
         g.dispatch_bound(
             kernel,
-            &[],
+            &[("V4", v4(i) as u32 as f64)],
             &[p.rows as u32, k as u32, i as u32, 0, scale.to_bits()],
             binds,
-            grid((p.rows * per_slab) as u64, 256),
+            grid((p.rows * lanes) as u64, 256),
         )
     })
 }
@@ -76,18 +89,18 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<T
         let chunks = k.div_ceil(chunk);
         g.dispatch_bound(
             &SUM_MID,
-            &[],
+            &[("V4", v4(i) as u32 as f64)],
             &[a as u32, k as u32, i as u32, chunk as u32, pass_scale.to_bits()],
             binds,
-            grid((a * chunks * i) as u64, 256),
+            grid((a * chunks * if v4(i) { i / 4 } else { i }) as u64, 256),
         )
     };
     // Pieces of whole chunks of one [k, i] slab (each chunk sums in the same order as in
     // one dispatch), the slab `base` values into x.
     let by_chunks = |xb: usize, ob: usize| {
         let operands = [
-            Operand::rows(x.buffer(), chunk * i, k * i, &[1]).at(xb),
-            Operand::rows_out(out.buffer(), i, chunks * i, &[3]).at(ob),
+            Operand::rows(x.buffer(), chunk * i, k * i, X).at(xb),
+            Operand::rows_out(out.buffer(), i, chunks * i, OUT).at(ob),
         ];
         for_each_piece("sum", chunks, Cut::ANY, &operands, |p, binds| {
             record(1, binds, (k - p.row0 * chunk).min(p.rows * chunk))
@@ -98,8 +111,8 @@ fn sum_mid_raw(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -> Result<T
     } else if (k * i * 4) as u64 <= g.split_binding() {
         // Pieces of whole slabs.
         let operands = [
-            Operand::rows(x.buffer(), k * i, a * k * i, &[1]),
-            Operand::rows_out(out.buffer(), chunks * i, a * chunks * i, &[3]),
+            Operand::rows(x.buffer(), k * i, a * k * i, X),
+            Operand::rows_out(out.buffer(), chunks * i, a * chunks * i, OUT),
         ];
         for_each_piece("sum", a, Cut::ANY, &operands, |p, binds| record(p.rows, binds, k))?;
     } else {
@@ -147,19 +160,18 @@ pub fn expand_mid_scaled(x: &Tensor, a: usize, k: usize, i: usize, scale: f32) -
     let out = Tensor::empty(&[a, k, i], DType::F32, "expand")?;
     let g = gpu()?;
     if a > 1 {
-        let operands =
-            [Operand::rows(x.buffer(), i, a * i, &[1]), Operand::rows_out(out.buffer(), k * i, a * k * i, &[3])];
+        let operands = [Operand::rows(x.buffer(), i, a * i, X), Operand::rows_out(out.buffer(), k * i, a * k * i, OUT)];
         record_slabs("expand", &EXPAND_MID, (a, k, i), k * i, scale, &operands)?;
     } else {
         // One row repeated: pieces of the copies.
-        let operands = [Operand::whole(x.buffer(), &[1]), Operand::rows_out(out.buffer(), i, k * i, &[3])];
+        let operands = [Operand::whole(x.buffer(), X), Operand::rows_out(out.buffer(), i, k * i, OUT)];
         for_each_piece("expand", k, Cut::ANY, &operands, |p, binds| {
             g.dispatch_bound(
                 &EXPAND_MID,
-                &[],
+                &[("V4", v4(i) as u32 as f64)],
                 &[1, p.rows as u32, i as u32, 0, scale.to_bits()],
                 binds,
-                grid((p.rows * i) as u64, 256),
+                grid((p.rows * if v4(i) { i / 4 } else { i }) as u64, 256),
             )
         })?;
     }
@@ -227,7 +239,7 @@ pub fn argmax_mid(x: &Tensor, a: usize, k: usize, i: usize) -> Result<Tensor> {
         return shape_err("argmax", "empty axis");
     }
     let out = Tensor::empty(&[a, i], DType::U32, "argmax")?;
-    let operands = [Operand::rows(x.buffer(), k * i, a * k * i, &[1]), Operand::rows_out(out.buffer(), i, a * i, &[4])];
+    let operands = [Operand::rows(x.buffer(), k * i, a * k * i, X), Operand::rows_out(out.buffer(), i, a * i, OUT_IDX)];
     record_slabs("argmax", &ARGMAX_MID, (a, k, i), i, 1.0, &operands)?;
     Ok(out)
 }
@@ -237,9 +249,10 @@ pub fn gather_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Res
     check("gather_mid", x, a, k, i)?;
     let out = Tensor::empty(&[a, i], DType::F32, "gather_mid")?;
     let operands = [
+        // (Its V4 form reads x by element: each of the 4 has its own k.)
         Operand::rows(x.buffer(), k * i, a * k * i, &[1]),
-        Operand::rows(idx.buffer(), i, a * i, &[2]),
-        Operand::rows_out(out.buffer(), i, a * i, &[3]),
+        Operand::rows(idx.buffer(), i, a * i, IDX),
+        Operand::rows_out(out.buffer(), i, a * i, OUT),
     ];
     record_slabs("gather_mid", &GATHER_MID, (a, k, i), i, 1.0, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
@@ -255,9 +268,9 @@ pub fn scatter_mid(x: &Tensor, idx: &Tensor, a: usize, k: usize, i: usize) -> Re
     check("scatter_mid", x, a, 1, i)?;
     let out = Tensor::empty(&[a, k, i], DType::F32, "scatter_mid")?;
     let operands = [
-        Operand::rows(x.buffer(), i, a * i, &[1]),
-        Operand::rows(idx.buffer(), i, a * i, &[2]),
-        Operand::rows_out(out.buffer(), k * i, a * k * i, &[3]),
+        Operand::rows(x.buffer(), i, a * i, X),
+        Operand::rows(idx.buffer(), i, a * i, IDX),
+        Operand::rows_out(out.buffer(), k * i, a * k * i, OUT),
     ];
     record_slabs("scatter_mid", &SCATTER_MID, (a, k, i), k * i, 1.0, &operands)?;
     let (idx, shape) = (idx.clone(), x.shape().to_vec());
