@@ -18,14 +18,16 @@ pub(crate) fn copy_cols(src: &Tensor, dst: &Tensor, src_off: usize, dst_off: usi
     let g = gpu()?;
     // dst is read and written: its other columns stay as they are.
     let operands =
-        [Operand::rows(src.buffer(), sc, rows * sc, &[1]), Operand::rows_out(dst.buffer(), dc, rows * dc, &[2])];
+        [Operand::rows(src.buffer(), sc, rows * sc, &[1, 3]), Operand::rows_out(dst.buffer(), dc, rows * dc, &[2, 4])];
+    // 4 columns an invocation where every width and offset allows (columns.wgsl).
+    let v4 = [sc, dc, src_off, dst_off, len].iter().all(|x| x.is_multiple_of(4));
     for_each_piece("copy_cols", rows, Cut::ANY, &operands, |p, binds| {
         g.dispatch_bound(
             &COPY_COLS,
-            &[],
+            &[("V4", v4 as u32 as f64)],
             &[p.rows as u32, sc as u32, dc as u32, src_off as u32, dst_off as u32, len as u32],
             binds,
-            grid((p.rows * len) as u64, 256),
+            grid((p.rows * if v4 { len / 4 } else { len }) as u64, 256),
         )
     })
 }
