@@ -16,6 +16,7 @@ struct Params {
     n: u32, // source points per cloud
     c: u32, // columns
     l: u32, // index entries per cloud
+    k: u32, // group_rows: entries per centroid
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -36,6 +37,17 @@ fn load_params() {
 @group(0) @binding(6) var<storage, read_write> unsorted: array<u32>;       // [B, L]
 @group(0) @binding(7) var<storage, read_write> sorted: array<u32>;         // [B, L]
 
+// x and out as vectors. With V4 (the host sets it when C % 4 == 0) gather and scatter_add
+// make 4 consecutive columns an invocation: one load of the index and one vec4 load
+// where the scalar form makes four of each (on llvmpipe every storage load is a loop
+// over the lanes, whatever its width). Same values, same order: the same results.
+override V4: bool = false;
+@group(0) @binding(8) var<storage, read> x4: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> out4: array<vec4<f32>>;
+// group_rows: the points' and the centroids' coordinates, [B, N, 3] and [B, M, 3].
+@group(0) @binding(10) var<storage, read> xyz: array<f32>;
+@group(0) @binding(11) var<storage, read> cen: array<f32>;
+
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 256u;
 }
@@ -44,6 +56,18 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 fn gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     load_params();
     let t = index(gid, nwg);
+    if V4 {
+        let cq = q.c / 4u;
+        if t >= q.b * q.l * cq { return; }
+        let e4 = t / cq;
+        let s4 = idx[e4];
+        var v4 = vec4<f32>(0.0);
+        if s4 < q.n {
+            v4 = x4[((e4 / q.l) * q.n + s4) * cq + t % cq];
+        }
+        out4[t] = v4;
+        return;
+    }
     if t >= q.b * q.l * q.c { return; }
     let ch = t % q.c;
     let e = t / q.c; // b * L + l
@@ -137,6 +161,19 @@ fn inv_rank(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 fn scatter_add(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     load_params();
     let t = index(gid, nwg);
+    if V4 {
+        let cq = q.c / 4u;
+        if t >= q.b * q.n * cq { return; }
+        let e4 = t / cq;
+        let b4 = e4 / q.n;
+        let o4 = b4 * (q.n + 1u) + e4 - b4 * q.n;
+        var sum4 = vec4<f32>(0.0);
+        for (var i = offsets[o4]; i < offsets[o4 + 1u]; i++) {
+            sum4 += x4[(b4 * q.l + sorted[b4 * q.l + i]) * cq + t % cq];
+        }
+        out4[t] = sum4;
+        return;
+    }
     if t >= q.b * q.n * q.c { return; }
     let ch = t % q.c;
     let e = t / q.c; // b * N + s
@@ -150,4 +187,36 @@ fn scatter_add(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
         sum += x[(b * q.l + sorted[b * q.l + i]) * q.c + ch];
     }
     out[t] = sum;
+}
+
+// The grouped rows of a set-abstraction level in the aligned order (ops/group.rs,
+// group_aligned): row e = b * L + l, source s = idx[e], centroid m = l / k:
+// [x[b, s] (C values, C % 4 == 0) | xyz[b, s] - cen[b, m] | 0], C + 4 wide, one vec4
+// an invocation. An index past N reads zeros (as gather), so its xyz part is -cen.
+@compute @workgroup_size(256)
+fn group_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    load_params();
+    let t = index(gid, nwg);
+    let cq = q.c / 4u;
+    let wq = cq + 1u;
+    if t >= q.b * q.l * wq { return; }
+    let e = t / wq;
+    let part = t - e * wq;
+    let b = e / q.l;
+    let s = idx[e];
+    var v = vec4<f32>(0.0);
+    if part < cq {
+        if s < q.n {
+            v = x4[(b * q.n + s) * cq + part];
+        }
+    } else {
+        let m = (b * (q.l / q.k) + (e - b * q.l) / q.k) * 3u;
+        var p = vec3<f32>(0.0);
+        if s < q.n {
+            let o = (b * q.n + s) * 3u;
+            p = vec3<f32>(xyz[o], xyz[o + 1u], xyz[o + 2u]);
+        }
+        v = vec4<f32>(p - vec3<f32>(cen[m], cen[m + 1u], cen[m + 2u]), 0.0);
+    }
+    out4[t] = v;
 }

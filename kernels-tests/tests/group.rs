@@ -4,7 +4,8 @@
 
 use kernels_tests::*;
 use logan_engine::ops::group::{
-    gather_points, gather_points_cpu, group, group_cpu, scatter_add, scatter_add_cpu, GatherIndex,
+    aligned_weight, aligned_width, gather_points, gather_points_cpu, group, group_aligned, group_aligned_cpu,
+    group_cpu, scatter_add, scatter_add_cpu, GatherIndex,
 };
 use logan_engine::ops::matmul::{linear, matmul_cpu};
 use logan_engine::ops::reduce::{max_mid, max_mid_cpu};
@@ -19,7 +20,14 @@ fn rand_idx(len: usize, n: usize, seed: u64) -> Vec<u32> {
 #[test]
 fn gather_matches_cpu() {
     device();
-    let (b, n, c, l) = (2, 7, 5, 13);
+    // 5 columns: one a lane; 8: four a lane (the V4 form).
+    for c in [5, 8] {
+        gather_case(c);
+    }
+}
+
+fn gather_case(c: usize) {
+    let (b, n, l) = (2, 7, 13);
     let x = randn(b * n * c, 1);
     let mut idx = rand_idx(b * l, n, 2);
     idx[3] = n as u32 + 3; // out of range: a zero row
@@ -169,6 +177,89 @@ fn group_matches_cpu() {
     let without = group(&xt, None, &ct, &it).unwrap();
     assert_eq!(without.shape(), &[b * m * k, 3]);
     assert_eq!(without.to_vec_f32().unwrap(), group_cpu(&xyz, None, &cen, &idx, b, n, m, k, 0));
+}
+
+#[test]
+fn group_aligned_matches_cpu_bitwise() {
+    device();
+    let (b, n, m, k) = (2, 10, 3, 4);
+    // 0, 4 and 8 feature columns: the kernel (group_rows); 5: assembled from group's parts.
+    for c in [0, 4, 8, 5] {
+        let xyz = randn(b * n * 3, 70 + c as u64);
+        let feats = randn(b * n * c, 71 + c as u64);
+        let cen = randn(b * m * 3, 72 + c as u64);
+        let mut idx = rand_idx(b * m * k, n, 73 + c as u64);
+        idx[5] = n as u32 + 2; // out of range: zeros, so its xyz part is -centroid
+        let xt = Tensor::from_f32(&xyz, &[b, n, 3]).unwrap();
+        let ft = Tensor::from_f32(&feats, &[b, n, c]).unwrap();
+        let ct = Tensor::from_f32(&cen, &[b, m, 3]).unwrap();
+        let it = Tensor::from_u32(&idx, &[b, m, k]).unwrap();
+        let f = (c > 0).then_some(&ft);
+        let got = group_aligned(&xt, f, &ct, &it).unwrap();
+        assert_eq!(got.shape(), &[b * m * k, aligned_width(c)]);
+        let want = group_aligned_cpu(&xyz, (c > 0).then_some(&feats[..]), &cen, &idx, b, n, m, k, c);
+        assert_eq!(got.to_vec_f32().unwrap(), want, "c = {c}");
+        assert!(want.chunks_exact(aligned_width(c)).all(|r| r[c + 3..].iter().all(|&v| v == 0.0)), "zero padding");
+    }
+}
+
+#[test]
+fn group_aligned_gradient() {
+    // 4 feature columns (the kernel) and 2 (the assembled rows).
+    for c in [4, 2] {
+        let (b, n, m, k) = (2, 6, 3, 4);
+        let idx = rand_idx(b * m * k, n, 80 + c as u64);
+        let i2 = idx.clone();
+        check_gradient(
+            &format!("group_aligned c={c}"),
+            &[vec![b, n, 3], vec![b, n, c], vec![b, m, 3]],
+            81,
+            &|p| group_aligned(&p[0], Some(&p[1]), &p[2], &Tensor::from_u32(&i2, &[b, m, k])?),
+            &|x| group_aligned_cpu(&x[0], Some(&x[1]), &x[2], &idx, b, n, m, k, c),
+            1e-4,
+            1e-3,
+        );
+    }
+}
+
+/// The encoder's first layer both ways: `group` with the weight as stored, and
+/// `group_aligned` with `aligned_weight`: the same layer (float rounding aside), and the
+/// weight's gradient reaches its rows in the stored order.
+#[test]
+fn aligned_weight_gives_the_same_layer() {
+    device();
+    let (b, n, m, k, h) = (2, 9, 3, 4, 6);
+    for c in [0, 8, 5] {
+        let xyz = Tensor::from_f32(&randn(b * n * 3, 90), &[b, n, 3]).unwrap();
+        let ft = Tensor::from_f32(&randn(b * n * c, 91), &[b, n, c]).unwrap();
+        let cen = Tensor::from_f32(&randn(b * m * 3, 92), &[b, m, 3]).unwrap();
+        let it = Tensor::from_u32(&rand_idx(b * m * k, n, 93), &[b, m, k]).unwrap();
+        let w = Tensor::from_f32(&randn((3 + c) * h, 94), &[3 + c, h]).unwrap();
+        let bias = Tensor::from_f32(&randn(h, 95), &[h]).unwrap();
+        let f = (c > 0).then_some(&ft);
+        let plain = linear(&group(&xyz, f, &cen, &it).unwrap(), &w, &bias, false).unwrap();
+        let aligned =
+            linear(&group_aligned(&xyz, f, &cen, &it).unwrap(), &aligned_weight(&w).unwrap(), &bias, false).unwrap();
+        let want = plain.to_vec_f32().unwrap();
+        assert_close(&format!("layer c={c}"), &aligned.to_vec_f32().unwrap(), &want, 1e-5, 1e-4);
+    }
+    let c = 5;
+    check_gradient(
+        "aligned_weight",
+        &[vec![3 + c, 4]],
+        96,
+        &|p| aligned_weight(&p[0]),
+        &|x| {
+            let mut out = vec![0.0; aligned_width(c) * 4];
+            for r in 0..3 + c {
+                let to = if r < 3 { c + r } else { r - 3 };
+                out[to * 4..to * 4 + 4].copy_from_slice(&x[0][r * 4..r * 4 + 4]);
+            }
+            out
+        },
+        1e-4,
+        1e-3,
+    );
 }
 
 #[test]

@@ -16,6 +16,12 @@
 //!   neighbour's features. The shared MLP is `ops::linear` on these rows, the pooling
 //!   `ops::max_mid(rows, B * M, k, C_out)`.
 //!
+//! - [`group_aligned`]: the same rows in the order `[feats | xyz - centroid | 0]`,
+//!   `(C + 3)` rounded up to a multiple of 4 wide, so that the shared MLP's first product
+//!   runs on 4-aligned rows with no copy: one kernel writes them (C % 4 == 0), where
+//!   [`group`] is five passes and a concatenation. [`aligned_weight`] reorders that
+//!   layer's weight rows (`[xyz | feats]`, the paper's order, kept in checkpoints) to match.
+//!
 //! A [`GatherIndex`] computes its inverse once, lazily (the first backward that needs
 //! it), and shares it between every gather and scatter made with it.
 
@@ -24,9 +30,9 @@ use crate::device::{gpu, grid, Kernel};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::cloud::cloud_dims;
-use crate::ops::columns::concat_cols;
-use crate::ops::elementwise::sub;
-use crate::ops::reduce::expand_mid;
+use crate::ops::columns::{concat_cols, slice_cols};
+use crate::ops::elementwise::{scale, sub};
+use crate::ops::reduce::{expand_mid, sum_mid};
 use crate::ops::split::{for_each_piece, Cut, Operand};
 use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
@@ -39,6 +45,7 @@ const INV_SCAN: Kernel = kernel!("group.wgsl", "inv_scan");
 const INV_FILL: Kernel = kernel!("group.wgsl", "inv_fill");
 const INV_RANK: Kernel = kernel!("group.wgsl", "inv_rank");
 const SCATTER_ADD: Kernel = kernel!("group.wgsl", "scatter_add");
+const GROUP_ROWS: Kernel = kernel!("group.wgsl", "group_rows");
 
 /// The inverse of a gather index, per cloud: source `s` of cloud `b` was taken by the
 /// entries `entries[b, offsets[b, s] .. offsets[b, s + 1]]` (values `l`, ascending).
@@ -140,9 +147,18 @@ fn record_clouds(
     operands: &[Operand],
 ) -> Result<()> {
     let g = gpu()?;
+    // The V4 form (see group.wgsl) makes 4 columns an invocation.
+    let v4 = c.is_multiple_of(4);
+    let lanes = if v4 { per_cloud / 4 } else { per_cloud };
     let [_, n, c, l] = index.params(c);
     for_each_piece(op, index.batch(), Cut::ANY, operands, |p, binds| {
-        g.dispatch_bound(kernel, &[], &[p.rows as u32, n, c, l], binds, grid((p.rows * per_cloud) as u64, 256))
+        g.dispatch_bound(
+            kernel,
+            &[("V4", v4 as u32 as f64)],
+            &[p.rows as u32, n, c, l],
+            binds,
+            grid((p.rows * lanes) as u64, 256),
+        )
     })
 }
 
@@ -169,9 +185,9 @@ pub fn gather_points_with(x: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let out = Tensor::empty(&[b, l, c], DType::F32, "gather_points")?;
     // Pieces of whole clouds: indices are cloud-local.
     let operands = [
-        Operand::rows(x.buffer(), n * c, b * n * c, &[1]),
+        Operand::rows(x.buffer(), n * c, b * n * c, &[1, 8]),
         Operand::rows(index.idx().buffer(), l, b * l, &[2]),
-        Operand::rows_out(out.buffer(), l * c, b * l * c, &[3]),
+        Operand::rows_out(out.buffer(), l * c, b * l * c, &[3, 9]),
     ];
     record_clouds("gather_points", &GATHER, index, c, l * c, &operands)?;
     let index = index.clone();
@@ -187,8 +203,8 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     let out = Tensor::empty(&[b, n, c], DType::F32, "scatter_add")?;
     // Pieces of whole clouds: the inverse is cloud-local.
     let operands = [
-        Operand::rows(g.buffer(), l * c, b * l * c, &[1]),
-        Operand::rows_out(out.buffer(), n * c, b * n * c, &[3]),
+        Operand::rows(g.buffer(), l * c, b * l * c, &[1, 8]),
+        Operand::rows_out(out.buffer(), n * c, b * n * c, &[3, 9]),
         Operand::rows(inv.offsets.buffer(), n + 1, b * (n + 1), &[5]),
         Operand::rows(inv.entries.buffer(), l, b * l, &[7]),
     ];
@@ -234,6 +250,167 @@ pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Ten
             concat_cols(&[&rel, &gf])
         }
     }
+}
+
+/// Width of [`group_aligned`]'s rows for `c` feature columns.
+pub fn aligned_width(c: usize) -> usize {
+    (c + 3).next_multiple_of(4)
+}
+
+/// [`group`]'s rows in the aligned order: row `(b, m, j)` = `[feats[b, i] (C) | xyz[b, i] -
+/// centroids[b, m] (3) | zeros]`, [`aligned_width`]`(C)` wide (`C = 0` without features).
+/// With C % 4 == 0 one kernel writes them a vec4 at a time (shaders/group.wgsl,
+/// group_rows); otherwise they are assembled from [`group`]'s parts. Same values as
+/// [`group`], bit for bit. Differentiable in `xyz`, `feats` and `centroids`; its rule
+/// computes only the gradients asked for (the encoder's coordinates need none).
+pub fn group_aligned(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    let (b, n) = cloud_dims("group", xyz)?;
+    let (b2, m) = cloud_dims("group", centroids)?;
+    if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32 {
+        return shape_err(
+            "group",
+            format!(
+                "xyz {:?}, centroids {:?}, idx {:?} {:?}: expects idx u32 [B, M, k]",
+                xyz.shape(),
+                centroids.shape(),
+                idx.dtype(),
+                idx.shape()
+            ),
+        );
+    }
+    let k = idx.dim(2);
+    let rows = b * m * k;
+    let c = match feats {
+        Some(f) => rows_dims("group", f, b, n)?,
+        None => 0,
+    };
+    let width = aligned_width(c);
+    let index = GatherIndex::new(&idx.reshape(&[b, m * k])?, n)?;
+    let out = if !c.is_multiple_of(4) {
+        // Assembled from the parts of `group` (and a zero block), for odd widths.
+        crate::tensor::no_grad(|| -> Result<Tensor> {
+            let plain = group(xyz, feats, centroids, idx)?;
+            let zeros = Tensor::zeros(&[rows, width - c - 3])?;
+            let (f, r) = (slice_cols(&plain, 3, c)?, slice_cols(&plain, 0, 3)?);
+            concat_cols(&[&f, &r, &zeros][..if width > c + 3 { 3 } else { 2 }])
+        })?
+    } else {
+        let out = Tensor::empty(&[rows, width], DType::F32, "group")?;
+        if rows > 0 {
+            // No features: a small zero buffer stands in for them (the kernel never reads it).
+            let none = Tensor::zeros(&[4])?;
+            let f = feats.unwrap_or(&none);
+            let per = if feats.is_some() { n * c } else { 0 };
+            let total = if feats.is_some() { b * n * c } else { 4 };
+            let operands = [
+                Operand::rows(f.buffer(), per, total, &[8]),
+                Operand::rows(index.idx().buffer(), m * k, b * m * k, &[2]),
+                Operand::rows_out(out.buffer(), m * k * width, rows * width, &[9]),
+                Operand::rows(xyz.buffer(), n * 3, b * n * 3, &[10]),
+                Operand::rows(centroids.buffer(), m * 3, b * m * 3, &[11]),
+            ];
+            let g = gpu()?;
+            for_each_piece("group", b, Cut::ANY, &operands, |p, binds| {
+                g.dispatch_bound(
+                    &GROUP_ROWS,
+                    &[],
+                    &[p.rows as u32, n as u32, c as u32, (m * k) as u32, k as u32],
+                    binds,
+                    grid((p.rows * m * k * width / 4) as u64, 256),
+                )
+            })?;
+        }
+        out
+    };
+    let mut inputs = vec![xyz.clone(), centroids.clone()];
+    inputs.extend(feats.cloned());
+    Ok(out.record_needs(
+        "group",
+        inputs,
+        Box::new(move |_, g, needs| {
+            let (need_xyz, need_cen) = (needs[0], needs[1]);
+            let rel = if need_xyz || need_cen { Some(slice_cols(g, c, 3)?) } else { None };
+            let d_xyz = match (&rel, need_xyz) {
+                (Some(r), true) => Some(scatter_add(&r.reshape(&[b, m * k, 3])?, &index)?),
+                _ => None,
+            };
+            let d_cen = match (&rel, need_cen) {
+                (Some(r), true) => Some(scale(&sum_mid(r, b * m, k, 3)?, -1.0)?.reshape(&[b, m, 3])?),
+                _ => None,
+            };
+            let mut out = vec![d_xyz, d_cen];
+            if needs.len() > 2 {
+                out.push(
+                    needs[2]
+                        .then(|| scatter_add(&slice_cols(g, 0, c)?.reshape(&[b, m * k, c])?, &index))
+                        .transpose()?,
+                );
+            }
+            Ok(out)
+        }),
+    ))
+}
+
+/// The weight of a shared MLP's first layer (`[3 + C, out]`: rows for xyz, then for the
+/// features, the order of [`group`]) in the row order of [`group_aligned`]: `[w[3..] | w[..3]
+/// | zero rows]`, [`aligned_width`]`(C)` rows. Differentiable (its adjoint puts the rows
+/// back and drops the zeros).
+pub fn aligned_weight(w: &Tensor) -> Result<Tensor> {
+    if w.dims() != 2 || w.dim(0) < 3 || w.dtype() != DType::F32 {
+        return shape_err("aligned_weight", format!("expects f32 [3 + C, out], got {:?}", w.shape()));
+    }
+    let (c, o) = (w.dim(0) - 3, w.dim(1));
+    let out = Tensor::zeros(&[aligned_width(c), o])?;
+    move_rows(w, &out, &[(3, 0, c), (0, c, 3)])?;
+    Ok(out.record("aligned_weight", vec![w.clone()], Box::new(move |_, g| Ok(vec![Some(unaligned_weight(g, c)?)]))))
+}
+
+/// The adjoint of [`aligned_weight`]: `[3 + C, out]` from its rows.
+fn unaligned_weight(g: &Tensor, c: usize) -> Result<Tensor> {
+    let o = g.dim(1);
+    let out = Tensor::empty(&[3 + c, o], DType::F32, "aligned_weight")?;
+    move_rows(g, &out, &[(c, 0, 3), (0, 3, c)])?;
+    Ok(out.record("aligned_weight", vec![g.clone()], Box::new(move |_, gg| Ok(vec![Some(aligned_weight(gg)?)]))))
+}
+
+/// Copies blocks of whole rows `(from, to, count)` of `src` into `dst` (same width): each
+/// block is contiguous, one buffer copy.
+fn move_rows(src: &Tensor, dst: &Tensor, blocks: &[(usize, usize, usize)]) -> Result<()> {
+    let g = gpu()?;
+    let row = src.dim(1) as u64 * 4;
+    for &(from, to, count) in blocks {
+        g.copy_at(
+            src.storage_buffer(),
+            src.byte_offset() + from as u64 * row,
+            dst.storage_buffer(),
+            dst.byte_offset() + to as u64 * row,
+            count as u64 * row,
+        );
+    }
+    Ok(())
+}
+
+/// CPU reference of [`group_aligned`]: `[b * m * k, aligned_width(c)]`.
+#[allow(clippy::too_many_arguments)]
+pub fn group_aligned_cpu<T: Real>(
+    xyz: &[T],
+    feats: Option<&[T]>,
+    centroids: &[T],
+    idx: &[u32],
+    b: usize,
+    n: usize,
+    m: usize,
+    k: usize,
+    c: usize,
+) -> Vec<T> {
+    let plain = group_cpu(xyz, feats, centroids, idx, b, n, m, k, c);
+    let width = aligned_width(c);
+    let mut out = vec![T::ZERO; b * m * k * width];
+    for (r, row) in plain.chunks_exact(3 + c).enumerate() {
+        out[r * width..r * width + c].copy_from_slice(&row[3..]);
+        out[r * width + c..r * width + c + 3].copy_from_slice(&row[..3]);
+    }
+    out
 }
 
 /// CPU reference of [`gather_points`] (`x [b, n, c]`, `idx [b, l]`): `[b, l, c]`.

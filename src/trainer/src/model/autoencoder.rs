@@ -96,10 +96,17 @@ impl Encoder {
             end("enc fps+gather")?;
             let ball = ball_query::ball_query(&xyz, &centres, c.radius, c.nsample)?;
             end("enc ball query")?;
-            let mut h = group::group(&xyz, feats.as_ref(), &centres, &ball)?;
+            // The grouped rows come as [features | xyz - centre | 0], 4-aligned for the
+            // products; the first layer's weight rows ([xyz | features]) are reordered to
+            // match (group::aligned_weight): the same layer.
+            let mut h = group::group_aligned(&xyz, feats.as_ref(), &centres, &ball)?;
             end("enc group")?;
-            for fc in &sa.mlp {
-                h = fc.forward(&h, true)?;
+            for (j, fc) in sa.mlp.iter().enumerate() {
+                h = if j == 0 {
+                    ops::linear(&h, &group::aligned_weight(&fc.w)?, &fc.b, true)?
+                } else {
+                    fc.forward(&h, true)?
+                };
             }
             end("enc shared MLP")?;
             let width = h.dim(1);
