@@ -258,15 +258,8 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         phases_unfused = best_phases(&r?);
     }
     drop(twin);
-    // LOGAN_PROFILE=1: one more step with every dispatch waited for alone: device time
-    // per kernel, for the rows below.
-    let mut kernels = Vec::new();
-    if logan_engine::device::profiling() {
-        g.reset_kernel_times();
-        m.step(&batches[0])?;
-        g.sync()?;
-        kernels = g.kernel_times();
-    }
+    // LOGAN_PROFILE=1: one more step, device time per kernel.
+    let kernels = crate::row::kernel_rows(&format!("  {}", case.label), || m.step(&batches[0]))?;
     let outside_emd = |p: &[(&str, f64)]| -> f64 { p.iter().filter(|(n, _)| *n != "EMD+loss").map(|(_, v)| v).sum() };
     let (rest, rest_unfused) = (outside_emd(&phases), outside_emd(&phases_unfused));
 
@@ -332,14 +325,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
             phase_sum * 1e3
         )));
     }
-    let kernel_sum: f64 = kernels.iter().map(|k| k.1).sum();
-    for (name, secs, count) in kernels.iter().take(16) {
-        rows.push(Row::new(format!("  {} kernel {name}", case.label), secs * 1e3, None).note(format!(
-            "{count} dispatches, {:.1}% of the profiled step's {:.1} ms (LOGAN_PROFILE: each dispatch waited for alone)",
-            100.0 * secs / kernel_sum,
-            kernel_sum * 1e3
-        )));
-    }
+    rows.extend(kernels);
     Ok(rows)
 }
 

@@ -180,10 +180,13 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         fused.dispatches,
         unfused.dispatches
     );
-    Ok(vec![
+    let mut rows = vec![
         row("fused", &fused, format!("; {speedup:.2}x the unfused path in the same run{device_speedup}")).headline(),
         row("unfused", &unfused, String::new()),
-    ])
+    ];
+    // LOGAN_PROFILE=1: one more fused iteration, device time per kernel.
+    rows.extend(crate::row::kernel_rows("  iteration", || fused_b.iteration(99))?);
+    Ok(rows)
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
