@@ -321,10 +321,8 @@ impl Preset {
             // At 256 points a phase's tail of few-bidder rounds costs more on the device
             // than its leftovers' augmenting paths on the host: 20 rounds a phase instead
             // of 100 halves the auction at B = 80 (and the exact paths shrink the gap).
-            // 20 epochs: the step got about 1.5x faster, so 4 more epochs still take less
-            // time than the former 16 did.
             Preset::Small => AeTrainConfig {
-                epochs: 20,
+                epochs: 16,
                 batch: 16,
                 lr: 2e-3,
                 lr_final: Some(1e-4),
