@@ -67,9 +67,11 @@ fn cases(quick: bool) -> Vec<Case> {
             // The README main job's step: the small preset's network, batch and EMD settings.
             Case {
                 train: small.clone(),
+                // A lower round cap: faster here, not the default (README, the EMD
+                // paragraph of the bench section).
                 compare: Some((
-                    "100 rounds per phase (the small preset's cap before it was lowered)",
-                    emd::AuctionParams { max_rounds: 100, ..emd_params(&small) },
+                    "EMD capped at 20 rounds per phase instead of 100",
+                    emd::AuctionParams { max_rounds: 20, ..emd_params(&small) },
                 )),
                 ..c("small preset B=16", Preset::Small.autoencoder(None), small.batch)
             },
@@ -307,7 +309,7 @@ fn run_case(case: &Case, quick: bool) -> Result<Vec<Row>> {
         return Ok(rows);
     }
     if let (Some((new, old)), Some((what, _))) = (former, case.compare) {
-        rows.push(Row::new(format!("step {} former EMD settings", case.label), old * 1e3, None).note(format!(
+        rows.push(Row::new(format!("step {} other EMD settings", case.label), old * 1e3, None).note(format!(
             "{what}, alternated in this process with the current settings ({:.1} ms): {:.2}x",
             new * 1e3,
             old / new

@@ -296,9 +296,6 @@ pub enum Preset {
     Long,
 }
 
-/// The auction's round cap per phase in the 256-point presets (see `ae_training`).
-pub const SMALL_EMD_ROUNDS: u32 = 20;
-
 impl Preset {
     /// The autoencoder; `points` overrides the preset's point count.
     pub fn autoencoder(self, points: Option<usize>) -> AeConfig {
@@ -318,27 +315,12 @@ impl Preset {
             // Batch 16: twice the updates an epoch for well under twice the time; a higher
             // rate decayed by a cosine ends short runs nearer a minimum. The autoencoder
             // gets nearly all of the ten minutes: it bounds what any translation reaches.
-            // At 256 points a phase's tail of few-bidder rounds costs more on the device
-            // than its leftovers' augmenting paths on the host: 20 rounds a phase instead
-            // of 100 halves the auction at B = 80 (and the exact paths shrink the gap).
-            Preset::Small => AeTrainConfig {
-                epochs: 16,
-                batch: 16,
-                lr: 2e-3,
-                lr_final: Some(1e-4),
-                checkpoint_every: 2,
-                emd_rounds: SMALL_EMD_ROUNDS,
-                ..paper
-            },
-            Preset::Long => AeTrainConfig {
-                epochs: 100,
-                batch: 16,
-                lr: 2e-3,
-                lr_final: Some(1e-4),
-                checkpoint_every: 10,
-                emd_rounds: SMALL_EMD_ROUNDS,
-                ..paper
-            },
+            Preset::Small => {
+                AeTrainConfig { epochs: 16, batch: 16, lr: 2e-3, lr_final: Some(1e-4), checkpoint_every: 2, ..paper }
+            }
+            Preset::Long => {
+                AeTrainConfig { epochs: 100, batch: 16, lr: 2e-3, lr_final: Some(1e-4), checkpoint_every: 10, ..paper }
+            }
         }
     }
 
