@@ -217,11 +217,8 @@ pub fn scatter_add(g: &Tensor, index: &GatherIndex) -> Result<Tensor> {
     ))
 }
 
-/// PointNet++ grouping: `[B * M * k, 3 + C]` rows, row `(b, m, j)` =
-/// `[xyz[b, i] - centroids[b, m], feats[b, i]]` with `i = idx[b, m, j]`
-/// (`xyz [B, N, 3]`, `feats [B, N, C]` or none, `centroids [B, M, 3]`, `idx u32 [B, M, k]`).
-/// Differentiable in `xyz`, `feats` and `centroids`.
-pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
+/// `(B, N, M, k)` of a grouping's `xyz [B, N, 3]`, `centroids [B, M, 3]`, `idx u32 [B, M, k]`.
+fn group_dims(xyz: &Tensor, centroids: &Tensor, idx: &Tensor) -> Result<(usize, usize, usize, usize)> {
     let (b, n) = cloud_dims("group", xyz)?;
     let (b2, m) = cloud_dims("group", centroids)?;
     if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32 {
@@ -236,7 +233,15 @@ pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Ten
             ),
         );
     }
-    let k = idx.dim(2);
+    Ok((b, n, m, idx.dim(2)))
+}
+
+/// PointNet++ grouping: `[B * M * k, 3 + C]` rows, row `(b, m, j)` =
+/// `[xyz[b, i] - centroids[b, m], feats[b, i]]` with `i = idx[b, m, j]`
+/// (`xyz [B, N, 3]`, `feats [B, N, C]` or none, `centroids [B, M, 3]`, `idx u32 [B, M, k]`).
+/// Differentiable in `xyz`, `feats` and `centroids`.
+pub fn group(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    let (b, n, m, k) = group_dims(xyz, centroids, idx)?;
     let rows = b * m * k;
     let index = GatherIndex::new(&idx.reshape(&[b, m * k])?, n)?;
     let nb = gather_points_with(xyz, &index)?.reshape(&[rows, 3])?;
@@ -264,21 +269,7 @@ pub fn aligned_width(c: usize) -> usize {
 /// [`group`], bit for bit. Differentiable in `xyz`, `feats` and `centroids`; its rule
 /// computes only the gradients asked for (the encoder's coordinates need none).
 pub fn group_aligned(xyz: &Tensor, feats: Option<&Tensor>, centroids: &Tensor, idx: &Tensor) -> Result<Tensor> {
-    let (b, n) = cloud_dims("group", xyz)?;
-    let (b2, m) = cloud_dims("group", centroids)?;
-    if b2 != b || idx.dims() != 3 || idx.dim(0) != b || idx.dim(1) != m || idx.dtype() != DType::U32 {
-        return shape_err(
-            "group",
-            format!(
-                "xyz {:?}, centroids {:?}, idx {:?} {:?}: expects idx u32 [B, M, k]",
-                xyz.shape(),
-                centroids.shape(),
-                idx.dtype(),
-                idx.shape()
-            ),
-        );
-    }
-    let k = idx.dim(2);
+    let (b, n, m, k) = group_dims(xyz, centroids, idx)?;
     let rows = b * m * k;
     let c = match feats {
         Some(f) => rows_dims("group", f, b, n)?,
