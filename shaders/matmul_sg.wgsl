@@ -8,8 +8,14 @@
 // much as 8 different ones. Here each lane loads a different eighth of the block's A
 // (2 vec4 per 4 k) and subgroupBroadcast hands every row to all lanes from registers,
 // which costs one vector shuffle. B, which differs per lane, comes from the storage
-// buffer or, with UBO, from a uniform copy (bu): uniform loads are plain gathers,
-// without the per-lane loop. ops/matmul.rs copies op(B) there when it fits in 64 KiB.
+// buffer or, with UBO, from a uniform copy (bu0 .. bu3): uniform loads are plain
+// gathers, without the per-lane loop. ops/matmul.rs copies B there when it fits in
+// 256 KiB, as UB chunks of 4096 vec4, and the loop over K runs once per chunk, with that
+// chunk's binding fixed (kloop): llvmpipe runs both sides of a branch under masks, so
+// choosing the binding per load would pay for every chunk's load (measured: 2x slower
+// with 4 chunks). [K, N]: a chunk is 4096 / (N / 4) whole rows of B, a range of K; TB
+// ([N, K]): a chunk is a range of columns, and a workgroup's columns lie in one
+// (ops/matmul.rs checks).
 //
 // Rows and columns past the edge are clamped on load and skipped on store.
 
@@ -33,7 +39,6 @@ fn load_params() {
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> c4: array<vec4<f32>>;
-@group(0) @binding(8) var<uniform> bu: array<vec4<f32>, 4096>;
 
 override TA: bool = false;
 override TB: bool = false;
@@ -43,12 +48,40 @@ override RELU: bool = false;
 override TQ: u32 = 2u;
 // Blocks of 8 rows per workgroup: 2 or 4.
 override RB: u32 = 2u;
-// Read B from the uniform copy `bu` instead of `b4`.
+// Read B from the uniform copy instead of `b4`, in UB chunks (1 to 4).
 override UBO: bool = false;
+override UB: u32 = 1u;
 
-fn load_b4(i: u32) -> vec4<f32> {
+// The uniform copy of B, as 4 chunks (a uniform binding holds at most 64 KiB).
+@group(0) @binding(8) var<uniform> bu0: array<vec4<f32>, 4096>;
+@group(0) @binding(9) var<uniform> bu1: array<vec4<f32>, 4096>;
+@group(0) @binding(10) var<uniform> bu2: array<vec4<f32>, 4096>;
+@group(0) @binding(11) var<uniform> bu3: array<vec4<f32>, 4096>;
+
+// vec4 i of the copy, which is in chunk c: a constant at every call (kloop's caller),
+// so the switch folds away.
+fn uniform_b4(c: u32, i: u32) -> vec4<f32> {
+    let j = i - c * 4096u;
+    switch c {
+        case 0u: {
+            return bu0[j];
+        }
+        case 1u: {
+            return bu1[j];
+        }
+        case 2u: {
+            return bu2[j];
+        }
+        default: {
+            return bu3[j];
+        }
+    }
+}
+
+// B's vec4 i (in chunk c of the uniform copy with UBO).
+fn load_b4(c: u32, i: u32) -> vec4<f32> {
     if UBO {
-        return bu[i];
+        return uniform_b4(c, i);
     }
     return b4[i];
 }
@@ -56,15 +89,15 @@ fn load_b4(i: u32) -> vec4<f32> {
 // B at 4 consecutive k from 4 kq for one vec4 column group, whose offset at kq = 0 is
 // `base` ([K, N]: the group's index; TB, [N, K]: its first column's row index).
 // [j] = row 4 kq + j. (Bases are computed once, before the loop.)
-fn load_b(kq: u32, base: u32) -> array<vec4<f32>, 4> {
+fn load_b(c: u32, kq: u32, base: u32) -> array<vec4<f32>, 4> {
     var bt: array<vec4<f32>, 4>;
     if TB {
         // One vec4 holds 4 k of one column; transpose 4 columns.
         let kq4 = q.k / 4u;
-        let u0 = load_b4(base + kq);
-        let u1 = load_b4(base + kq4 + kq);
-        let u2 = load_b4(base + 2u * kq4 + kq);
-        let u3 = load_b4(base + 3u * kq4 + kq);
+        let u0 = load_b4(c, base + kq);
+        let u1 = load_b4(c, base + kq4 + kq);
+        let u2 = load_b4(c, base + 2u * kq4 + kq);
+        let u3 = load_b4(c, base + 3u * kq4 + kq);
         bt[0] = vec4<f32>(u0.x, u1.x, u2.x, u3.x);
         bt[1] = vec4<f32>(u0.y, u1.y, u2.y, u3.y);
         bt[2] = vec4<f32>(u0.z, u1.z, u2.z, u3.z);
@@ -72,10 +105,10 @@ fn load_b(kq: u32, base: u32) -> array<vec4<f32>, 4> {
     } else {
         let n4 = q.n / 4u;
         let o = base + kq * 4u * n4;
-        bt[0] = load_b4(o);
-        bt[1] = load_b4(o + n4);
-        bt[2] = load_b4(o + 2u * n4);
-        bt[3] = load_b4(o + 3u * n4);
+        bt[0] = load_b4(c, o);
+        bt[1] = load_b4(c, o + n4);
+        bt[2] = load_b4(c, o + 2u * n4);
+        bt[3] = load_b4(c, o + 3u * n4);
     }
     return bt;
 }
@@ -191,6 +224,47 @@ fn store8(acc: array<vec4<f32>, 16>, row: u32, cq: u32, live0: bool, live1: bool
     store_row(row + 7u, cq, acc[14] + b0, acc[15] + b1, live0, live1);
 }
 
+// The block's accumulators (8 rows each) and what the K loops read; set by matmul_sg.
+var<private> acc0: array<vec4<f32>, 16>;
+var<private> acc1: array<vec4<f32>, 16>;
+var<private> acc2: array<vec4<f32>, 16>;
+var<private> acc3: array<vec4<f32>, 16>;
+var<private> ab: array<u32, 4>;
+var<private> bb0: u32;
+var<private> bb1: u32;
+
+// The product over kq in [lo, hi), reading B from chunk c (a constant).
+fn kloop(c: u32, lo: u32, hi: u32) {
+    // Uniform trip count: subgroupBroadcast needs all 8 lanes.
+    for (var kq = lo; kq < hi; kq++) {
+        let b0 = load_b(c, kq, bb0);
+        var b1 = b0;
+        if TQ > 1u {
+            b1 = load_b(c, kq, bb1);
+        }
+        acc0 = fma8(acc0, load_rows(kq, ab[0]), b0, b1);
+        acc1 = fma8(acc1, load_rows(kq, ab[1]), b0, b1);
+        if RB > 2u {
+            acc2 = fma8(acc2, load_rows(kq, ab[2]), b0, b1);
+            acc3 = fma8(acc3, load_rows(kq, ab[3]), b0, b1);
+        }
+    }
+}
+
+// kq range of chunk c: [K, N], the rows of B it holds; TB, all of K if this
+// workgroup's columns (from column group cq0) are in it, else none.
+fn chunk_range(c: u32, cq0: u32) -> vec2<u32> {
+    let k4 = q.k / 4u;
+    if !UBO || UB == 1u {
+        return vec2<u32>(0u, k4);
+    }
+    if TB {
+        return select(vec2<u32>(0u), vec2<u32>(0u, k4), b_base(cq0) / 4096u == c);
+    }
+    let per = 4096u / (q.n / 4u) / 4u;
+    return vec2<u32>(min(c * per, k4), min((c + 1u) * per, k4));
+}
+
 @compute @workgroup_size(8)
 fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     load_params();
@@ -202,30 +276,24 @@ fn matmul_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id
     // Columns past the edge load the last column group (and are not stored).
     let cq0 = min(cq, n4 - 1u);
     let cq1 = min(cq + 1u, n4 - 1u);
-    let ab0 = a_base(0u, row0, lane);
-    let ab1 = a_base(1u, row0, lane);
-    let ab2 = a_base(2u, row0, lane);
-    let ab3 = a_base(3u, row0, lane);
-    let bb0 = b_base(cq0);
-    let bb1 = b_base(cq1);
-    var acc0: array<vec4<f32>, 16>;
-    var acc1: array<vec4<f32>, 16>;
-    var acc2: array<vec4<f32>, 16>;
-    var acc3: array<vec4<f32>, 16>;
-    // Uniform trip count: subgroupBroadcast needs all 8 lanes.
-    let k4 = q.k / 4u;
-    for (var kq = 0u; kq < k4; kq++) {
-        let b0 = load_b(kq, bb0);
-        var b1 = b0;
-        if TQ > 1u {
-            b1 = load_b(kq, bb1);
-        }
-        acc0 = fma8(acc0, load_rows(kq, ab0), b0, b1);
-        acc1 = fma8(acc1, load_rows(kq, ab1), b0, b1);
-        if RB > 2u {
-            acc2 = fma8(acc2, load_rows(kq, ab2), b0, b1);
-            acc3 = fma8(acc3, load_rows(kq, ab3), b0, b1);
-        }
+    ab = array<u32, 4>(a_base(0u, row0, lane), a_base(1u, row0, lane), a_base(2u, row0, lane), a_base(3u, row0, lane));
+    bb0 = b_base(cq0);
+    bb1 = b_base(cq1);
+    // One loop per chunk of B (see the top); with one chunk (or B in storage), one loop.
+    let first = wid.x * 8u * TQ;
+    let r0 = chunk_range(0u, first);
+    kloop(0u, r0.x, r0.y);
+    if UBO && UB > 1u {
+        let r1 = chunk_range(1u, first);
+        kloop(1u, r1.x, r1.y);
+    }
+    if UBO && UB > 2u {
+        let r2 = chunk_range(2u, first);
+        kloop(2u, r2.x, r2.y);
+    }
+    if UBO && UB > 3u {
+        let r3 = chunk_range(3u, first);
+        kloop(3u, r3.x, r3.y);
     }
     let live0 = cq < n4;
     let live1 = cq + 1u < n4;

@@ -134,9 +134,9 @@ fn bench_shape(m: usize, k: usize, n: usize, prod: Prod, peak: Peak, reps: usize
     let gy = Tensor::from_f32(&randn(m * n, 4), &[m, n]).unwrap();
     let g = gpu().expect("device");
     let used = plan.unwrap_or(match prod {
-        Prod::Forward => plan_for(g, m, n, k, false),
-        Prod::GradX => plan_for(g, m, k, n, false),
-        Prod::GradW => plan_for(g, k, n, m, true),
+        Prod::Forward => plan_for(g, m, n, k, false, false),
+        Prod::GradX => plan_for(g, m, k, n, false, true),
+        Prod::GradW => plan_for(g, k, n, m, true, false),
     });
     let (label, t) = no_grad(|| match (prod, plan) {
         (Prod::Forward, None) => {
@@ -207,7 +207,7 @@ pub fn run(quick: bool) -> Vec<Row> {
     // one: the speed-up measured in the same run.
     let (m, k, n) = (65536, 128, 128);
     let g = gpu().expect("device");
-    if let Plan::Subgroup { .. } = plan_for(g, m, n, k, false) {
+    if let Plan::Subgroup { .. } = plan_for(g, m, n, k, false, false) {
         let tiled = Plan::Tiled(tile_for(g.info.device_type, m, n));
         rows.push(bench_shape(m, k, n, Prod::Forward, peak, reps, Some(tiled)).note_prefix("for comparison; "));
     }

@@ -196,7 +196,7 @@ fn every_tiling_matches_cpu() {
 
 #[test]
 fn subgroup_kernel_matches_cpu() {
-    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, Plan};
+    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, uniform_chunks, Plan};
     device();
     let g = logan_engine::gpu().unwrap();
     if !subgroup_kernel_fits(g, 16, 32, 4, false) {
@@ -204,7 +204,8 @@ fn subgroup_kernel_matches_cpu() {
         return;
     }
     // Partial row blocks (M % 16, M % 32), partial column blocks (N % 64, N % 32), one k
-    // step, B larger than the uniform buffer (256 x 256), every transpose, bias and ReLU.
+    // step, B in 2 to 4 uniform chunks (64 x 512, 192 x 128, 256 x 256), larger than the
+    // uniform buffer (288 x 256), every transpose, bias and ReLU.
     let sizes = [
         (1, 4, 32),
         (15, 8, 36),
@@ -213,7 +214,10 @@ fn subgroup_kernel_matches_cpu() {
         (36, 64, 128),
         (40, 132, 68),
         (70, 16, 64),
+        (24, 64, 512),
+        (44, 192, 128),
         (20, 256, 256),
+        (12, 288, 256),
     ];
     for (i, &(m, k, n)) in sizes.iter().enumerate() {
         for (ta, tb) in [(false, false), (false, true), (true, false), (true, true)] {
@@ -223,7 +227,7 @@ fn subgroup_kernel_matches_cpu() {
             for (rows, tq, uniform_b) in
                 [(16, 1, false), (16, 2, false), (16, 1, true), (16, 2, true), (32, 2, false), (32, 1, true)]
             {
-                if uniform_b && k * n * 4 > 65536 {
+                if uniform_b && uniform_chunks(n, k, tb, tq).is_none() {
                     continue;
                 }
                 let seed = 1000 * i as u64 + 100 * rows as u64 + 10 * tq as u64 + uniform_b as u64;
@@ -248,6 +252,43 @@ fn subgroup_kernel_matches_cpu() {
     let b = Tensor::from_f32(&randn(5 * 32, 2), &[5, 32]).unwrap();
     let plan = Plan::Subgroup { rows: 16, tq: 2, uniform_b: false };
     assert!(matmul_planned(&a, &b, None, false, false, false, Some(plan)).is_err(), "K % 4 != 0 must be refused");
+}
+
+#[test]
+fn uniform_chunks_give_the_storage_result_bitwise() {
+    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, uniform_chunks, Plan};
+    device();
+    let g = logan_engine::gpu().unwrap();
+    if !subgroup_kernel_fits(g, 16, 32, 4, false) {
+        eprintln!("skipped: matmul_sg.wgsl needs 8-wide subgroups ({})", g.info.name);
+        return;
+    }
+    // Reading B from uniform chunks keeps every sum's order (and so do 32-row blocks):
+    // the same bits as from storage.
+    for (i, &(m, k, n, ta, tb, chunks)) in [
+        (40, 256, 256, false, false, 4),
+        (32, 256, 256, false, true, 4),
+        (64, 128, 256, true, false, 2),
+        (24, 160, 256, false, false, 3),
+    ]
+    .iter()
+    .enumerate()
+    {
+        assert_eq!(uniform_chunks(n, k, tb, 2), Some(chunks), "{m}x{n}x{k} tb={tb}");
+        let (a, b) = (randn(m * k, 40 + i as u64), randn(k * n, 50 + i as u64));
+        let at = Tensor::from_f32(&a, &if ta { [k, m] } else { [m, k] }).unwrap();
+        let bt = Tensor::from_f32(&b, &if tb { [n, k] } else { [k, n] }).unwrap();
+        let run = |rows: u32, uniform_b: bool| {
+            let plan = Plan::Subgroup { rows, tq: 2, uniform_b };
+            matmul_planned(&at, &bt, None, ta, tb, false, Some(plan)).unwrap().to_vec_f32().unwrap()
+        };
+        let from_storage = run(16, false);
+        for rows in [16, 32] {
+            let from_uniform = run(rows, true);
+            let same = from_uniform.iter().zip(&from_storage).all(|(u, s)| u.to_bits() == s.to_bits());
+            assert!(same, "{m}x{n}x{k} ta={ta} tb={tb} rows={rows}: uniform chunks and storage differ");
+        }
+    }
 }
 
 #[test]

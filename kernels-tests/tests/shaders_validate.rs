@@ -202,7 +202,7 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
             }
         }
         "matmul_sg.wgsl" => {
-            for bits in 0..128u32 {
+            for bits in 0..512u32 {
                 sets.push(vec![
                     ("TA", (bits & 1) as f64),
                     ("TB", ((bits >> 1) & 1) as f64),
@@ -211,6 +211,7 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
                     ("UBO", ((bits >> 4) & 1) as f64),
                     ("TQ", (1 + ((bits >> 5) & 1)) as f64),
                     ("RB", (2 + 2 * ((bits >> 6) & 1)) as f64),
+                    ("UB", (1 + (bits >> 7)) as f64),
                 ]);
             }
         }

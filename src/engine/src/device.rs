@@ -89,8 +89,14 @@ const PARAM_RING_SLOTS: u64 = 4096;
 /// Pending dispatches before we submit anyway, so huge graphs do not grow one encoder
 /// forever.
 const MAX_PENDING_PASSES: usize = 2048;
-/// Size of the uniform staging buffer: the largest uniform binding WebGPU guarantees.
-pub const UNIFORM_STAGING_BYTES: u64 = 65536;
+/// One chunk of the uniform staging buffer: the largest uniform binding WebGPU
+/// guarantees (and llvmpipe's limit).
+pub const UNIFORM_CHUNK_BYTES: u64 = 65536;
+/// Chunks in the uniform staging buffer, each bound on its own: kernels read an operand
+/// of up to this many chunks (a 256 x 256 weight) from uniforms.
+pub const UNIFORM_CHUNKS: u64 = 4;
+/// Size of the uniform staging buffer.
+pub const UNIFORM_STAGING_BYTES: u64 = UNIFORM_CHUNK_BYTES * UNIFORM_CHUNKS;
 
 /// What is recorded and not yet submitted: consecutive dispatches share one compute pass
 /// (wgpu still orders dependent dispatches inside it); a copy or clear ends the pass.
@@ -350,16 +356,19 @@ impl Gpu {
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        // A fixed 64 KiB uniform buffer that small operands are copied into, for kernels
-        // that read them faster as uniforms (matmul_sg.wgsl on llvmpipe).
-        let uniform_staging = (limits.max_uniform_buffer_binding_size >= UNIFORM_STAGING_BYTES).then(|| {
-            device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("uniform-staging"),
-                size: UNIFORM_STAGING_BYTES,
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            })
-        });
+        // A fixed uniform buffer that small operands are copied into, for kernels that
+        // read them faster as uniforms (matmul_sg.wgsl on llvmpipe), bound as 64 KiB
+        // chunks beside the parameters.
+        let uniform_staging = (limits.max_uniform_buffer_binding_size as u64 >= UNIFORM_CHUNK_BYTES
+            && limits.max_uniform_buffers_per_shader_stage as u64 > UNIFORM_CHUNKS)
+            .then(|| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("uniform-staging"),
+                    size: UNIFORM_STAGING_BYTES,
+                    usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
+            });
         Ok(Gpu {
             device,
             queue,
@@ -416,11 +425,23 @@ impl Gpu {
         s.bytes_peak = s.bytes_live;
     }
 
-    /// The 64 KiB uniform buffer ([`UNIFORM_STAGING_BYTES`]), where the device allows
-    /// uniform bindings that large. Fill it with [`Gpu::dispatch_after_copy`]: recorded
+    /// The uniform staging buffer ([`UNIFORM_STAGING_BYTES`], bound in chunks of
+    /// [`UNIFORM_CHUNK_BYTES`]), where the device allows uniform bindings that large and
+    /// that many of them. Fill it with [`Gpu::dispatch_after_copy`]: recorded
     /// commands run in order, so each dispatch sees the copy recorded just before it.
     pub(crate) fn uniform_staging(&self) -> Option<&wgpu::Buffer> {
         self.uniform_staging.as_ref()
+    }
+
+    /// The staging buffer's chunks at bindings 8 .. 11 (`bu0` .. in `shaders/matmul_sg.wgsl`):
+    /// all of them, as the kernel's layout has them all.
+    pub(crate) fn uniform_chunk_bindings<'a>(&self, staging: &'a wgpu::Buffer) -> Vec<(u32, Binding<'a>)> {
+        (0..UNIFORM_CHUNKS)
+            .map(|c| {
+                let offset = c * UNIFORM_CHUNK_BYTES;
+                (8 + c as u32, Binding { buffer: staging, offset, size: Some(UNIFORM_CHUNK_BYTES) })
+            })
+            .collect()
     }
 
     /// Largest buffer range a kernel may bind.

@@ -38,7 +38,7 @@ pub fn print_info() -> Result<()> {
     // Which matmul kernel the grouped-MLP layer (65536x128 @ 128x128) gets here.
     out.push_str(&format!(
         "matmul:   {:?} for 65536x128 @ 128x128",
-        logan_engine::ops::matmul::plan_for(g, 65536, 128, 128, false)
+        logan_engine::ops::matmul::plan_for(g, 65536, 128, 128, false, false)
     ));
     out.push('\n');
     let others: Vec<String> =

@@ -5,7 +5,7 @@
 //! `matmul(a, b, ta, tb)` = op(a) op(b) with op = transpose where asked;
 //! `linear(x, w, b, relu)` = relu?(x w + b) for x `[rows, in]`, w `[in, out]`, b `[out]`.
 
-use crate::device::{gpu, Binding, Gpu, Kernel, UNIFORM_STAGING_BYTES};
+use crate::device::{gpu, Binding, Gpu, Kernel, UNIFORM_CHUNK_BYTES, UNIFORM_STAGING_BYTES};
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::columns::copy_cols;
@@ -81,13 +81,13 @@ pub enum Plan {
     /// `matmul.wgsl` with this tile.
     Tiled(Tile),
     /// `matmul_sg.wgsl`: `rows` (16 or 32) x `4 tq` columns a lane, A shared through
-    /// subgroup broadcasts; with `uniform_b`, op(B) is first copied to the 64 KiB uniform
-    /// buffer.
+    /// subgroup broadcasts; with `uniform_b`, B is first copied to the uniform staging
+    /// buffer (at most 256 KiB, bound as 64 KiB chunks).
     Subgroup { rows: u32, tq: u32, uniform_b: bool },
 }
 
 /// Whether `matmul_sg.wgsl` can run this product on this device: it needs 8-wide
-/// subgroups (one workgroup is one subgroup), the 64 KiB uniform buffer, and aligned
+/// subgroups (one workgroup is one subgroup), the uniform staging buffer, and aligned
 /// vec4 loads and stores (K % 4, N % 4 and, with A transposed, M % 4 all zero).
 #[doc(hidden)]
 pub fn subgroup_kernel_fits(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> bool {
@@ -110,16 +110,33 @@ pub fn subgroup_kernel_fits(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> 
 /// used for outputs at least 32 wide; narrower ones keep the tiled kernel with lanes on
 /// rows.
 #[doc(hidden)]
-pub fn plan_for(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> Plan {
+pub fn plan_for(g: &Gpu, m: usize, n: usize, k: usize, ta: bool, tb: bool) -> Plan {
     let cpu = g.info.device_type == wgpu::DeviceType::Cpu;
     if cpu && n >= 32 && subgroup_kernel_fits(g, m, n, k, ta) {
-        let uniform_b = (k * n * 4) as u64 <= UNIFORM_STAGING_BYTES;
-        // 32-row blocks halve the storage loads of B per FMA, which pays for long K
-        // (dW = x^T g: +20%) but not where B is a cheap uniform (-5%).
-        let rows = if !uniform_b && k >= 512 && m > 16 { 32 } else { 16 };
-        return Plan::Subgroup { rows, tq: if n >= 64 { 2 } else { 1 }, uniform_b };
+        let tq = if n >= 64 { 2 } else { 1 };
+        let uniform_b = uniform_chunks(n, k, tb, tq).is_some();
+        // 32-row blocks halve the loads of B per FMA. From storage that pays for long K
+        // (dW = x^T g: +20%); from uniforms it took the translator's 128 x 256 x 256
+        // products (forward, dx, dW) from about 4.2 to 3.7 ms, and was even or better
+        // at 512 to 16,384 rows.
+        let rows = if m > 16 && (uniform_b || k >= 512) { 32 } else { 16 };
+        return Plan::Subgroup { rows, tq, uniform_b };
     }
     Plan::Tiled(tile_for(g.info.device_type, m, n))
+}
+
+/// The 64 KiB chunks of the uniform staging buffer that op(B) (`k x n`) fills in
+/// `matmul_sg.wgsl`, where it fits there and its chunks split as the kernel's loops need:
+/// whole rows of B and a multiple of 4 of them per chunk ([K, N]), or whole columns and a
+/// multiple of a workgroup's `32 tq` columns per chunk (TB, [N, K]).
+#[doc(hidden)]
+pub fn uniform_chunks(n: usize, k: usize, tb: bool, tq: u32) -> Option<u32> {
+    let bytes = (k * n * 4) as u64;
+    let chunk_vec4s = (UNIFORM_CHUNK_BYTES / 16) as usize;
+    let (line, per) = if tb { (k / 4, 32 * tq as usize) } else { (n / 4, 4) };
+    let chunks = bytes.div_ceil(UNIFORM_CHUNK_BYTES);
+    let splits = chunks == 1 || (chunk_vec4s.is_multiple_of(line) && (chunk_vec4s / line).is_multiple_of(per));
+    (bytes <= UNIFORM_STAGING_BYTES && splits).then_some(chunks as u32)
 }
 
 fn matmul_raw(a: &Tensor, b: &Tensor, bias: Option<&Tensor>, ta: bool, tb: bool, relu: bool) -> Result<Tensor> {
@@ -175,7 +192,7 @@ pub fn matmul_planned(
             !subgroup_kernel_fits(gpu()?, m, n, k, ta)
                 || ![16, 32].contains(&rows)
                 || ![1, 2].contains(&tq)
-                || (uniform_b && (k * n * 4) as u64 > UNIFORM_STAGING_BYTES)
+                || (uniform_b && uniform_chunks(n, k, tb, tq).is_none())
         }
         None => false,
     };
@@ -218,7 +235,7 @@ pub fn matmul_planned(
     let summed = match split {
         Split::Rows => {
             let out = Tensor::empty(&[m, n], DType::F32, "matmul")?;
-            record_rows(g, a, b, bias, &out, p, plan.unwrap_or_else(|| plan_for(g, m, n, k, ta)))?;
+            record_rows(g, a, b, bias, &out, p, plan.unwrap_or_else(|| plan_for(g, m, n, k, ta, tb)))?;
             return Ok(out);
         }
         Split::TransposedRows => return transposed_rows(g, a, b, bias, p),
@@ -432,7 +449,7 @@ fn record_rows(
 /// splits too).
 fn record_split_k(g: &Gpu, a: &Tensor, b: &Tensor, p: Product, plan: Option<Plan>, cap: usize) -> Result<Tensor> {
     let Product { m, n, k, .. } = p;
-    let plan_of = |kr: usize| plan.unwrap_or_else(|| plan_for(g, m, n, kr, true));
+    let plan_of = |kr: usize| plan.unwrap_or_else(|| plan_for(g, m, n, kr, true, p.tb));
     // Every range has the same kind of plan (K % 4 is that of every range), so one set
     // of slots; binding 3 (bias) is unused here but must be bound: A's range serves.
     let s = slots(plan_of(k));
@@ -477,14 +494,20 @@ fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32
     let Product { m, n, k, .. } = p;
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
     let b = binds.iter().find(|(s, _)| *s == 6).map(|(_, b)| *b).expect("B is bound at 6");
+    let chunks = uniform_chunks(n, k, p.tb, tq);
     let copy = uniform_b.then_some((b, staging, (k * n * 4) as u64));
     let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
     let (gy, gz) = row_grid(m.div_ceil(rows as usize) as u64);
     let mut all = binds.to_vec();
-    all.push((8, Binding::whole(staging)));
+    all.extend(g.uniform_chunk_bindings(staging));
     g.dispatch_after_copy(
         &MATMUL_SG,
-        &p.constants(&[("TQ", tq as f64), ("RB", (rows / 8) as f64), ("UBO", uniform_b as u32 as f64)]),
+        &p.constants(&[
+            ("TQ", tq as f64),
+            ("RB", (rows / 8) as f64),
+            ("UBO", uniform_b as u32 as f64),
+            ("UB", chunks.unwrap_or(1) as f64),
+        ]),
         &[m as u32, n as u32, k as u32],
         &all,
         [gx, gy, gz],
