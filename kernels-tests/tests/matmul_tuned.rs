@@ -194,13 +194,21 @@ fn every_tiling_matches_cpu() {
     }
 }
 
-#[test]
-fn subgroup_kernel_matches_cpu() {
-    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, uniform_chunks, Plan};
+/// Whether this device runs `matmul_sg.wgsl` (8-wide subgroups); says so when not.
+fn subgroup_kernel_here() -> bool {
     device();
     let g = logan_engine::gpu().unwrap();
-    if !subgroup_kernel_fits(g, 16, 32, 4, false) {
+    let here = logan_engine::ops::matmul::subgroup_kernel_fits(g, 16, 32, 4, false);
+    if !here {
         eprintln!("skipped: matmul_sg.wgsl needs 8-wide subgroups ({})", g.info.name);
+    }
+    here
+}
+
+#[test]
+fn subgroup_kernel_matches_cpu() {
+    use logan_engine::ops::matmul::{matmul_planned, uniform_chunks, Plan};
+    if !subgroup_kernel_here() {
         return;
     }
     // Partial row blocks (M % 16, M % 32), partial column blocks (N % 64, N % 32), one k
@@ -256,11 +264,8 @@ fn subgroup_kernel_matches_cpu() {
 
 #[test]
 fn uniform_chunks_give_the_storage_result_bitwise() {
-    use logan_engine::ops::matmul::{matmul_planned, subgroup_kernel_fits, uniform_chunks, Plan};
-    device();
-    let g = logan_engine::gpu().unwrap();
-    if !subgroup_kernel_fits(g, 16, 32, 4, false) {
-        eprintln!("skipped: matmul_sg.wgsl needs 8-wide subgroups ({})", g.info.name);
+    use logan_engine::ops::matmul::{matmul_planned, uniform_chunks, Plan};
+    if !subgroup_kernel_here() {
         return;
     }
     // Reading B from uniform chunks keeps every sum's order (and so do 32-row blocks):
