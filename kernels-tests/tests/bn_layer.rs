@@ -62,8 +62,8 @@ fn params(d: &[Vec<f32>; 5], l: &CpuLayer) -> Vec<Tensor> {
 #[test]
 fn forward_matches_cpu_in_every_mode() {
     let _s = exclusive();
-    // W of 1 to 4 uniform chunks on llvmpipe (40 x 192 -> 128: 2, 24 x 160 -> 256: 3,
-    // 128 x 256 -> 256: 4).
+    // Also the translators' widths (128, 256) with rows that fill no whole row block
+    // (40: 32-row blocks, 24: 16-row blocks).
     for &(rows, k, n) in &[(8, 4, 4), (33, 12, 20), (40, 192, 128), (24, 160, 256), (128, 256, 256)] {
         for dropout in [None, Some((0.1f32, 77u32))] {
             let l = CpuLayer { rows, k, n, eps: EPS, dropout };

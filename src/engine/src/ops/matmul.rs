@@ -494,7 +494,8 @@ fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32
     let Product { m, n, k, .. } = p;
     let staging = g.uniform_staging().expect("checked by subgroup_kernel_fits");
     let b = binds.iter().find(|(s, _)| *s == 6).map(|(_, b)| *b).expect("B is bound at 6");
-    let chunks = uniform_chunks(n, k, p.tb, tq);
+    // UB only matters with UBO: storage products keep UB = 1, so they share one pipeline.
+    let chunks = uniform_chunks(n, k, p.tb, tq).filter(|_| uniform_b).unwrap_or(1);
     let copy = uniform_b.then_some((b, staging, (k * n * 4) as u64));
     let gx = (n / 4).div_ceil(8 * tq as usize) as u32;
     let (gy, gz) = row_grid(m.div_ceil(rows as usize) as u64);
@@ -506,7 +507,7 @@ fn dispatch_sg(g: &Gpu, binds: &[(u32, Binding)], p: Product, rows: u32, tq: u32
             ("TQ", tq as f64),
             ("RB", (rows / 8) as f64),
             ("UBO", uniform_b as u32 as f64),
-            ("UB", chunks.unwrap_or(1) as f64),
+            ("UB", chunks as f64),
         ]),
         &[m as u32, n as u32, k as u32],
         &all,
