@@ -5,7 +5,9 @@
 // where it stopped. Optionally (q.split > 0) the bids of a round with many bidders are
 // placed by `auction_bids`, q.split workgroups per cloud, dispatched before each
 // `auction` dispatch: the big rounds use many workgroups, the long tail of rounds with a
-// few bidders stays in one.
+// few bidders stays in one. Where the workgroup is one subgroup of 8 (llvmpipe; FLAG_TAIL),
+// the rounds of at most 8 bidders, most of a phase's rounds, are run by `auction_tail`
+// (bidders in registers), dispatched after each `auction` dispatch.
 //
 // Why dispatches stop: Mesa's llvmpipe (lavapipe) ends every loop of a shader, silently,
 // once the shader (per 8-lane chunk of a workgroup) has run 65,535 loop iterations in
@@ -101,6 +103,7 @@ const STEP_DONE: u32 = 4u;  // prices written out: the host may read everything
 
 const FLAG_RELATIVE: u32 = 1u; // eps_schedule holds multiples of the mean nearest distance
 const FLAG_WARM: u32 = 2u;     // start from `prices` (shifted to a minimum of 0)
+const FLAG_TAIL: u32 = 4u;     // rounds of at most WG bidders are left to auction_tail
 
 const MODE_BID: u32 = 0u;
 const MODE_SWEEP: u32 = 1u;
@@ -919,6 +922,9 @@ fn auction(
             used += 2u;
             continue;
         }
+        if tail_round(s.m) && s.bidpos == 0u {
+            break; // auction_tail runs this phase's remaining rounds
+        }
         let eps = phase_eps(c, s.phase);
         let cur = base * 2u + s.parity * n;
         let nxt = base * 2u + (1u - s.parity) * n;
@@ -1039,7 +1045,7 @@ fn auction_bids(
     let s = workgroupUniformLoad(&state);
     // (Not ST_SPLIT: the workgroups that finished first have counted themselves there.)
     let waiting = s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m >= q.split_min
-        && s.m > 0u && s.rounds < q.max_rounds && s.bidpos == 0u;
+        && s.m > 0u && s.rounds < q.max_rounds && s.bidpos == 0u && !tail_round(s.m);
     if !waiting {
         return;
     }
@@ -1060,5 +1066,113 @@ fn auction_bids(
     // The auction dispatch after this one resolves the round once all have counted.
     if lid == 0u {
         atomicAdd(&st[sidx(c, ST_SPLIT)], 1u);
+    }
+}
+
+// Whether a round of m bidders is auction_tail's.
+fn tail_round(m: u32) -> bool {
+    return (q.flags & FLAG_TAIL) != 0u && m <= WG;
+}
+
+// Loop iterations (per 8-lane chunk) of one auction_tail round, worst case: the shared
+// scan, the tie pass, the round itself.
+fn tail_cost() -> u32 {
+    return 2u * (q.n / 8u + 8u) + 8u;
+}
+
+// Whether bidder o (x: index, NONE = none; y: target; z: bid bits) beats bidder i's bid
+// `bits` on target t: the rule of resolve (highest bid, then lowest index).
+fn beaten(o: vec4<u32>, i: u32, t: u32, bits: u32) -> bool {
+    return o.x != NONE && o.y == t && (o.z > bits || (o.z == bits && o.x < i));
+}
+
+// The rounds of a phase once at most WG points are unassigned (FLAG_TAIL; SHARE only: the
+// workgroup is one subgroup of 8). These are most of a phase's rounds (its tail of 1-3
+// bidders, each evicting the next), and llvmpipe runs every branch of `auction` under
+// masks, so there a round of 1 bidder cost as much code as a big one (about 20 us). Here
+// each lane holds one bidder in registers from round to round: the scan is the shared one,
+// bids are resolved by broadcasts (the same rule as resolve: highest bid, then lowest
+// index) and a winner's evicted owner becomes its lane's next bidder. The same rounds,
+// bids and prices as `auction`'s, bit for bit (a Jacobi round does not depend on the
+// order of its bidders). Ends with the phase (list empty or max_rounds) or at the budget;
+// the list is written back for `auction`.
+@compute @workgroup_size(WG)
+fn auction_tail(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    load_params();
+    let c = wid.x + wid.y * nwg.x;
+    if c >= q.clouds {
+        return;
+    }
+    if lid == 0u {
+        load(c);
+    }
+    var s = workgroupUniformLoad(&state);
+    let waiting = s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m > 0u && tail_round(s.m)
+        && s.rounds < q.max_rounds && s.bidpos == 0u;
+    if !waiting {
+        return;
+    }
+    let n = q.n;
+    let base = c * n;
+    let eps = phase_eps(c, s.phase);
+    let cur = base * 2u + s.parity * n;
+    var me = NONE;
+    if lid < s.m {
+        me = lists[cur + lid];
+    }
+    var used = 8u;
+    loop {
+        if s.m == 0u || s.rounds >= q.max_rounds || used + tail_cost() > q.budget {
+            break;
+        }
+        let bidding = me != NONE;
+        let pa = point_a(base, select(0u, me, bidding));
+        var sc = scan_shared(pa, base, lid);
+        sc.tie = select(0u, sc.tie, bidding);
+        if share_any(sc.tie != 0u) {
+            if sc.tie != 0u {
+                sc.bj = key_strided(pa, me, base, sc.best, 0u, 1u).y;
+            }
+        }
+        var second = sc.second;
+        if second == NEG_BIG {
+            second = sc.best; // n == 1: the increment is eps
+        }
+        let bits = bitcast<u32>(bp[base + sc.bj].w + (sc.best - second) + eps);
+        let o = share8_u32(vec4<u32>(me, sc.bj, bits, 0u));
+        let lost = beaten(o[0], me, sc.bj, bits) || beaten(o[1], me, sc.bj, bits) || beaten(o[2], me, sc.bj, bits)
+            || beaten(o[3], me, sc.bj, bits) || beaten(o[4], me, sc.bj, bits) || beaten(o[5], me, sc.bj, bits)
+            || beaten(o[6], me, sc.bj, bits) || beaten(o[7], me, sc.bj, bits);
+        if bidding && !lost {
+            // Winners hold distinct targets, and their owners are distinct: no races.
+            let t = base + sc.bj;
+            let prev = b2a[t];
+            if prev != NONE {
+                a2b[base + prev] = NONE;
+            }
+            b2a[t] = me;
+            a2b[base + me] = sc.bj;
+            bp[t].w = bitcast<f32>(bits);
+            me = prev;
+        }
+        storageBarrier();
+        s.bids += s.m;
+        s.m = share_sum_u32(select(0u, 1u, me != NONE));
+        s.rounds += 1u;
+        s.total += 1u;
+        used += tail_cost();
+    }
+    // The list back, in lane order, for auction (or the next auction_tail).
+    let pos = share_prefix_u32(select(0u, 1u, me != NONE));
+    if me != NONE {
+        lists[cur + pos] = me;
+    }
+    if lid == 0u {
+        state = s;
+        save(c);
     }
 }

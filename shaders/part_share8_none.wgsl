@@ -22,3 +22,15 @@ fn share_xor_u32(v: u32, mask: u32) -> u32 {
 fn share_first_u32(v: u32) -> u32 {
     return v;
 }
+
+fn share8_u32(v: vec4<u32>) -> array<vec4<u32>, 8> {
+    return array<vec4<u32>, 8>(v, v, v, v, v, v, v, v);
+}
+
+fn share_sum_u32(v: u32) -> u32 {
+    return v;
+}
+
+fn share_prefix_u32(v: u32) -> u32 {
+    return 0u;
+}

@@ -34,3 +34,24 @@ fn share_xor_u32(v: u32, mask: u32) -> u32 {
 fn share_first_u32(v: u32) -> u32 {
     return subgroupBroadcast(v, 0u);
 }
+
+fn share8_u32(v: vec4<u32>) -> array<vec4<u32>, 8> {
+    var w: array<vec4<u32>, 8>;
+    w[0] = subgroupBroadcast(v, 0u);
+    w[1] = subgroupBroadcast(v, 1u);
+    w[2] = subgroupBroadcast(v, 2u);
+    w[3] = subgroupBroadcast(v, 3u);
+    w[4] = subgroupBroadcast(v, 4u);
+    w[5] = subgroupBroadcast(v, 5u);
+    w[6] = subgroupBroadcast(v, 6u);
+    w[7] = subgroupBroadcast(v, 7u);
+    return w;
+}
+
+fn share_sum_u32(v: u32) -> u32 {
+    return subgroupAdd(v);
+}
+
+fn share_prefix_u32(v: u32) -> u32 {
+    return subgroupExclusiveAdd(v);
+}

@@ -8,7 +8,7 @@
 //! gaps and round counts.
 
 use kernels_tests::*;
-use logan_engine::ops::emd::cpu::{auction_cost, auction_cpu, is_bijection};
+use logan_engine::ops::emd::cpu::{auction_cost, auction_cpu, auction_cpu_with_stats, is_bijection};
 use logan_engine::ops::emd::exact::exact_assignment;
 use logan_engine::ops::emd::gpu::{auction_gpu, auction_gpu_from, auction_gpu_with, largest_step, Launch};
 use logan_engine::ops::emd::{emd, emd_cpu, emd_cpu_from, emd_warm, emd_with_stats, AuctionParams};
@@ -176,6 +176,52 @@ fn matches_the_cpu_reference_auction() {
                 assert_eq!(got, want.assign.as_slice(), "{name} cloud {c}: assignment differs from the CPU reference");
                 assert_eq!(stats.rounds[c], want.rounds, "{name} cloud {c}: rounds");
                 assert_eq!(stats.repaired[c] == 0, want.converged, "{name} cloud {c}: converged");
+            }
+        }
+    }
+}
+
+/// The rounds of at most 8 bidders (on llvmpipe `auction_tail`, bidders held in registers;
+/// elsewhere the general rounds): clouds of 1 to 64 points, whose phases are mostly or
+/// wholly such rounds, with and without a cap, and with budgets that stop dispatches in
+/// the middle of them, against the CPU reference (rounds and bids per phase, assignment
+/// and prices bit for bit on a CPU adapter) and against a launch of 64 lanes, which has
+/// no such rounds (the same rounds, bids, assignment and prices on any device).
+#[test]
+fn rounds_of_few_bidders_match_the_reference() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let mut r = rng(41);
+    for n in [1usize, 2, 5, 8, 9, 13, 64] {
+        let a: Vec<Cloud> = vec![uniform(n, &mut r), duplicated(n, &mut r), clustered(n, &mut r)];
+        let b: Vec<Cloud> = vec![clustered(n, &mut r), duplicated(n, &mut r), uniform(n, &mut r)];
+        let (ta, tb) = (tensor(&a), tensor(&b));
+        for params in [AuctionParams::default(), AuctionParams { max_rounds: 7, ..AuctionParams::default() }] {
+            let base = auction_gpu(&ta, &tb, &params).unwrap();
+            let want = base.assign.to_vec_u32().unwrap();
+            let prices = base.prices.to_vec_f32().unwrap();
+            for c in 0..3 {
+                let (refr, refs) = auction_cpu_with_stats(&a[c], &b[c], params);
+                let got = &want[c * n..(c + 1) * n];
+                assert!(is_bijection(got, n), "n {n} cloud {c}: not a bijection");
+                let bids: Vec<u64> = base.stats.phase_bids[c].iter().map(|&x| x as u64).collect();
+                assert_eq!(base.stats.phase_rounds[c], refs.phase_rounds, "n {n} cloud {c}: rounds per phase");
+                assert_eq!(bids, refs.phase_bids, "n {n} cloud {c}: bids per phase");
+                if exact_device {
+                    assert_eq!(got, refr.assign.as_slice(), "n {n} cloud {c}: assignment vs CPU");
+                    assert_eq!(prices[c * n..(c + 1) * n], refr.prices[..], "n {n} cloud {c}: prices vs CPU");
+                }
+            }
+            let tiny = largest_step(n as u32, 8) as u32 + 20;
+            for launch in [
+                Launch { workgroup: Some(64), ..Launch::default() },
+                Launch { workgroup: Some(8), budget: Some(tiny), ..Launch::default() },
+            ] {
+                let got = auction_gpu_with(&ta, &tb, &params, &launch).unwrap();
+                assert_eq!(got.stats.phase_rounds, base.stats.phase_rounds, "n {n} {launch:?}: rounds");
+                assert_eq!(got.stats.phase_bids, base.stats.phase_bids, "n {n} {launch:?}: bids");
+                assert_eq!(got.assign.to_vec_u32().unwrap(), want, "n {n} {launch:?}: assignment");
+                assert_eq!(got.prices.to_vec_f32().unwrap(), prices, "n {n} {launch:?}: prices");
             }
         }
     }

@@ -7,7 +7,12 @@
 //! bids, lists, progress) lives in storage buffers, 52 bytes per point and cloud plus
 //! `4 * (16 + 3 * phases)` bytes per cloud: O(B * n), no n x n matrix. With the split
 //! layout ([`Launch::split`]) the bids of the big rounds are placed by a second entry point,
-//! several workgroups per cloud, dispatched before each auction dispatch.
+//! several workgroups per cloud, dispatched before each auction dispatch. Where a
+//! workgroup is one subgroup of 8 lanes (llvmpipe), the rounds of at most 8 bidders are
+//! run by a third entry point, `auction_tail`, dispatched after each auction dispatch: its
+//! lanes hold the bidders in registers from round to round, where the general round
+//! (whose every branch llvmpipe runs under masks) cost about as much for 1 bidder as for
+//! many. The same rounds and results, bit for bit.
 //!
 //! A dispatch stops between two steps (bid batches, resolve + assign, phase starts) once
 //! its loop-iteration budget would be passed, and the next dispatch carries on. The budget
@@ -42,6 +47,9 @@ const AUCTION_SUBGROUP: Kernel =
 const BIDS: Kernel = kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_none.wgsl", "auction_bids");
 const BIDS_SUBGROUP: Kernel =
     kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_subgroup.wgsl", "auction_bids");
+/// The rounds of at most 8 bidders, bidders in registers (with `SHARE` only).
+const TAIL_SUBGROUP: Kernel =
+    kernel!("emd_auction.wgsl" + "part_sqdist.wgsl" + "part_share8_subgroup.wgsl", "auction_tail");
 
 /// Loop iterations per dispatch on CPU adapters, as the shader charges them: half of
 /// lavapipe's 65,535 limit. The charges are per-loop worst cases, yet llvmpipe's own
@@ -64,6 +72,7 @@ const ST_LEFT: usize = 6;
 const STEP_DONE: u32 = 4;
 const FLAG_RELATIVE: u32 = 1;
 const FLAG_WARM: u32 = 2;
+const FLAG_TAIL: u32 = 4;
 
 /// Workgroup size on CPU adapters: one 8-lane chunk, so a workgroup is one llvmpipe
 /// coroutine (barriers cost nothing) and no lane scans for a bidder of another chunk.
@@ -314,7 +323,9 @@ pub fn auction_gpu_from(
     let subgroups = g.features.contains(wgpu::Features::SUBGROUP);
     let (kernel, bids) = if subgroups { (&AUCTION_SUBGROUP, &BIDS_SUBGROUP) } else { (&AUCTION, &BIDS) };
     let share = subgroups && shape.wg == 8 && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
-    let flags = if params.relative { FLAG_RELATIVE } else { 0 } | if warm.is_some() { FLAG_WARM } else { 0 };
+    let flags = if params.relative { FLAG_RELATIVE } else { 0 }
+        | if warm.is_some() { FLAG_WARM } else { 0 }
+        | if share { FLAG_TAIL } else { 0 };
     let p = [
         n as u32,
         batch as u32,
@@ -331,6 +342,8 @@ pub fn auction_gpu_from(
     // auction_bids binds only what it uses (wgpu's layout from the shader leaves the rest out).
     let bid_buffers: Vec<(u32, &wgpu::Buffer)> =
         buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10].contains(k)).copied().collect();
+    let tail_buffers: Vec<(u32, &wgpu::Buffer)> =
+        buffers.iter().filter(|(k, _)| [1, 3, 4, 5, 9, 10].contains(k)).copied().collect();
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
@@ -350,6 +363,10 @@ pub fn auction_gpu_from(
             }
             g.dispatch(kernel, &constants, &p, &buffers, groups)?;
             dispatches += 1;
+            if share {
+                g.dispatch(&TAIL_SUBGROUP, &constants, &p, &tail_buffers, groups)?;
+                dispatches += 1;
+            }
         }
         let st = status.to_vec_u32()?;
         if st.chunks_exact(st_words).all(|s| s[ST_STEP] == STEP_DONE) {
