@@ -352,3 +352,28 @@ fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
         assert!((cx - cy).abs() <= 1e-4 * cy, "cap {cap}: f32 {cx} against f64 {cy}");
     }
 }
+
+/// The f32 completion gives the same assignment whichever build of it the CPU runs (8
+/// lanes with AVX2, 4 without), on clouds with many exactly tied path costs (every point
+/// has copies) and on uniform ones, from scratch and from a capped auction.
+#[test]
+fn host_completion_f32_is_the_same_on_every_cpu() {
+    use logan_engine::ops::emd::exact::{complete_assignment_f32, complete_assignment_f32_baseline};
+    let mut rng = StdRng::seed_from_u64(37);
+    for &n in &[13usize, 96, 203] {
+        let pool = uniform(n.div_ceil(6), &mut rng);
+        let dup: Vec<[f32; 3]> = (0..n).map(|i| pool[(i * 7) % pool.len()]).collect();
+        let b = uniform(n, &mut rng);
+        for (a, b) in [(&dup, &b), (&b, &dup), (&dup, &dup)] {
+            for cap in [0u32, 3] {
+                let p = AuctionParams { max_rounds: cap, ..AuctionParams::default() };
+                let (s, _) = logan_engine::ops::emd::cpu::run_phases(a, b, p, None);
+                let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
+                let free = complete_assignment_f32(a, b, &mut x, &s.price);
+                assert_eq!(complete_assignment_f32_baseline(a, b, &mut y, &s.price), free);
+                assert!(is_bijection(&x, n), "n {n} cap {cap}: not a bijection");
+                assert_eq!(x, y, "n {n} cap {cap}: the builds differ");
+            }
+        }
+    }
+}

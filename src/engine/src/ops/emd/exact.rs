@@ -269,11 +269,39 @@ pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], pric
 /// Each search from a free point settles most of the cloud before it reaches a free
 /// target (the auction leaves nearly every pair tight, and the free targets are the ones
 /// nobody wanted), so the cost is about n row scans per free point. The scans are in f32
-/// over the targets by axis, a loop the compiler vectorizes, and the settled targets are
-/// masked rather than removed: about 2x faster than [`complete_assignment_f64`] (bench
-/// `--only emd`), with the same gaps. Ties between equal path costs go to a free
-/// target, then to the lowest index: deterministic.
+/// over the targets by axis, loops the compiler vectorizes (8 lanes wide where the CPU
+/// has AVX2, chosen at run time), and the settled targets hold NaN rather than being
+/// removed: about 3x faster than [`complete_assignment_f64`] (bench `--only emd`), with
+/// the same gaps. Ties between equal path costs go to a free target, then to the lowest
+/// index: deterministic, and the same on every CPU.
 pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { complete_f32_avx2(a, b, a2b, price) };
+    }
+    complete_f32(a, b, a2b, price)
+}
+
+/// [`complete_assignment_f32`] without the AVX2 build (for the test that both agree).
+#[doc(hidden)]
+pub fn complete_assignment_f32_baseline(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    complete_f32(a, b, a2b, price)
+}
+
+/// [`complete_f32`] compiled for AVX2: its scans are then 8 lanes wide instead of SSE2's
+/// 4 (the same arithmetic: Rust never contracts into fma, and sqrt is exact in both).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn complete_f32_avx2(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    complete_f32(a, b, a2b, price)
+}
+
+/// Lanes of the lowest-cost reduction in [`complete_f32`].
+const LANES: usize = 8;
+
+#[inline(always)]
+fn complete_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     let n = a.len();
     assert!(b.len() == n && a2b.len() == n && price.len() == n);
     const FREE: u32 = u32::MAX;
@@ -299,16 +327,17 @@ pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
     let mut u: Vec<f32> =
         (0..n).map(|i| if a2b[i] == FREE { 0.0 } else { d(i, a2b[i] as usize) - v[a2b[i] as usize] }).collect();
     let inf = f32::INFINITY;
-    let mut spc = vec![inf; n]; // shortest path cost to each target
-    let mut shut = vec![0.0f32; n]; // +inf once a target is settled
+    let mut spc = vec![inf; n]; // shortest path cost to each target; NaN once settled
     let mut path = vec![0u32; n]; // predecessor row of each target
     let mut rows: Vec<usize> = Vec::new();
-    let mut cols: Vec<usize> = Vec::new();
+    let mut cols: Vec<usize> = Vec::new(); // settled targets
+    let mut settled: Vec<f32> = Vec::new(); // and their path costs
+    let tail = n - n % LANES;
     for &cur in &free {
         spc.fill(inf);
-        shut.fill(0.0);
         rows.clear();
         cols.clear();
+        settled.clear();
         let mut min_val = 0.0f32;
         let mut i = cur;
         let sink = loop {
@@ -316,33 +345,66 @@ pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
             let base = min_val - u[i];
             let (px, py, pz) = (a[i][0], a[i][1], a[i][2]);
             let row = i as u32;
-            for (((((s, p), &x), &y), &z), (&vj, &sh)) in
-                spc.iter_mut().zip(path.iter_mut()).zip(&bx).zip(&by).zip(&bz).zip(v.iter().zip(&shut))
+            // Settled targets hold NaN, which no comparison below takes.
+            for ((((s, p), &x), &y), (&z, &vj)) in
+                spc.iter_mut().zip(path.iter_mut()).zip(&bx).zip(&by).zip(bz.iter().zip(&v))
             {
                 let (dx, dy, dz) = (px - x, py - y, pz - z);
-                let r = base + (dx * dx + dy * dy + dz * dz).sqrt() - vj + sh;
+                let r = base + (dx * dx + dy * dy + dz * dz).sqrt() - vj;
                 let better = r < *s;
                 *s = if better { r } else { *s };
                 *p = if better { row } else { *p };
             }
-            let mut lowest = inf;
-            let mut index = usize::MAX;
-            for (j, (&s, &sh)) in spc.iter().zip(&shut).enumerate() {
-                let s = s + sh;
-                if s < lowest || (s == lowest && row4col[j] == FREE && row4col[index] != FREE) {
-                    lowest = s;
-                    index = j;
+            // The lowest open cost, in LANES running minima (a loop the compiler vectorizes).
+            let mut acc = [inf; LANES];
+            for s8 in spc.chunks_exact(LANES) {
+                for k in 0..LANES {
+                    acc[k] = if s8[k] < acc[k] { s8[k] } else { acc[k] };
                 }
             }
-            assert!(index != usize::MAX, "complete_assignment: non-finite costs");
+            let mut lowest = spc[tail..].iter().fold(inf, |m, &s| if s < m { s } else { m });
+            for &x in &acc {
+                lowest = if x < lowest { x } else { lowest };
+            }
+            assert!(lowest < inf, "complete_assignment: non-finite costs");
+            // Its target: the first free one of that cost, else the first one.
+            let mut index = usize::MAX;
+            for (c, s8) in spc.chunks(LANES).enumerate() {
+                let mut hit = false;
+                for &s in s8 {
+                    hit |= s == lowest;
+                }
+                if !hit {
+                    continue;
+                }
+                for (k, &s) in s8.iter().enumerate() {
+                    let j = c * LANES + k;
+                    if s == lowest {
+                        if row4col[j] == FREE {
+                            index = j;
+                            break;
+                        }
+                        if index == usize::MAX {
+                            index = j;
+                        }
+                    }
+                }
+                if row4col[index] == FREE {
+                    break;
+                }
+            }
             min_val = lowest;
-            shut[index] = inf;
+            spc[index] = f32::NAN;
             cols.push(index);
+            settled.push(lowest);
             if row4col[index] == FREE {
                 break index;
             }
             i = row4col[index] as usize;
         };
+        for (&j, &c) in cols.iter().zip(&settled) {
+            spc[j] = c;
+        }
         // Dual update, then the augmentation back to `cur`.
         u[cur] += min_val;
         for &r in &rows[1..] {
