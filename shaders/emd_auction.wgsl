@@ -444,9 +444,18 @@ fn one_per_lane(rem: u32) -> bool {
     return 2u * rem > WG || (SHARE && SHARE_AVAILABLE && rem > 1u);
 }
 
+// Whether a batch of rem entries takes 4 per lane: always with SHARE (llvmpipe), where
+// the other two layouts would then be dead code, folded away at compile time. There every
+// branch runs under masks and a round's cost followed the size of its code (rounds of
+// few bidders go to auction_tail there, so only a round's last batch and the sweep's
+// take a few entries here).
+fn four_per_lane(rem: u32) -> bool {
+    return rem > WG || (SHARE && SHARE_AVAILABLE);
+}
+
 fn batch_worst(start: u32, end: u32) -> u32 {
     let rem = end - start;
-    if rem > WG {
+    if four_per_lane(rem) {
         return scan4_cost() + key4_cost() + 16u;
     }
     if one_per_lane(rem) {
@@ -486,12 +495,12 @@ fn batch(jb: Job, lid: u32) -> u32 {
     let base = jb.base;
     let rem = jb.end - jb.start;
     let bidding = jb.mode == MODE_BID;
-    if rem > WG {
+    if four_per_lane(rem) {
         // 4 entries per lane; entries past the end (rem < 4 WG) repeat the last one and
         // bid nothing.
         let k = jb.start + lid;
         let last = jb.end - 1u;
-        let i = vec4<u32>(entry(jb, k), entry(jb, min(k + WG, last)), entry(jb, min(k + 2u * WG, last)), entry(jb, min(k + 3u * WG, last)));
+        let i = vec4<u32>(entry(jb, min(k, last)), entry(jb, min(k + WG, last)), entry(jb, min(k + 2u * WG, last)), entry(jb, min(k + 3u * WG, last)));
         let p0 = point_a(base, i.x);
         let p1 = point_a(base, i.y);
         let p2 = point_a(base, i.z);
@@ -523,11 +532,13 @@ fn batch(jb: Job, lid: u32) -> u32 {
             r = take4(r, p0, p1, p2, p3, j, bp[base + j]);
         }
         var used = scan4_cost() + 8u;
+        let v0 = k < jb.end;
         let v1 = k + WG < jb.end;
         let v2 = k + 2u * WG < jb.end;
         let v3 = k + 3u * WG < jb.end;
         if bidding {
             // Clones of the last entry never need the tie pass.
+            r.s0.tie = select(0u, r.s0.tie, v0);
             r.s1.tie = select(0u, r.s1.tie, v1);
             r.s2.tie = select(0u, r.s2.tie, v2);
             r.s3.tie = select(0u, r.s3.tie, v3);
@@ -550,7 +561,9 @@ fn batch(jb: Job, lid: u32) -> u32 {
                 used += key4_cost();
             }
         }
-        finish(jb, i.x, r.s0);
+        if v0 {
+            finish(jb, i.x, r.s0);
+        }
         if v1 {
             finish(jb, i.y, r.s1);
         }
