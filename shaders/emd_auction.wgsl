@@ -745,6 +745,14 @@ fn load(c: u32) {
     state.split = atomicLoad(&st[sidx(c, ST_SPLIT)]);
 }
 
+// Cloud c's progress, the same in every lane (entry points call it first).
+fn load_state(c: u32, lid: u32) -> State {
+    if lid == 0u {
+        load(c);
+    }
+    return workgroupUniformLoad(&state);
+}
+
 fn phase_eps(c: u32, phase: u32) -> f32 {
     return bitcast<f32>(atomicLoad(&st[sidx(c, ST_FIXED + phase)]));
 }
@@ -779,10 +787,7 @@ fn auction(
     }
     let n = q.n;
     let base = c * n;
-    if lid == 0u {
-        load(c);
-    }
-    var s = workgroupUniformLoad(&state);
+    var s = load_state(c, lid);
     if s.step == STEP_DONE {
         return;
     }
@@ -1052,13 +1057,9 @@ fn auction_bids(
     if c >= q.clouds {
         return;
     }
-    if lid == 0u {
-        load(c);
-    }
-    let s = workgroupUniformLoad(&state);
+    let s = load_state(c, lid);
     // (Not ST_SPLIT: the workgroups that finished first have counted themselves there.)
-    let waiting = s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m >= q.split_min
-        && s.m > 0u && s.rounds < q.max_rounds && s.bidpos == 0u && !tail_round(s.m);
+    let waiting = round_pending(s) && s.m >= q.split_min && !tail_round(s.m);
     if !waiting {
         return;
     }
@@ -1080,6 +1081,12 @@ fn auction_bids(
     if lid == 0u {
         atomicAdd(&st[sidx(c, ST_SPLIT)], 1u);
     }
+}
+
+// Whether the cloud of state s is at the start of a round that has bidders (no bid placed).
+fn round_pending(s: State) -> bool {
+    return s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m > 0u && s.rounds < q.max_rounds
+        && s.bidpos == 0u;
 }
 
 // Whether a round of m bidders is auction_tail's.
@@ -1120,12 +1127,8 @@ fn auction_tail(
     if c >= q.clouds {
         return;
     }
-    if lid == 0u {
-        load(c);
-    }
-    var s = workgroupUniformLoad(&state);
-    let waiting = s.step == STEP_RUN && s.phase < q.phases && s.started == 1u && s.m > 0u && tail_round(s.m)
-        && s.rounds < q.max_rounds && s.bidpos == 0u;
+    var s = load_state(c, lid);
+    let waiting = round_pending(s) && tail_round(s.m);
     if !waiting {
         return;
     }
