@@ -5,7 +5,7 @@
 // where it stopped. Optionally (q.split > 0) the bids of a round with many bidders are
 // placed by `auction_bids`, q.split workgroups per cloud, dispatched before each
 // `auction` dispatch: the big rounds use many workgroups, the long tail of rounds with a
-// few bidders stays in one. Where the workgroup is one subgroup of 8 (llvmpipe; FLAG_TAIL),
+// few bidders stays in one. Where the workgroup is one subgroup of 8 (llvmpipe; SHARE),
 // the rounds of at most 8 bidders, most of a phase's rounds, are run by `auction_tail`
 // (bidders in registers), dispatched after each `auction` dispatch.
 //
@@ -103,7 +103,6 @@ const STEP_DONE: u32 = 4u;  // prices written out: the host may read everything
 
 const FLAG_RELATIVE: u32 = 1u; // eps_schedule holds multiples of the mean nearest distance
 const FLAG_WARM: u32 = 2u;     // start from `prices` (shifted to a minimum of 0)
-const FLAG_TAIL: u32 = 4u;     // rounds of at most WG bidders are left to auction_tail
 
 const MODE_BID: u32 = 0u;
 const MODE_SWEEP: u32 = 1u;
@@ -1089,9 +1088,9 @@ fn round_pending(s: State) -> bool {
         && s.bidpos == 0u;
 }
 
-// Whether a round of m bidders is auction_tail's.
+// Whether a round of m bidders is auction_tail's (with SHARE, where the host dispatches it).
 fn tail_round(m: u32) -> bool {
-    return (q.flags & FLAG_TAIL) != 0u && m <= WG;
+    return SHARE && SHARE_AVAILABLE && m <= WG;
 }
 
 // Loop iterations (per 8-lane chunk) of one auction_tail round, worst case: the shared
@@ -1106,7 +1105,7 @@ fn beaten(o: vec4<u32>, i: u32, t: u32, bits: u32) -> bool {
     return o.x != NONE && o.y == t && (o.z > bits || (o.z == bits && o.x < i));
 }
 
-// The rounds of a phase once at most WG points are unassigned (FLAG_TAIL; SHARE only: the
+// The rounds of a phase once at most WG points are unassigned (SHARE only: the
 // workgroup is one subgroup of 8). These are most of a phase's rounds (its tail of 1-3
 // bidders, each evicting the next), and llvmpipe runs every branch of `auction` under
 // masks, so there a round of 1 bidder cost as much code as a big one (about 20 us). Here

@@ -72,7 +72,6 @@ const ST_LEFT: usize = 6;
 const STEP_DONE: u32 = 4;
 const FLAG_RELATIVE: u32 = 1;
 const FLAG_WARM: u32 = 2;
-const FLAG_TAIL: u32 = 4;
 
 /// Workgroup size on CPU adapters: one 8-lane chunk, so a workgroup is one llvmpipe
 /// coroutine (barriers cost nothing) and no lane scans for a bidder of another chunk.
@@ -323,9 +322,7 @@ pub fn auction_gpu_from(
     let subgroups = g.features.contains(wgpu::Features::SUBGROUP);
     let (kernel, bids) = if subgroups { (&AUCTION_SUBGROUP, &BIDS_SUBGROUP) } else { (&AUCTION, &BIDS) };
     let share = subgroups && shape.wg == 8 && g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
-    let flags = if params.relative { FLAG_RELATIVE } else { 0 }
-        | if warm.is_some() { FLAG_WARM } else { 0 }
-        | if share { FLAG_TAIL } else { 0 };
+    let flags = if params.relative { FLAG_RELATIVE } else { 0 } | if warm.is_some() { FLAG_WARM } else { 0 };
     let p = [
         n as u32,
         batch as u32,
@@ -363,6 +360,7 @@ pub fn auction_gpu_from(
             }
             g.dispatch(kernel, &constants, &p, &buffers, groups)?;
             dispatches += 1;
+            // With SHARE the auction leaves its rounds of at most 8 bidders to this one.
             if share {
                 g.dispatch(&TAIL_SUBGROUP, &constants, &p, &tail_buffers, groups)?;
                 dispatches += 1;
