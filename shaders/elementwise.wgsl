@@ -30,7 +30,8 @@ fn load_params() {
 
 // Unary op code (see ops/elementwise.rs `Unary`).
 override UNARY: u32 = 0u;
-// Binary op code: 0 add, 1 sub, 2 mul, 3 div.
+// Binary op code: 0 add, 1 sub, 2 mul, 3 div, 4 mask (x where y > 0, else 0: the ReLU
+// backward's dy * step(y) in one pass, the same arithmetic).
 override BINARY: u32 = 0u;
 // How y broadcasts over x: 0 same shape, 1 y is one row [cols], 2 y is one column [rows], 3 y is a scalar.
 override BROADCAST: u32 = 0u;
@@ -66,7 +67,8 @@ fn binary_map(a: vec4<f32>, b: vec4<f32>) -> vec4<f32> {
         case 0u: { return a + b; }
         case 1u: { return a - b; }
         case 2u: { return a * b; }
-        default: { return a / b; }
+        case 3u: { return a / b; }
+        default: { return a * select(vec4<f32>(0.0), vec4<f32>(1.0), b > vec4<f32>(0.0)); }
     }
 }
 

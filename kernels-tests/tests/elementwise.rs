@@ -138,14 +138,42 @@ fn binary_every_op_and_broadcast_matches_cpu() {
             let y = away_from_zero(&randn(ylen, 40 + si as u64), 0.25);
             let yshape: Vec<usize> = if bc == Bcast::Same { vec![r, c] } else { vec![ylen] };
             let (xt, yt) = (tensor(&x, &[r, c]), tensor(&y, &yshape));
-            for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div] {
+            for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Mask] {
                 let got = values(&binary_raw(&xt, &yt, op, bc).unwrap());
                 let want = binary_cpu(&x, &y, r, c, op, bc);
-                // Tolerance: rel 1e-6 (add/sub/mul are exact; division may be 2.5 ulp).
+                // Tolerance: rel 1e-6 (add/sub/mul/mask are exact; division may be 2.5 ulp).
                 assert_close(&format!("{op:?} {bc:?} [{r},{c}]"), &got, &want, 0.0, 1e-6);
             }
         }
     }
+}
+
+#[test]
+fn relu_mask_is_the_product_with_the_step_bit_for_bit() {
+    let _g = shared();
+    // What it replaces in the ReLU backward: g * step(y), two kernels. Zeros, negative
+    // zeros and signs of g and y in every combination (g * 0 keeps g's sign: -0), on the
+    // vec4 path (64 values) and the scalar one (33).
+    for n in [64usize, 33] {
+        let mut g = randn(n, 90);
+        let mut y = randn(n, 91);
+        for (i, (gv, yv)) in g.iter_mut().zip(y.iter_mut()).enumerate() {
+            match i % 6 {
+                0 => *yv = 0.0,
+                1 => *yv = -0.0,
+                2 => *gv = -0.0,
+                _ => {}
+            }
+        }
+        let (gt, yt) = (tensor(&g, &[n]), tensor(&y, &[n]));
+        let got = values(&ops::relu_mask(&gt, &yt).unwrap());
+        let want = values(&ops::mul(&gt, &unary_raw(&yt, Unary::Step, 0.0, 0.0).unwrap()).unwrap());
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want), "relu_mask against g * step(y), n = {n}");
+        assert!(got.iter().zip(&y).all(|(&o, &m)| (m > 0.0) || o == 0.0), "zero where y <= 0");
+    }
+    let bad = ops::relu_mask(&tensor(&[1.0; 4], &[4]), &tensor(&[1.0; 3], &[3]));
+    assert!(bad.is_err(), "shapes must match");
 }
 
 #[test]
@@ -312,6 +340,25 @@ fn grad_reshape() {
         9,
         &|p| ops::square(&p[0].reshape(&[3, 4])?),
         &|x| map64(&x[0], |v| v * v),
+        ABS,
+        REL,
+    );
+}
+
+#[test]
+fn grad_relu_mask() {
+    // In g: g itself where y > 0 (y away from the kink, so no difference crosses it);
+    // y only masks and gets no gradient.
+    let (r, c) = (3, 7);
+    let d = vec![randn(r * c, 80), kinkless(r * c, 81)];
+    check_gradient_data(
+        "relu_mask",
+        &[vec![r, c], vec![r, c]],
+        &d,
+        82,
+        &|p| ops::relu_mask(&p[0], &p[1]),
+        &|x| binary_cpu(&x[0], &x[1], r, c, Binary::Mask, Bcast::Same),
+        1e-4,
         ABS,
         REL,
     );

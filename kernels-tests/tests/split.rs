@@ -75,7 +75,7 @@ fn elementwise_ops_split_bitwise() {
         ("scalar", Bcast::Scalar, vec![0.5], vec![1]),
     ];
     for (name, bc, yv, ys) in cases {
-        for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div] {
+        for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div, Binary::Mask] {
             let f = || binary_raw(&tensor(&x, &[r, c]), &tensor(&yv, &ys), op, bc)?.to_vec_f32();
             let (whole, split) = both(&format!("binary {op:?} {name}"), TINY, &f);
             bitwise(&format!("binary {op:?} {name}"), &whole, &split);

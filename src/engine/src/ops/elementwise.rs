@@ -76,6 +76,8 @@ pub enum Binary {
     Sub = 1,
     Mul = 2,
     Div = 3,
+    /// x where y > 0, else 0 (as x * step(y)): a ReLU's backward in one pass.
+    Mask = 4,
 }
 
 /// How the second operand broadcasts over the first.
@@ -95,6 +97,7 @@ impl Binary {
             Binary::Sub => a - b,
             Binary::Mul => a * b,
             Binary::Div => a / b,
+            Binary::Mask => a * if b > T::ZERO { T::from_f64(1.0) } else { T::ZERO },
         }
     }
 }
@@ -159,11 +162,27 @@ pub fn full(shape: &[usize], value: f32) -> Result<Tensor> {
 pub fn relu(x: &Tensor) -> Result<Tensor> {
     let out = unary_raw(x, Unary::Relu, 0.0, 0.0)?;
     let xs = x.clone();
-    Ok(out.record(
-        "relu",
-        vec![x.clone()],
-        Box::new(move |_, g| Ok(vec![Some(mul(g, &unary_raw(&xs, Unary::Step, 0.0, 0.0)?)?)])),
-    ))
+    Ok(out.record("relu", vec![x.clone()], Box::new(move |_, g| Ok(vec![Some(relu_backward(g, &xs)?)]))))
+}
+
+/// `g` where `y > 0`, else 0: the gradient through a ReLU whose input (or output) is `y`,
+/// the same shape as `g`. One kernel, `g * step(y)` bit for bit; differentiable in `g`
+/// (the mask is constant almost everywhere), so it also serves gradients of gradients.
+pub fn relu_mask(g: &Tensor, y: &Tensor) -> Result<Tensor> {
+    if g.shape() != y.shape() {
+        return shape_err("relu_mask", format!("gradient {:?} for a mask of {:?}", g.shape(), y.shape()));
+    }
+    binary_op(g, y, Binary::Mask, Bcast::Same, "relu_mask")
+}
+
+/// The ReLU backward of the current path: [`relu_mask`] (one pass), or on the unfused
+/// path the two ops it replaced (`g * step(y)`), kept for the fused/unfused comparison.
+pub fn relu_backward(g: &Tensor, y: &Tensor) -> Result<Tensor> {
+    if crate::device::fused() {
+        relu_mask(g, y)
+    } else {
+        mul(g, &unary_raw(y, Unary::Step, 0.0, 0.0)?)
+    }
 }
 
 pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
@@ -319,6 +338,8 @@ fn binary_op(x: &Tensor, y: &Tensor, op: Binary, bc: Bcast, name: &'static str) 
                         .transpose()?;
                     (needs[0].then_some(gx), gy)
                 }
+                // The mask is constant (almost everywhere): no gradient in y.
+                Binary::Mask => (needs[0].then(|| binary_op(g, &ys, Binary::Mask, bc, "relu_mask")).transpose()?, None),
             };
             Ok(vec![gx, gy])
         }),

@@ -9,7 +9,7 @@ use crate::device::{gpu, Binding, Gpu, Kernel, UNIFORM_CHUNK_BYTES, UNIFORM_STAG
 use crate::error::{shape_err, Result};
 use crate::kernel;
 use crate::ops::columns::copy_cols;
-use crate::ops::elementwise::{binary_raw, mul, unary_raw, Bcast, Binary, Unary};
+use crate::ops::elementwise::{binary_raw, relu_backward, unary_raw, Bcast, Binary, Unary};
 use crate::ops::reduce::sum_rows;
 use crate::ops::split::{for_each_piece, piece_rows, Cut, Operand};
 use crate::ops::Real;
@@ -581,7 +581,7 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Result<Tensor> 
         Box::new(move |y, g, needs| {
             // Through the ReLU the gradient passes where the output is positive; the mask
             // is constant, so this rule is itself differentiable in g, x and w.
-            let g = if relu { mul(g, &unary_raw(y, Unary::Step, 0.0, 0.0)?)? } else { g.clone() };
+            let g = if relu { relu_backward(g, y)? } else { g.clone() };
             let gx = needs[0].then(|| matmul(&g, &w_, false, true)).transpose()?;
             let gw = needs[1].then(|| matmul(&x_, &g, true, false)).transpose()?;
             let gb = needs[2].then(|| sum_rows(&g)).transpose()?;

@@ -13,8 +13,8 @@ pub(crate) mod split;
 
 pub use columns::{concat_cols, pad_cols, slice_cols};
 pub use elementwise::{
-    abs, add, add_row, affine, div, dropout, full, mul, mul_col, mul_row, relu, rsqrt, scale, sigmoid, sqrt, square,
-    sub, sub_col, sub_row,
+    abs, add, add_row, affine, div, dropout, full, mul, mul_col, mul_row, relu, relu_mask, rsqrt, scale, sigmoid, sqrt,
+    square, sub, sub_col, sub_row,
 };
 pub use loss::{l1_loss, lerp_rows, mse_loss, norm_penalty, row_norm};
 pub use matmul::{linear, matmul};
