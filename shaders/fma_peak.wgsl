@@ -51,3 +51,35 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let s = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
     out[i] = s.x + s.y + s.z + s.w;
 }
+
+// The same with 3 vec4 accumulators and 12 rounds a trip (36 vec4 FMAs): on llvmpipe
+// (8 lanes in 256-bit registers, a vec4 is 4 of them) 8 accumulators need 32 registers
+// and spill, and 3 do not: in one run 35 GFLOP/s against the 8-accumulator kernel's 23
+// (2 accumulators 34, 4 accumulators 21). The bench takes the faster of the two as the peak.
+@compute @workgroup_size(WG)
+fn fma_peak3(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    let x = f32(i & 1023u) * 1e-6;
+    let m = vec4<f32>(bitcast<f32>(p.mul_bits));
+    let d = vec4<f32>(bitcast<f32>(p.add_bits));
+    var a0 = vec4<f32>(x, x + 1.0, x + 2.0, x + 3.0);
+    var a1 = a0 + 4.0;
+    var a2 = a0 + 8.0;
+    let iters = p.iters;
+    for (var it = 0u; it < iters; it++) {
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+        a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
+    }
+    let s = a0 + a1 + a2;
+    out[i] = s.x + s.y + s.z + s.w;
+}

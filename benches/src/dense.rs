@@ -12,6 +12,11 @@ use std::time::Instant;
 
 const FMA_PEAK: Kernel =
     Kernel { name: "fma_peak.wgsl::fma_peak", source: include_str!("../../shaders/fma_peak.wgsl"), entry: "fma_peak" };
+const FMA_PEAK3: Kernel = Kernel {
+    name: "fma_peak.wgsl::fma_peak3",
+    source: include_str!("../../shaders/fma_peak.wgsl"),
+    entry: "fma_peak3",
+};
 const PEAK_WG: u32 = 64;
 /// Flops of one round of 8 vec4 FMAs; the peak kernel does `ROUNDS` a loop trip.
 const PEAK_FLOPS_PER_ROUND: f64 = 64.0;
@@ -89,28 +94,33 @@ pub struct Peak {
     pub device: Option<f64>,
 }
 
-/// Measures the FMA throughput with `rounds` (1..=4) rounds of 8 vec4 FMAs a loop trip,
-/// and the row reporting it. 4 rounds is the peak the matmul rows are compared with.
-pub fn fma_peak(quick: bool, rounds: u32) -> (Peak, Row) {
+/// Measures the FMA throughput with `rounds` (1..=4) rounds of 8 vec4 FMAs a loop trip
+/// (`acc = 8`), or with 3 vec4 accumulators and 12 rounds (`acc = 3`, `rounds` ignored),
+/// and the row reporting it. The faster of 8 x 4 and 3 x 12 is the peak the matmul rows
+/// are compared with (on llvmpipe 8 accumulators spill: the 3-accumulator kernel is
+/// about 1.5x faster there).
+pub fn fma_peak(quick: bool, rounds: u32, acc: u32) -> (Peak, Row) {
     let g = gpu().expect("device");
     let groups: u32 = 512;
     // ~20 ms a dispatch even with --quick: shorter ones understate the peak on wall time.
-    let iters: u32 = 256 * 4 / rounds;
+    let (kernel, rounds, iters) = if acc == 3 { (&FMA_PEAK3, 12, 256) } else { (&FMA_PEAK, rounds, 256 * 4 / rounds) };
     let n = (groups * PEAK_WG) as usize;
     let out = Tensor::empty(&[n], DType::F32, "fma_peak").expect("alloc");
     let params = [iters, 0.9999f32.to_bits(), 1e-4f32.to_bits()];
     let t = time_ms(if quick { 3 } else { 5 }, || {
         let constants = [("WG", PEAK_WG as f64), ("ROUNDS", rounds as f64)];
-        g.dispatch(&FMA_PEAK, &constants, &params, &[(1, out.buffer())], [groups, 1, 1]).expect("dispatch")
+        let constants = if acc == 3 { &constants[..1] } else { &constants[..] };
+        g.dispatch(kernel, constants, &params, &[(1, out.buffer())], [groups, 1, 1]).expect("dispatch")
     });
     let sum: f32 = out.to_vec_f32().expect("read").iter().sum();
-    let flops = n as f64 * iters as f64 * rounds as f64 * PEAK_FLOPS_PER_ROUND;
+    let per_round = if acc == 3 { PEAK_FLOPS_PER_ROUND * 3.0 / 8.0 } else { PEAK_FLOPS_PER_ROUND };
+    let flops = n as f64 * iters as f64 * rounds as f64 * per_round;
     let peak = Peak { wall: flops / (t.wall * 1e6), device: t.device.map(|d| flops / (d * 1e6)) };
     let mut note = format!("{n} inv x {iters} trips, checksum {sum:.3e}");
     if let Some(d) = peak.device {
         note += &format!("; {d:.1} GFLOP/s on device time");
     }
-    let name = format!("fma_peak (8 vec4 acc/inv, {rounds} round{}/trip)", if rounds > 1 { "s" } else { "" });
+    let name = format!("fma_peak ({acc} vec4 acc/inv, {rounds} round{}/trip)", if rounds > 1 { "s" } else { "" });
     (peak, Row::new(name, t.wall, None).gflops(peak.wall).note(note))
 }
 
@@ -182,9 +192,16 @@ fn describe(p: Plan) -> String {
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
-    let (peak, peak_row) = fma_peak(quick, 4);
-    let (_, one_round) = fma_peak(quick, 1);
-    let mut rows = vec![peak_row, one_round.note_prefix("for scale, not the peak; ")];
+    let (p8, row8) = fma_peak(quick, 4, 8);
+    let (p3, row3) = fma_peak(quick, 12, 3);
+    let (_, one_round) = fma_peak(quick, 1, 8);
+    // The peak is the faster kernel's (on wall time; its device time beside it).
+    let (peak, peak_row, other) = if p3.wall > p8.wall { (p3, row3, row8) } else { (p8, row8, row3) };
+    let mut rows = vec![
+        peak_row.note_prefix("the peak; "),
+        other.note_prefix("not the peak; "),
+        one_round.note_prefix("for scale, not the peak; "),
+    ];
     let reps = if quick { 3 } else { 5 };
     // (m, k, n) of x [m, k] @ w [k, n]: a 256-wide layer at batch 32, the grouped point
     // MLP (65,536 points, 128 -> 128) and the decoder's last layer (1024 -> 2048 x 3).
