@@ -16,13 +16,22 @@ struct Params {
 override WG: u32 = 64u;
 override ROUNDS: u32 = 4u;
 
+fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * WG;
+}
+
+// An invocation's first accumulator: from its index, so nothing folds.
+fn first(i: u32) -> vec4<f32> {
+    let x = f32(i & 1023u) * 1e-6;
+    return vec4<f32>(x, x + 1.0, x + 2.0, x + 3.0);
+}
+
 @compute @workgroup_size(WG)
 fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * WG;
-    let x = f32(i & 1023u) * 1e-6;
+    let i = index(gid, nwg);
     let m = vec4<f32>(bitcast<f32>(p.mul_bits));
     let d = vec4<f32>(bitcast<f32>(p.add_bits));
-    var a0 = vec4<f32>(x, x + 1.0, x + 2.0, x + 3.0);
+    var a0 = first(i);
     var a1 = a0 + 4.0;
     var a2 = a0 + 8.0;
     var a3 = a0 + 12.0;
@@ -58,15 +67,13 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
 // (2 accumulators 34, 4 accumulators 21). The bench takes the faster of the two as the peak.
 @compute @workgroup_size(WG)
 fn fma_peak3(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * WG;
-    let x = f32(i & 1023u) * 1e-6;
-    let m = vec4<f32>(bitcast<f32>(p.mul_bits));
-    let d = vec4<f32>(bitcast<f32>(p.add_bits));
-    var a0 = vec4<f32>(x, x + 1.0, x + 2.0, x + 3.0);
+    var a0 = first(index(gid, nwg));
     var a1 = a0 + 4.0;
     var a2 = a0 + 8.0;
-    let iters = p.iters;
-    for (var it = 0u; it < iters; it++) {
+    let m = vec4<f32>(bitcast<f32>(p.mul_bits));
+    let d = vec4<f32>(bitcast<f32>(p.add_bits));
+    let trips = p.iters;
+    for (var it = 0u; it < trips; it++) {
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
@@ -81,5 +88,5 @@ fn fma_peak3(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
         a0 = fma(a0, m, d); a1 = fma(a1, m, d); a2 = fma(a2, m, d);
     }
     let s = a0 + a1 + a2;
-    out[i] = s.x + s.y + s.z + s.w;
+    out[index(gid, nwg)] = s.x + s.y + s.z + s.w;
 }
