@@ -45,7 +45,9 @@ fn grad_differentiates_only_what_reaches_the_wanted_tensors() {
     let (x_unpruned, n_x_unpruned) = dispatches(|| grad(&loss, &[&x], false).unwrap());
     set_fused(true);
     assert_eq!(values(&full), values(&unpruned), "every gradient, marked and unmarked");
-    assert_eq!(n_full, n_unpruned, "asked for everything, marking has nothing to skip");
+    // Asked for everything, marking has nothing to skip; the one difference is the ReLU's
+    // backward, one kernel on the fused path (relu_mask) and two (step, product) unfused.
+    assert_eq!(n_full + 1, n_unpruned, "asked for everything, marking has nothing to skip");
 
     // Only the input: the same values, without any weight-gradient product or sum.
     let (only_x, n_x) = dispatches(|| grad(&loss, &[&x], false).unwrap());
