@@ -62,8 +62,9 @@ impl Row {
 }
 
 /// With `LOGAN_PROFILE=1`: `step` run once more with every dispatch waited for alone, and
-/// a row per kernel (the 16 costliest) of its device time, names prefixed by `prefix`.
-/// Empty without profiling.
+/// a row per kernel (the 16 costliest; with `LOGAN_PROFILE=shapes` per kernel and shape,
+/// the 48 costliest) of its device time, names prefixed by `prefix`. Empty without
+/// profiling.
 pub fn kernel_rows(prefix: &str, step: impl FnOnce() -> logan_engine::Result<()>) -> logan_engine::Result<Vec<Row>> {
     if !logan_engine::device::profiling() {
         return Ok(Vec::new());
@@ -77,7 +78,7 @@ pub fn kernel_rows(prefix: &str, step: impl FnOnce() -> logan_engine::Result<()>
     let total: f64 = kernels.iter().map(|k| k.1).sum();
     Ok(kernels
         .iter()
-        .take(16)
+        .take(if logan_engine::device::profiling_shapes() { 48 } else { 16 })
         .map(|(name, secs, count)| {
             Row::new(format!("{prefix} kernel {name}"), secs * 1e3, None).note(format!(
                 "{count} dispatches, {:.1}% of the profiled run's {:.1} ms (LOGAN_PROFILE: each dispatch waited for alone)",

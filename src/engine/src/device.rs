@@ -36,6 +36,29 @@ pub fn profiling() -> bool {
     *ON.get_or_init(|| std::env::var("LOGAN_PROFILE").is_ok_and(|v| !v.is_empty() && v != "0"))
 }
 
+/// Whether `LOGAN_PROFILE=shapes`: [`profiling`], with each kernel's time split by its
+/// first six parameter words (for most kernels the shape: a product's m, n, k) and its
+/// grid, so that one kernel's cost can be traced to the calls that make it.
+pub fn profiling_shapes() -> bool {
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| std::env::var("LOGAN_PROFILE").is_ok_and(|v| v == "shapes"))
+}
+
+/// `name [words] [grid]` for [`profiling_shapes`], made 'static once per distinct key.
+fn shape_key(name: &'static str, params: &[u32], groups: [u32; 3]) -> &'static str {
+    static KEYS: OnceLock<Mutex<std::collections::HashSet<&'static str>>> = OnceLock::new();
+    let key = format!("{name} {:?} {groups:?}", &params[..params.len().min(6)]);
+    let mut keys = KEYS.get_or_init(Default::default).lock().unwrap();
+    match keys.get(key.as_str()) {
+        Some(k) => k,
+        None => {
+            let k: &'static str = Box::leak(key.into_boxed_str());
+            keys.insert(k);
+            k
+        }
+    }
+}
+
 /// Chooses the fused or the unfused path from now on (see [`fused`]).
 pub fn set_fused(on: bool) {
     FUSED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
@@ -674,7 +697,8 @@ impl Gpu {
             drop(pending);
             let _ = self.device.poll(wgpu::PollType::wait_indefinitely());
             let mut times = self.kernel_secs.lock().unwrap();
-            let e = times.entry(k.name).or_insert((0.0, 0));
+            let key = if profiling_shapes() { shape_key(k.name, params, groups) } else { k.name };
+            let e = times.entry(key).or_insert((0.0, 0));
             e.0 += t.elapsed().as_secs_f64();
             e.1 += 1;
         }
