@@ -94,27 +94,37 @@ pub struct Peak {
     pub device: Option<f64>,
 }
 
-/// Measures the FMA throughput with `rounds` (1..=4) rounds of 8 vec4 FMAs a loop trip
-/// (`acc = 8`), or with 3 vec4 accumulators and 12 rounds (`acc = 3`, `rounds` ignored),
-/// and the row reporting it. The faster of 8 x 4 and 3 x 12 is the peak the matmul rows
-/// are compared with (on llvmpipe 8 accumulators spill: the 3-accumulator kernel is
-/// about 1.5x faster there).
-pub fn fma_peak(quick: bool, rounds: u32, acc: u32) -> (Peak, Row) {
+/// The two FMA-peak kernels of `shaders/fma_peak.wgsl`.
+#[derive(Clone, Copy)]
+pub enum PeakKernel {
+    /// 8 vec4 accumulators, `rounds` (1..=4) rounds of 8 vec4 FMAs a loop trip.
+    Acc8 { rounds: u32 },
+    /// 3 vec4 accumulators, 12 rounds a trip (fixed in the shader).
+    Acc3,
+}
+
+/// Measures the FMA throughput of one peak kernel, and the row reporting it. The faster
+/// of `Acc8 { rounds: 4 }` and `Acc3` is the peak the matmul rows are compared with (on
+/// llvmpipe 8 accumulators spill: the 3-accumulator kernel is about 1.5x faster there).
+pub fn fma_peak(quick: bool, which: PeakKernel) -> (Peak, Row) {
     let g = gpu().expect("device");
     let groups: u32 = 512;
     // ~20 ms a dispatch even with --quick: shorter ones understate the peak on wall time.
-    let (kernel, rounds, iters) = if acc == 3 { (&FMA_PEAK3, 12, 256) } else { (&FMA_PEAK, rounds, 256 * 4 / rounds) };
+    let (kernel, acc, rounds, iters) = match which {
+        PeakKernel::Acc8 { rounds } => (&FMA_PEAK, 8, rounds, 256 * 4 / rounds),
+        PeakKernel::Acc3 => (&FMA_PEAK3, 3, 12, 256),
+    };
     let n = (groups * PEAK_WG) as usize;
     let out = Tensor::empty(&[n], DType::F32, "fma_peak").expect("alloc");
     let params = [iters, 0.9999f32.to_bits(), 1e-4f32.to_bits()];
     let t = time_ms(if quick { 3 } else { 5 }, || {
         let constants = [("WG", PEAK_WG as f64), ("ROUNDS", rounds as f64)];
+        // fma_peak3's rounds are fixed: it takes WG only.
         let constants = if acc == 3 { &constants[..1] } else { &constants[..] };
         g.dispatch(kernel, constants, &params, &[(1, out.buffer())], [groups, 1, 1]).expect("dispatch")
     });
     let sum: f32 = out.to_vec_f32().expect("read").iter().sum();
-    let per_round = if acc == 3 { PEAK_FLOPS_PER_ROUND * 3.0 / 8.0 } else { PEAK_FLOPS_PER_ROUND };
-    let flops = n as f64 * iters as f64 * rounds as f64 * per_round;
+    let flops = n as f64 * iters as f64 * rounds as f64 * PEAK_FLOPS_PER_ROUND * acc as f64 / 8.0;
     let peak = Peak { wall: flops / (t.wall * 1e6), device: t.device.map(|d| flops / (d * 1e6)) };
     let mut note = format!("{n} inv x {iters} trips, checksum {sum:.3e}");
     if let Some(d) = peak.device {
@@ -192,9 +202,9 @@ fn describe(p: Plan) -> String {
 }
 
 pub fn run(quick: bool) -> Vec<Row> {
-    let (p8, row8) = fma_peak(quick, 4, 8);
-    let (p3, row3) = fma_peak(quick, 12, 3);
-    let (_, one_round) = fma_peak(quick, 1, 8);
+    let (p8, row8) = fma_peak(quick, PeakKernel::Acc8 { rounds: 4 });
+    let (p3, row3) = fma_peak(quick, PeakKernel::Acc3);
+    let (_, one_round) = fma_peak(quick, PeakKernel::Acc8 { rounds: 1 });
     // The peak is the faster kernel's (on wall time; its device time beside it).
     let (peak, peak_row, other) = if p3.wall > p8.wall { (p3, row3, row8) } else { (p8, row8, row3) };
     let mut rows = vec![
