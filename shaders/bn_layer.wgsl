@@ -3,13 +3,16 @@
 // * inverseSqrt(var + eps), z = x W + b, with the batch's own statistics (BATCH) or
 // stored ones, and its first and second backward.
 //
-// Parallel plan: an invocation owns one vec4 group of output columns for every row, a
+// Parallel plan: an invocation owns TQ vec4 groups of output columns for every row, a
 // workgroup WG of them side by side, so the statistics of its columns (sums over all
 // rows) are its own: no atomics, no barriers, a fixed summation order. On llvmpipe WG is
 // one 8-wide subgroup and the rows of x are shared as in matmul_sg.wgsl: each lane loads
 // a different row, subgroup broadcasts hand every lane all eight (share8, from the part
-// appended; SHARE). Elsewhere every lane loads the rows itself (the same addresses
-// across lanes: broadcast loads on GPUs).
+// appended; SHARE), each broadcast feeds two column groups (TQ = 2), and W comes from a
+// uniform copy (UBO; measured on llvmpipe at 128 x 256 -> 256: the whole forward 2.7 ms
+// with TQ = 1 and W from storage, 1.4-1.6 ms with both; matmul_sg alone 2.5 -> 1.0 ms).
+// Elsewhere every lane loads the rows itself (the same addresses across lanes: broadcast
+// loads on GPUs).
 //
 // forward:   z = x W + b (8 RB rows at a time, 4 k a step), written to zout; the column
 //            sums; then (BATCH) the variance about the mean in a second pass over z;
@@ -48,16 +51,16 @@ fn load_params() {
 @group(0) @binding(2) var<storage, read> w4: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read_write> y4: array<vec4<f32>>;
-@group(0) @binding(8) var<storage, read_write> zout4: array<vec4<f32>>;
+@group(0) @binding(18) var<storage, read_write> zout4: array<vec4<f32>>;
 // every pass
 @group(0) @binding(4) var<storage, read> gamma4: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read> beta4: array<vec4<f32>>;
 // [mean | var], n values each.
 @group(0) @binding(6) var<storage, read_write> stats4: array<vec4<f32>>;
 // backward, backward2
-@group(0) @binding(9) var<storage, read> dy4: array<vec4<f32>>;
-@group(0) @binding(10) var<storage, read> z4: array<vec4<f32>>;
-@group(0) @binding(11) var<storage, read_write> dz4: array<vec4<f32>>;
+@group(0) @binding(19) var<storage, read> dy4: array<vec4<f32>>;
+@group(0) @binding(20) var<storage, read> z4: array<vec4<f32>>;
+@group(0) @binding(21) var<storage, read_write> dz4: array<vec4<f32>>;
 // [dgamma | dbeta | db]
 @group(0) @binding(12) var<storage, read_write> dsum4: array<vec4<f32>>;
 @group(0) @binding(13) var<storage, read> gg4: array<vec4<f32>>;
@@ -75,6 +78,13 @@ override SHARE: bool = false;
 override BATCH: bool = true;
 // Blocks of 8 rows the forward's product holds at once: 2 or 4 (fewer loads of W).
 override RB: u32 = 2u;
+// vec4 column groups per invocation in the forward: 1 or 2 (one broadcast of x feeds
+// twice the FMAs).
+override TQ: u32 = 1u;
+// The forward reads W from the uniform copy (part_uniform_chunks.wgsl, bindings 8 ..
+// 11), in UB chunks (1 to 4) of whole rows, instead of from w4.
+override UBO: bool = false;
+override UB: u32 = 1u;
 override DROPOUT: bool = false;
 
 // share8 (every lane's value, from registers) and SHARE_AVAILABLE: from the part
@@ -132,35 +142,67 @@ fn load_rows(kq: u32, r0: u32, lane: u32) -> array<vec4<f32>, 8> {
     return w;
 }
 
-fn fma_row(acc: vec4<f32>, x: vec4<f32>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) -> vec4<f32> {
-    var s = fma(vec4<f32>(x.x), b0, acc);
-    s = fma(vec4<f32>(x.y), b1, s);
-    s = fma(vec4<f32>(x.z), b2, s);
-    return fma(vec4<f32>(x.w), b3, s);
+// W's vec4 i: from chunk c of the uniform copy (UBO) or from storage.
+fn load_w4(c: u32, i: u32) -> vec4<f32> {
+    if UNIFORM_AVAILABLE && UBO {
+        return uniform_b4(c, i);
+    }
+    return w4[i];
 }
 
-// Written out so that acc is only indexed by constants (llvmpipe keeps it in registers).
-fn fma8(acc: array<vec4<f32>, 8>, x: array<vec4<f32>, 8>, b0: vec4<f32>, b1: vec4<f32>, b2: vec4<f32>, b3: vec4<f32>) -> array<vec4<f32>, 8> {
-    var s = acc;
-    s[0] = fma_row(s[0], x[0], b0, b1, b2, b3);
-    s[1] = fma_row(s[1], x[1], b0, b1, b2, b3);
-    s[2] = fma_row(s[2], x[2], b0, b1, b2, b3);
-    s[3] = fma_row(s[3], x[3], b0, b1, b2, b3);
-    s[4] = fma_row(s[4], x[4], b0, b1, b2, b3);
-    s[5] = fma_row(s[5], x[5], b0, b1, b2, b3);
-    s[6] = fma_row(s[6], x[6], b0, b1, b2, b3);
-    s[7] = fma_row(s[7], x[7], b0, b1, b2, b3);
-    return s;
+// W at k = 4 kq .. 4 kq + 4 for column group cq: [j] = row 4 kq + j.
+fn load_w(c: u32, kq: u32, cq: u32) -> array<vec4<f32>, 4> {
+    let n4 = q.n / 4u;
+    let o = 4u * kq * n4 + cq;
+    return array<vec4<f32>, 4>(load_w4(c, o), load_w4(c, o + n4), load_w4(c, o + 2u * n4), load_w4(c, o + 3u * n4));
 }
 
-// Stores z for rows r0 .. r0 + 8 (those that exist) and returns their sum.
-fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) -> vec4<f32> {
+// The product's accumulators for the 8 RB rows in hand (8 each; [2 r + t]: row r, the
+// invocation's column group t), set by forward and kloop.
+var<private> acc0: array<vec4<f32>, 16>;
+var<private> acc1: array<vec4<f32>, 16>;
+var<private> acc2: array<vec4<f32>, 16>;
+var<private> acc3: array<vec4<f32>, 16>;
+
+// The product for rows r0 .. r0 + 8 RB over kq in [lo, hi), W from chunk c (a constant
+// at every call; see part_uniform_chunks.wgsl). The trip count is the same in every lane
+// (subgroup broadcasts need all 8).
+fn kloop(c: u32, lo: u32, hi: u32, r0: u32, lane: u32, cq0: u32, cq1: u32) {
+    for (var kq = lo; kq < hi; kq++) {
+        let b0 = load_w(c, kq, cq0);
+        var b1 = b0;
+        if TQ > 1u {
+            b1 = load_w(c, kq, cq1);
+        }
+        acc0 = fma8(acc0, load_rows(kq, r0, lane), b0, b1);
+        acc1 = fma8(acc1, load_rows(kq, r0 + 8u, lane), b0, b1);
+        if RB > 2u {
+            acc2 = fma8(acc2, load_rows(kq, r0 + 16u, lane), b0, b1);
+            acc3 = fma8(acc3, load_rows(kq, r0 + 24u, lane), b0, b1);
+        }
+    }
+}
+
+// The kq range of W's rows in chunk c (4096 / (n / 4) rows each; all of K in one chunk).
+fn chunk_range(c: u32) -> vec2<u32> {
+    let k4 = q.k / 4u;
+    if !UBO || UB == 1u {
+        return vec2<u32>(0u, k4);
+    }
+    let per = 4096u / (q.n / 4u) / 4u;
+    return vec2<u32>(min(c * per, k4), min((c + 1u) * per, k4));
+}
+
+// Stores z for rows r0 .. r0 + 8 (those that exist) of column group t (cq) and returns
+// their sum.
+fn store8(acc: array<vec4<f32>, 16>, t: u32, r0: u32, cq: u32, live: bool, b: vec4<f32>) -> vec4<f32> {
     let n4 = q.n / 4u;
     var sum = vec4<f32>(0.0);
     for (var j = 0u; j < 8u; j++) {
         let r = r0 + j;
         var v: vec4<f32>;
-        switch j {
+        // acc[2 j + t], indexed by constants only.
+        switch 2u * j + t {
             case 0u: { v = acc[0]; }
             case 1u: { v = acc[1]; }
             case 2u: { v = acc[2]; }
@@ -168,7 +210,15 @@ fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) 
             case 4u: { v = acc[4]; }
             case 5u: { v = acc[5]; }
             case 6u: { v = acc[6]; }
-            default: { v = acc[7]; }
+            case 7u: { v = acc[7]; }
+            case 8u: { v = acc[8]; }
+            case 9u: { v = acc[9]; }
+            case 10u: { v = acc[10]; }
+            case 11u: { v = acc[11]; }
+            case 12u: { v = acc[12]; }
+            case 13u: { v = acc[13]; }
+            case 14u: { v = acc[14]; }
+            default: { v = acc[15]; }
         }
         v += b;
         if r < q.rows {
@@ -181,47 +231,21 @@ fn store8(acc: array<vec4<f32>, 8>, r0: u32, cq: u32, live: bool, b: vec4<f32>) 
     return sum;
 }
 
-@compute @workgroup_size(WG)
-fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    load_params();
-    let lane = lid.x;
+// Column group t's z of the 8 RB rows in hand, stored; returns sum plus their sums, each
+// 8-row block's added in turn (the order the statistics have always had: the same bits).
+fn store_block(sum_in: vec4<f32>, t: u32, r0: u32, cq: u32, live: bool, b: vec4<f32>) -> vec4<f32> {
+    var sum = sum_in + store8(acc0, t, r0, cq, live, b);
+    sum += store8(acc1, t, r0 + 8u, cq, live, b);
+    if RB > 2u {
+        sum += store8(acc2, t, r0 + 16u, cq, live, b);
+        sum += store8(acc3, t, r0 + 24u, cq, live, b);
+    }
+    return sum;
+}
+
+// Column group cq once its z is stored (sum: the sum of its z): the statistics, then y.
+fn normalise(cq: u32, sum: vec4<f32>) {
     let n4 = q.n / 4u;
-    let cq_raw = wid.x * WG + lane;
-    // Lanes past the last column group compute a copy of it (subgroup broadcasts need
-    // every lane in the same loops) and store nothing.
-    let live = cq_raw < n4;
-    let cq = min(cq_raw, n4 - 1u);
-    let b = bias4[cq];
-    let k4 = q.k / 4u;
-    var sum = vec4<f32>(0.0);
-    for (var r0 = 0u; r0 < q.rows; r0 += 8u * RB) {
-        var acc0: array<vec4<f32>, 8>;
-        var acc1: array<vec4<f32>, 8>;
-        var acc2: array<vec4<f32>, 8>;
-        var acc3: array<vec4<f32>, 8>;
-        for (var kq = 0u; kq < k4; kq++) {
-            let wb = 4u * kq * n4 + cq;
-            let b0 = w4[wb];
-            let b1 = w4[wb + n4];
-            let b2 = w4[wb + 2u * n4];
-            let b3 = w4[wb + 3u * n4];
-            acc0 = fma8(acc0, load_rows(kq, r0, lane), b0, b1, b2, b3);
-            acc1 = fma8(acc1, load_rows(kq, r0 + 8u, lane), b0, b1, b2, b3);
-            if RB > 2u {
-                acc2 = fma8(acc2, load_rows(kq, r0 + 16u, lane), b0, b1, b2, b3);
-                acc3 = fma8(acc3, load_rows(kq, r0 + 24u, lane), b0, b1, b2, b3);
-            }
-        }
-        sum += store8(acc0, r0, cq, live, b);
-        sum += store8(acc1, r0 + 8u, cq, live, b);
-        if RB > 2u {
-            sum += store8(acc2, r0 + 16u, cq, live, b);
-            sum += store8(acc3, r0 + 24u, cq, live, b);
-        }
-    }
-    if !live {
-        return;
-    }
     var mean: vec4<f32>;
     var variance: vec4<f32>;
     let inv_rows = 1.0 / f32(q.rows);
@@ -248,6 +272,56 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) 
         let n = (zout4[o] - mean) * inv;
         let h = max(n * g + be, vec4<f32>(0.0));
         y4[o] = dropped(h, keep4(o * 4u, hs));
+    }
+}
+
+@compute @workgroup_size(WG)
+fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    load_params();
+    let lane = lid.x;
+    let n4 = q.n / 4u;
+    let cq = (wid.x * WG + lane) * TQ;
+    // Lanes past the last column group compute a copy of it (subgroup broadcasts need
+    // every lane in the same loops) and store nothing.
+    let live0 = cq < n4;
+    let live1 = TQ > 1u && cq + 1u < n4;
+    let cq0 = min(cq, n4 - 1u);
+    let cq1 = min(cq + 1u, n4 - 1u);
+    let bias0 = bias4[cq0];
+    let bias1 = bias4[cq1];
+    var sum0 = vec4<f32>(0.0);
+    var sum1 = vec4<f32>(0.0);
+    for (var r0 = 0u; r0 < q.rows; r0 += 8u * RB) {
+        acc0 = array<vec4<f32>, 16>();
+        acc1 = array<vec4<f32>, 16>();
+        acc2 = array<vec4<f32>, 16>();
+        acc3 = array<vec4<f32>, 16>();
+        // One loop per chunk of W (with one chunk, or W in storage, one loop); the
+        // conditions are overrides, so no branch is left.
+        let k0 = chunk_range(0u);
+        kloop(0u, k0.x, k0.y, r0, lane, cq0, cq1);
+        if UBO && UB > 1u {
+            let k1 = chunk_range(1u);
+            kloop(1u, k1.x, k1.y, r0, lane, cq0, cq1);
+        }
+        if UBO && UB > 2u {
+            let k2 = chunk_range(2u);
+            kloop(2u, k2.x, k2.y, r0, lane, cq0, cq1);
+        }
+        if UBO && UB > 3u {
+            let k3 = chunk_range(3u);
+            kloop(3u, k3.x, k3.y, r0, lane, cq0, cq1);
+        }
+        sum0 = store_block(sum0, 0u, r0, cq0, live0, bias0);
+        if TQ > 1u {
+            sum1 = store_block(sum1, 1u, r0, cq1, live1, bias1);
+        }
+    }
+    if live0 {
+        normalise(cq0, sum0);
+    }
+    if live1 {
+        normalise(cq1, sum1);
     }
 }
 

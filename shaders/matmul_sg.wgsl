@@ -11,9 +11,7 @@
 // buffer or, with UBO, from a uniform copy (bu0 .. bu3): uniform loads are plain
 // gathers, without the per-lane loop. ops/matmul.rs copies B there when it fits in
 // 256 KiB, as UB chunks of 4096 vec4, and the loop over K runs once per chunk, with that
-// chunk's binding fixed (kloop): llvmpipe runs both sides of a branch under masks, so
-// choosing the binding per load would pay for every chunk's load (measured: 2x slower
-// with 4 chunks). [K, N]: a chunk is 4096 / (N / 4) whole rows of B, a range of K; TB
+// chunk's binding fixed (kloop; see part_uniform_chunks.wgsl for why). [K, N]: a chunk is 4096 / (N / 4) whole rows of B, a range of K; TB
 // ([N, K]): a chunk is a range of columns, and a workgroup's columns lie in one
 // (ops/matmul.rs checks).
 //
@@ -52,31 +50,8 @@ override RB: u32 = 2u;
 override UBO: bool = false;
 override UB: u32 = 1u;
 
-// The uniform copy of B, as 4 chunks (a uniform binding holds at most 64 KiB).
-@group(0) @binding(8) var<uniform> bu0: array<vec4<f32>, 4096>;
-@group(0) @binding(9) var<uniform> bu1: array<vec4<f32>, 4096>;
-@group(0) @binding(10) var<uniform> bu2: array<vec4<f32>, 4096>;
-@group(0) @binding(11) var<uniform> bu3: array<vec4<f32>, 4096>;
-
-// vec4 i of the copy, which is in chunk c: a constant at every call (kloop's caller),
-// so the switch folds away.
-fn uniform_b4(c: u32, i: u32) -> vec4<f32> {
-    let j = i - c * 4096u;
-    switch c {
-        case 0u: {
-            return bu0[j];
-        }
-        case 1u: {
-            return bu1[j];
-        }
-        case 2u: {
-            return bu2[j];
-        }
-        default: {
-            return bu3[j];
-        }
-    }
-}
+// The uniform copy of B (bu0 .. bu3, uniform_b4): from part_uniform_chunks.wgsl, which
+// the host appends, as it does part_fma8.wgsl (fma_row, fma8).
 
 // B's vec4 i (in chunk c of the uniform copy with UBO).
 fn load_b4(c: u32, i: u32) -> vec4<f32> {
@@ -151,38 +126,6 @@ fn load_rows(kq: u32, base: u32) -> array<vec4<f32>, 8> {
         return x;
     }
     return share8(a4[base + kq]);
-}
-
-// acc (4 columns of one row) += x (4 k) * b (4 k x 4 columns).
-fn fma_row(acc: vec4<f32>, x: vec4<f32>, b: array<vec4<f32>, 4>) -> vec4<f32> {
-    var s = fma(vec4<f32>(x.x), b[0], acc);
-    s = fma(vec4<f32>(x.y), b[1], s);
-    s = fma(vec4<f32>(x.z), b[2], s);
-    return fma(vec4<f32>(x.w), b[3], s);
-}
-
-// 8 rows x (4 TQ) columns: acc[2 r + q] += x[r] * (column group q of B).
-fn fma8(acc: array<vec4<f32>, 16>, x: array<vec4<f32>, 8>, b0: array<vec4<f32>, 4>, b1: array<vec4<f32>, 4>) -> array<vec4<f32>, 16> {
-    var s = acc;
-    s[0] = fma_row(s[0], x[0], b0);
-    s[2] = fma_row(s[2], x[1], b0);
-    s[4] = fma_row(s[4], x[2], b0);
-    s[6] = fma_row(s[6], x[3], b0);
-    s[8] = fma_row(s[8], x[4], b0);
-    s[10] = fma_row(s[10], x[5], b0);
-    s[12] = fma_row(s[12], x[6], b0);
-    s[14] = fma_row(s[14], x[7], b0);
-    if TQ > 1u {
-        s[1] = fma_row(s[1], x[0], b1);
-        s[3] = fma_row(s[3], x[1], b1);
-        s[5] = fma_row(s[5], x[2], b1);
-        s[7] = fma_row(s[7], x[3], b1);
-        s[9] = fma_row(s[9], x[4], b1);
-        s[11] = fma_row(s[11], x[5], b1);
-        s[13] = fma_row(s[13], x[6], b1);
-        s[15] = fma_row(s[15], x[7], b1);
-    }
-    return s;
 }
 
 fn bias4(cq: u32) -> vec4<f32> {

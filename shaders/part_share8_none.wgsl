@@ -1,6 +1,7 @@
 
-// Appended to emd_auction.wgsl on devices without subgroups (see SHARE there): sharing
-// is off whatever the host asks, so share8 is never called.
+// Appended to emd_auction.wgsl on devices without subgroups (see SHARE there), and to
+// bn_layer.wgsl off llvmpipe and for its backward passes: sharing is off whatever the
+// host asks, so share8 is never called.
 const SHARE_AVAILABLE: bool = false;
 
 fn share8(v: vec4<f32>) -> array<vec4<f32>, 8> {

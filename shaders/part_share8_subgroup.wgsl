@@ -1,6 +1,6 @@
 
 // Appended to emd_auction.wgsl on devices with subgroups (see SHARE there) and to
-// matmul_sg.wgsl.
+// matmul_sg.wgsl and (llvmpipe) bn_layer.wgsl.
 const SHARE_AVAILABLE: bool = true;
 
 // Every lane's v, from registers (the workgroup is one subgroup of 8): one vector

@@ -63,8 +63,22 @@ fn params(d: &[Vec<f32>; 5], l: &CpuLayer) -> Vec<Tensor> {
 fn forward_matches_cpu_in_every_mode() {
     let _s = exclusive();
     // Also the translators' widths (128, 256) with rows that fill no whole row block
-    // (40: 32-row blocks, 24: 16-row blocks).
-    for &(rows, k, n) in &[(8, 4, 4), (33, 12, 20), (40, 192, 128), (24, 160, 256), (128, 256, 256)] {
+    // (40: 32-row blocks, 24: 16-row blocks). On llvmpipe, where an invocation takes two
+    // column groups from n = 64 and reads W from uniform chunks where they split into
+    // whole rows: 17 and 18 column groups (a second group past the edge; a whole one
+    // past it), W in 2, 3 and 4 chunks (192 x 128, 160 x 256, 256 x 256), and W left in
+    // storage (256 x 96: chunks of 170.7 rows; 320 x 256: past the 4 chunks).
+    for &(rows, k, n) in &[
+        (8, 4, 4),
+        (33, 12, 20),
+        (20, 16, 68),
+        (17, 8, 72),
+        (40, 192, 128),
+        (24, 160, 256),
+        (128, 256, 256),
+        (16, 256, 96),
+        (12, 320, 256),
+    ] {
         for dropout in [None, Some((0.1f32, 77u32))] {
             let l = CpuLayer { rows, k, n, eps: EPS, dropout };
             let d = inputs(rows, k, n, 40 + rows as u64);

@@ -38,9 +38,9 @@ const COMPOSED: &[&[&str]] = &[
     &["chamfer.wgsl", "part_sqdist.wgsl"],
     &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_none.wgsl"],
     &["emd_auction.wgsl", "part_sqdist.wgsl", "part_share8_subgroup.wgsl"],
-    &["matmul_sg.wgsl", "part_share8_subgroup.wgsl"],
-    &["bn_layer.wgsl", "part_share8_none.wgsl"],
-    &["bn_layer.wgsl", "part_share8_subgroup.wgsl"],
+    &["matmul_sg.wgsl", "part_share8_subgroup.wgsl", "part_uniform_chunks.wgsl", "part_fma8.wgsl"],
+    &["bn_layer.wgsl", "part_share8_none.wgsl", "part_uniform_none.wgsl", "part_fma8.wgsl"],
+    &["bn_layer.wgsl", "part_share8_subgroup.wgsl", "part_uniform_chunks.wgsl", "part_fma8.wgsl"],
 ];
 
 fn is_part(file: &str) -> bool {
@@ -84,9 +84,12 @@ const KNOWN: &[&str] = &[
     "matmul.wgsl",
     "matmul_sg.wgsl",
     "noop.wgsl",
+    "part_fma8.wgsl",
     "part_share8_none.wgsl",
     "part_share8_subgroup.wgsl",
     "part_sqdist.wgsl",
+    "part_uniform_chunks.wgsl",
+    "part_uniform_none.wgsl",
     "reduce.wgsl",
 ];
 
@@ -181,13 +184,16 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
         "bn_layer.wgsl" => {
             // SHARE only matters with the subgroup part (SHARE_AVAILABLE); WG 8 is the
             // subgroup width there, 64 elsewhere.
-            for bits in 0..32u32 {
+            for bits in 0..512u32 {
                 sets.push(vec![
                     ("WG", if bits & 1 == 0 { 8.0 } else { 64.0 }),
                     ("SHARE", ((bits >> 1) & 1) as f64),
                     ("BATCH", ((bits >> 2) & 1) as f64),
                     ("DROPOUT", ((bits >> 3) & 1) as f64),
                     ("RB", (2 + 2 * ((bits >> 4) & 1)) as f64),
+                    ("TQ", (1 + ((bits >> 5) & 1)) as f64),
+                    ("UBO", ((bits >> 6) & 1) as f64),
+                    ("UB", (1 + (bits >> 7)) as f64),
                 ]);
             }
         }

@@ -31,19 +31,27 @@
 //! ([`bn_relu_taped`] differentiated by the tape), so every order stays exact.
 
 use crate::autograd::grad_with_seed;
-use crate::device::{gpu, Gpu, Kernel};
+use crate::device::{gpu, Binding, Gpu, Kernel};
 use crate::error::{arg_err, shape_err, Result};
 use crate::kernel;
 use crate::ops::elementwise::{add_row, affine, dropout, mul, mul_row, relu, rsqrt, sub_row};
-use crate::ops::matmul::matmul;
+use crate::ops::matmul::{matmul, uniform_chunks};
 use crate::ops::reduce::{mean_rows, sum_rows};
 use crate::tensor::{grad_enabled, DType, Tensor};
 
-const FORWARD: Kernel = kernel!("bn_layer.wgsl" + "part_share8_none.wgsl", "forward");
-const FORWARD_SHARE: Kernel = kernel!("bn_layer.wgsl" + "part_share8_subgroup.wgsl", "forward");
-const BACKWARD: Kernel = kernel!("bn_layer.wgsl" + "part_share8_none.wgsl", "backward");
-const BACKWARD2: Kernel = kernel!("bn_layer.wgsl" + "part_share8_none.wgsl", "backward2");
-const RUNNING: Kernel = kernel!("bn_layer.wgsl" + "part_share8_none.wgsl", "running");
+// Two compositions: llvmpipe's forward shares x through subgroups and reads W from the
+// uniform staging buffer; elsewhere (and in every backward pass) neither.
+macro_rules! plain {
+    ($entry:literal) => {
+        kernel!("bn_layer.wgsl" + "part_share8_none.wgsl" + "part_uniform_none.wgsl" + "part_fma8.wgsl", $entry)
+    };
+}
+const FORWARD: Kernel = plain!("forward");
+const FORWARD_SHARE: Kernel =
+    kernel!("bn_layer.wgsl" + "part_share8_subgroup.wgsl" + "part_uniform_chunks.wgsl" + "part_fma8.wgsl", "forward");
+const BACKWARD: Kernel = plain!("backward");
+const BACKWARD2: Kernel = plain!("backward2");
+const RUNNING: Kernel = plain!("running");
 
 /// Which statistics normalise the batch.
 #[derive(Debug, Clone, Copy)]
@@ -69,15 +77,29 @@ pub struct BnLayerOut {
     pub stats: Tensor,
 }
 
-/// Invocations a workgroup (one 8-wide subgroup on llvmpipe) and whether x is shared
-/// through subgroup broadcasts.
+/// Invocations a workgroup (one 8-wide subgroup on llvmpipe) and whether the forward
+/// shares x through subgroup broadcasts (llvmpipe's composition, [`FORWARD_SHARE`], which
+/// also needs the uniform staging buffer).
 fn geometry(g: &Gpu) -> (u32, bool) {
     let eight = g.info.subgroup_min_size == 8 && g.info.subgroup_max_size == 8;
     if g.info.device_type == wgpu::DeviceType::Cpu && eight {
-        (8, g.features.contains(wgpu::Features::SUBGROUP))
+        (8, g.features.contains(wgpu::Features::SUBGROUP) && g.uniform_staging().is_some())
     } else {
         (64, false)
     }
+}
+
+/// The forward's column groups per invocation and uniform chunks of W (None: W from
+/// storage). Both only with sharing (llvmpipe): there a broadcast of x feeding two
+/// column groups and W from uniforms took a 128 x 256 -> 256 product from about 2.5 to
+/// 1.0 ms, as they do in `matmul_sg.wgsl`. Two groups need n >= 64 to leave each
+/// workgroup whole columns to do.
+fn forward_plan(share: bool, k: usize, n: usize) -> (u32, Option<u32>) {
+    if !share {
+        return (1, None);
+    }
+    let tq = if n >= 64 { 2 } else { 1 };
+    (tq, uniform_chunks(n, k, false, tq))
 }
 
 /// Whether the fused kernels take this layer on this device: aligned widths, a batch,
@@ -110,10 +132,18 @@ fn params(rows: usize, k: usize, n: usize, cfg: &BnLayerCfg, cap: f32, unbiased:
     [rows as u32, k as u32, n as u32, seed, p.to_bits(), cfg.eps.to_bits(), cap.to_bits(), unbiased.to_bits()]
 }
 
-/// Overrides of a pass over `rows` rows. The forward's product holds 32 rows at a time
+/// Overrides of a pass over `rows` rows (the forward's plan: [`forward_plan`]; the
+/// backward passes have no product). The forward's product holds 32 rows at a time
 /// where there are that many (about 15% faster than 16 at 128 x 256 -> 256 on
 /// llvmpipe: fewer loads of W per FMA).
-fn constants(wg: u32, share: bool, batch: bool, cfg: &BnLayerCfg, rows: usize) -> [(&'static str, f64); 5] {
+fn constants(
+    wg: u32,
+    share: bool,
+    batch: bool,
+    cfg: &BnLayerCfg,
+    rows: usize,
+    (tq, chunks): (u32, Option<u32>),
+) -> [(&'static str, f64); 8] {
     let drop = batch && cfg.dropout.is_some_and(|(p, _)| p > 0.0);
     let rb = if rows >= 32 { 4.0 } else { 2.0 };
     [
@@ -122,6 +152,9 @@ fn constants(wg: u32, share: bool, batch: bool, cfg: &BnLayerCfg, rows: usize) -
         ("BATCH", batch as u32 as f64),
         ("DROPOUT", drop as u32 as f64),
         ("RB", rb),
+        ("TQ", tq as f64),
+        ("UBO", chunks.is_some() as u32 as f64),
+        ("UB", chunks.unwrap_or(1) as f64),
     ]
 }
 
@@ -168,22 +201,37 @@ pub fn fc_bn_relu(
     let y = Tensor::empty(&[rows, n], DType::F32, "fc_bn_relu")?;
     let z = Tensor::empty(&[rows, n], DType::F32, "fc_bn_relu.z")?;
     let (wg, share) = geometry(g);
+    let (tq, chunks) = forward_plan(share, k, n);
+    let mut binds: Vec<(u32, Binding)> = [
+        (1, x.buffer()),
+        (2, w.buffer()),
+        (3, b.buffer()),
+        (4, gamma.buffer()),
+        (5, beta.buffer()),
+        (6, stats.buffer()),
+        (7, y.buffer()),
+        (18, z.buffer()),
+    ]
+    .into_iter()
+    .map(|(i, b)| (i, Binding::whole(b)))
+    .collect();
     let kernel = if share { &FORWARD_SHARE } else { &FORWARD };
-    g.dispatch(
+    let mut copy = None;
+    if share {
+        // The shared composition declares the chunks whether or not this plan reads them.
+        let Some(staging) = g.uniform_staging() else {
+            return arg_err("fc_bn_relu", "the shared forward needs the uniform staging buffer");
+        };
+        binds.extend(g.uniform_chunk_bindings(staging));
+        copy = chunks.map(|_| (Binding::whole(w.buffer()), staging, (k * n * 4) as u64));
+    }
+    g.dispatch_after_copy(
         kernel,
-        &constants(wg, share, batch, &cfg, rows),
+        &constants(wg, share, batch, &cfg, rows, (tq, chunks)),
         &params(rows, k, n, &cfg, 0.0, 0.0),
-        &[
-            (1, x.buffer()),
-            (2, w.buffer()),
-            (3, b.buffer()),
-            (4, gamma.buffer()),
-            (5, beta.buffer()),
-            (6, stats.buffer()),
-            (7, y.buffer()),
-            (8, z.buffer()),
-        ],
-        [(n / 4).div_ceil(wg as usize) as u32, 1, 1],
+        &binds,
+        [(n / 4).div_ceil(wg as usize * tq as usize) as u32, 1, 1],
+        copy,
     )?;
     let saved = Saved { z, stats: stats.clone(), cfg, batch };
     let inputs = [x.clone(), w.clone(), b.clone(), gamma.clone(), beta.clone()];
@@ -243,7 +291,7 @@ fn backward_kernel(s: &Saved, gamma: &Tensor, beta: &Tensor, dy: &Tensor) -> Res
     let (rows, n) = (s.z.dim(0), s.z.dim(1));
     let dz = Tensor::empty(&[rows, n], DType::F32, "fc_bn_relu.dz")?;
     let dsum = Tensor::empty(&[3, n], DType::F32, "fc_bn_relu.dsum")?;
-    column_pass(&BACKWARD, s, s.batch, gamma, beta, dy, &[(11, dz.buffer()), (12, dsum.buffer())])?;
+    column_pass(&BACKWARD, s, s.batch, gamma, beta, dy, &[(21, dz.buffer()), (12, dsum.buffer())])?;
     Ok((dz, dsum))
 }
 
@@ -263,11 +311,11 @@ fn column_pass(
     let g = gpu()?;
     let (wg, _) = geometry(g);
     let mut buffers =
-        vec![(4, gamma.buffer()), (5, beta.buffer()), (6, s.stats.buffer()), (9, dy.buffer()), (10, s.z.buffer())];
+        vec![(4, gamma.buffer()), (5, beta.buffer()), (6, s.stats.buffer()), (19, dy.buffer()), (20, s.z.buffer())];
     buffers.extend_from_slice(outputs);
     g.dispatch(
         k,
-        &constants(wg, false, batch, &s.cfg, rows),
+        &constants(wg, false, batch, &s.cfg, rows, (1, None)),
         &params(rows, 0, n, &s.cfg, 0.0, 0.0),
         &buffers,
         [(n / 4).div_ceil(wg as usize) as u32, 1, 1],

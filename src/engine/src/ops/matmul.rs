@@ -16,7 +16,10 @@ use crate::ops::Real;
 use crate::tensor::{DType, Tensor};
 
 const MATMUL: Kernel = kernel!("matmul.wgsl", "matmul");
-const MATMUL_SG: Kernel = kernel!("matmul_sg.wgsl" + "part_share8_subgroup.wgsl", "matmul_sg");
+const MATMUL_SG: Kernel = kernel!(
+    "matmul_sg.wgsl" + "part_share8_subgroup.wgsl" + "part_uniform_chunks.wgsl" + "part_fma8.wgsl",
+    "matmul_sg"
+);
 
 fn dims(op: &str, a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Result<(usize, usize, usize)> {
     if a.dims() != 2 || b.dims() != 2 || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
