@@ -29,11 +29,12 @@ struct Params {
     rows: u32,
     k: u32,     // inputs (forward)
     n: u32,     // outputs
-    seed: u32,  // dropout
     p_drop: f32,
     eps: f32,
     cap: f32,      // running: 1 / momentum
     unbiased: f32, // running: rows / (rows - 1)
+    // Last, past the words LOGAN_PROFILE=shapes keys on: it changes at every step.
+    seed: u32, // dropout
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -129,7 +129,8 @@ pub fn fits(x: &Tensor, w: &Tensor) -> Result<bool> {
 #[allow(clippy::too_many_arguments)]
 fn params(rows: usize, k: usize, n: usize, cfg: &BnLayerCfg, cap: f32, unbiased: f32) -> [u32; 8] {
     let (p, seed) = cfg.dropout.unwrap_or((0.0, 0));
-    [rows as u32, k as u32, n as u32, seed, p.to_bits(), cfg.eps.to_bits(), cap.to_bits(), unbiased.to_bits()]
+    // The order of `Params` in bn_layer.wgsl (the seed last: see there).
+    [rows as u32, k as u32, n as u32, p.to_bits(), cfg.eps.to_bits(), cap.to_bits(), unbiased.to_bits(), seed]
 }
 
 /// Overrides of a pass over `rows` rows (the forward's plan: [`forward_plan`]; the
