@@ -184,14 +184,13 @@ fn kloop(c: u32, lo: u32, hi: u32, r0: u32, lane: u32, cq0: u32, cq1: u32) {
     }
 }
 
-// The kq range of W's rows in chunk c (4096 / (n / 4) rows each; all of K in one chunk).
+// The kq range of W's rows in chunk c (uniform_rows; all of K in one chunk).
 fn chunk_range(c: u32) -> vec2<u32> {
     let k4 = q.k / 4u;
     if !UBO || UB == 1u {
         return vec2<u32>(0u, k4);
     }
-    let per = 4096u / (q.n / 4u) / 4u;
-    return vec2<u32>(min(c * per, k4), min((c + 1u) * per, k4));
+    return uniform_rows(c, k4, q.n / 4u);
 }
 
 // Stores z for rows r0 .. r0 + 8 (those that exist) of column group t (cq) and returns

@@ -204,8 +204,7 @@ fn chunk_range(c: u32, cq0: u32) -> vec2<u32> {
     if TB {
         return select(vec2<u32>(0u), vec2<u32>(0u, k4), b_base(cq0) / 4096u == c);
     }
-    let per = 4096u / (q.n / 4u) / 4u;
-    return vec2<u32>(min(c * per, k4), min((c + 1u) * per, k4));
+    return uniform_rows(c, k4, q.n / 4u);
 }
 
 @compute @workgroup_size(8)

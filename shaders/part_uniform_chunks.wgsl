@@ -14,6 +14,13 @@ const UNIFORM_AVAILABLE: bool = true;
 // once per chunk), so the switch folds away. llvmpipe runs both sides of a branch under
 // masks, so choosing the chunk per load would pay for every chunk's load (measured: 2x
 // slower with 4 chunks).
+// The kq range (4 k a step) of chunk c where B ([K, N], n4 vec4 a row) fills more than
+// one chunk: 4096 / n4 whole rows each, a multiple of 4 (ops/matmul.rs: uniform_chunks).
+fn uniform_rows(c: u32, k4: u32, n4: u32) -> vec2<u32> {
+    let per = 4096u / n4 / 4u;
+    return vec2<u32>(min(c * per, k4), min((c + 1u) * per, k4));
+}
+
 fn uniform_b4(c: u32, i: u32) -> vec4<f32> {
     let j = i - c * 4096u;
     switch c {
