@@ -216,11 +216,19 @@ fn scan0() -> Scan {
 // (cpu::bid_phase) by compares and selects, no branch and no tie key. Selects, not
 // max / min: llvmpipe gives WGSL's max and min their NaN rules (two more instructions
 // each), and the values here are finite, where both forms agree.
+// The tie flag is not kept here but derived once the scan is done (with_tie): a target
+// of the same best value always leaves second == best, and no other target does (values
+// are finite), so the flag costs a compare per scan instead of three operations a target.
 fn take(s: Scan, j: u32, v: f32) -> Scan {
     let gt = v > s.best;
-    let eq = v == s.best;
     let second = select(s.second, v, v > s.second);
-    return Scan(select(s.best, v, gt), select(second, s.best, gt), select(s.bj, j, gt), select(select(s.tie, 1u, eq), 0u, gt));
+    return Scan(select(s.best, v, gt), select(second, s.best, gt), select(s.bj, j, gt), s.tie);
+}
+
+// A finished scan with its tie flag: set when another target has the best value. (An
+// empty scan, NEG_BIG twice, is flagged too, as merging two empty scans always did.)
+fn with_tie(s: Scan) -> Scan {
+    return Scan(s.best, s.second, s.bj, select(0u, 1u, s.second == s.best));
 }
 
 // The scans of two disjoint parts of the targets, combined: the same best and second best
@@ -258,7 +266,7 @@ fn scan_strided(pa: vec3<f32>, base: u32, j0: u32, g: u32) -> Scan {
     for (; j < n; j += g) {
         sc = take(sc, j, value(pa, base, j));
     }
-    return sc;
+    return with_tie(sc);
 }
 
 // Scan of all targets, every lane its own bidder: lane l loads b_{j + l} and the
@@ -281,7 +289,7 @@ fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
     for (; j < n; j++) {
         sc = take(sc, j, value(pa, base, j));
     }
-    return sc;
+    return with_tie(sc);
 }
 
 // The tie key's choice among the targets of value `best`: the running (key, target)
@@ -530,6 +538,7 @@ fn batch(jb: Job, lid: u32) -> u32 {
         for (; j < n; j++) {
             r = take4(r, p0, p1, p2, p3, j, bp[base + j]);
         }
+        r = Scan4(with_tie(r.s0), with_tie(r.s1), with_tie(r.s2), with_tie(r.s3));
         var used = scan4_cost() + 8u;
         let v0 = k < jb.end;
         let v1 = k + WG < jb.end;

@@ -13,6 +13,12 @@
 // The zero is read from `p` once per invocation (sqdist_init) into a private copy: where
 // `p` is a storage buffer (llvmpipe), a read of p.zero inside a scan loop is a storage
 // load per distance, a loop over the 8 lanes (measured: about 8% of the EMD bid scan).
+//
+// Where the device is known to round every product on its own anyway (llvmpipe: its
+// JIT code has no fused multiply-add at all, not even for WGSL fma()), the host rewrites
+// SQDIST_GUARD to false (device.rs: unguarded_sqdist), which drops the three ORs per
+// distance (about a tenth of the EMD bid scan's instructions there); same bits.
+const SQDIST_GUARD: bool = true;
 var<private> sq_zero: u32;
 
 fn sqdist_init() {
@@ -23,6 +29,9 @@ fn sqdist(ax: f32, ay: f32, az: f32, bx: f32, by: f32, bz: f32) -> f32 {
     let dx = ax - bx;
     let dy = ay - by;
     let dz = az - bz;
+    if !SQDIST_GUARD {
+        return dx * dx + dy * dy + dz * dz;
+    }
     let xx = bitcast<f32>(bitcast<u32>(dx * dx) | sq_zero);
     let yy = bitcast<f32>(bitcast<u32>(dy * dy) | sq_zero);
     let zz = bitcast<f32>(bitcast<u32>(dz * dz) | sq_zero);

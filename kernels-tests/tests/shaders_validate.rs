@@ -267,19 +267,26 @@ fn every_entry_point_validates_with_overrides_resolved() {
 }
 
 /// On llvmpipe the device reads every kernel's parameters from a storage buffer
-/// (`device::params_as_storage`): each module must declare binding 0 in the one form
-/// that rewrite knows, and validate after it.
+/// (`device::params_as_storage`) and drops the distance part's contraction guard
+/// (`device::unguarded_sqdist`): each module must declare binding 0 in the one form
+/// that rewrite knows, every module with the distance part its guard in the one form
+/// that one knows, and both must validate after the rewrites.
 #[test]
 fn every_shader_validates_with_parameters_in_storage() {
-    use logan_engine::device::{params_as_storage, PARAMS_UNIFORM};
+    use logan_engine::device::{params_as_storage, unguarded_sqdist, PARAMS_UNIFORM, SQDIST_GUARDED};
     let mut failures = Vec::new();
     for (name, src) in &modules() {
         if !src.contains(PARAMS_UNIFORM) {
             failures.push(format!("{name}: binding 0 is not declared as `{PARAMS_UNIFORM}`"));
             continue;
         }
-        let storage = params_as_storage(src);
+        if src.contains("fn sqdist(") && !src.contains(SQDIST_GUARDED) {
+            failures.push(format!("{name}: the distance part does not declare `{SQDIST_GUARDED}`"));
+            continue;
+        }
+        let storage = unguarded_sqdist(&params_as_storage(src));
         assert!(!storage.contains(PARAMS_UNIFORM) && storage.contains("var<storage, read> p: Params"), "{name}");
+        assert!(!storage.contains(SQDIST_GUARDED), "{name}");
         if let Err(e) = parse_and_validate(name, &storage) {
             failures.push(e);
         }

@@ -578,7 +578,8 @@ impl Gpu {
             .entry(file.to_string())
             .or_insert_with(|| {
                 let source = if self.params_in_storage() {
-                    std::borrow::Cow::Owned(params_as_storage(k.source))
+                    // Both rewrites are for llvmpipe, the one CPU adapter we know.
+                    std::borrow::Cow::Owned(unguarded_sqdist(&params_as_storage(k.source)))
                 } else {
                     std::borrow::Cow::Borrowed(k.source)
                 };
@@ -919,6 +920,17 @@ pub fn grid(n: u64, wg: u32) -> [u32; 3] {
 
 /// The declaration every kernel gives its parameters at binding 0.
 pub const PARAMS_UNIFORM: &str = "@group(0) @binding(0) var<uniform> p: Params;";
+
+/// The declaration `shaders/part_sqdist.wgsl` gives its guard against fma contraction.
+pub const SQDIST_GUARDED: &str = "const SQDIST_GUARD: bool = true;";
+
+/// A kernel's source with `part_sqdist.wgsl`'s products left unguarded: for llvmpipe,
+/// whose JIT code rounds every product on its own (it has no fused multiply-add, even for
+/// WGSL `fma()`), so the guard's ORs only cost time there; the same bits either way (the
+/// auction tests compare the device with the CPU reference bit for bit).
+pub fn unguarded_sqdist(source: &str) -> String {
+    source.replace(SQDIST_GUARDED, "const SQDIST_GUARD: bool = false;")
+}
 
 /// A kernel's source with its parameters read from a read-only storage buffer instead of
 /// a uniform one (the same bytes bound; see [`Gpu::params_in_storage`]).
