@@ -72,6 +72,14 @@ override WG: u32 = 8;
 // subgroups, part_share8_none.wgsl (SHARE_AVAILABLE = false, so never shared) elsewhere.
 // Sharing changes which lane loads what, not the order of the scan: same results.
 override SHARE: bool = false;
+// With SHARE, auction_tail keeps its cloud's targets (coordinates and prices) in a
+// private array, lane l holding targets l, l + 8, ... (the host sets it where n <=
+// 8 * TAIL_LANE_TARGETS). On llvmpipe a storage load is a loop over the 8 lanes, which
+// made the shared scan's one load per 8 targets cost about three times their distances;
+// a private array indexed by the loop counter is a plain load from the stack.
+override TAIL_PRIVATE: bool = false;
+const TAIL_LANE_TARGETS: u32 = 32u;
+var<private> tgt: array<vec4<f32>, TAIL_LANE_TARGETS>;
 
 const NONE: u32 = 0xffffffffu;
 const NEG_BIG: f32 = -3.40282347e+38;
@@ -287,6 +295,30 @@ fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
         sc = take(sc, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
     }
     for (; j < n; j++) {
+        sc = take(sc, j, value(pa, base, j));
+    }
+    return with_tie(sc);
+}
+
+// scan_shared from the private copy (TAIL_PRIVATE): group t of 8 targets is every lane's
+// tgt[t]; the targets past the last whole group from storage. Same order, same result.
+fn scan_private(pa: vec3<f32>, base: u32) -> Scan {
+    let n = q.n;
+    let groups = min(n / 8u, TAIL_LANE_TARGETS);
+    var sc = scan0();
+    for (var t = 0u; t < groups; t++) {
+        let w = share8(tgt[t]);
+        let j = 8u * t;
+        sc = take(sc, j, -dist(pa, w[0].xyz) - w[0].w);
+        sc = take(sc, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
+        sc = take(sc, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
+        sc = take(sc, j + 3u, -dist(pa, w[3].xyz) - w[3].w);
+        sc = take(sc, j + 4u, -dist(pa, w[4].xyz) - w[4].w);
+        sc = take(sc, j + 5u, -dist(pa, w[5].xyz) - w[5].w);
+        sc = take(sc, j + 6u, -dist(pa, w[6].xyz) - w[6].w);
+        sc = take(sc, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
+    }
+    for (var j = 8u * groups; j < n; j++) {
         sc = take(sc, j, value(pa, base, j));
     }
     return with_tie(sc);
@@ -1105,7 +1137,7 @@ fn tail_round(m: u32) -> bool {
 // Loop iterations (per 8-lane chunk) of one auction_tail round, worst case: the shared
 // scan, the tie pass, the round itself.
 fn tail_cost() -> u32 {
-    return 2u * (q.n / 8u + 8u) + 8u;
+    return 2u * (q.n / 8u + 8u) + 16u;
 }
 
 // Whether bidder o (x: index, NONE = none; y: target; z: bid bits) beats bidder i's bid
@@ -1149,13 +1181,26 @@ fn auction_tail(
         me = lists[cur + lid];
     }
     var used = 8u;
+    if TAIL_PRIVATE {
+        // This dispatch's copy of the targets (auction's rounds moved prices since).
+        let groups = min(n / 8u, TAIL_LANE_TARGETS);
+        for (var t = 0u; t < groups; t++) {
+            tgt[t] = bp[base + 8u * t + lid];
+        }
+        used += groups + 4u;
+    }
     loop {
         if s.m == 0u || s.rounds >= q.max_rounds || used + tail_cost() > q.budget {
             break;
         }
         let bidding = me != NONE;
         let pa = point_a(base, select(0u, me, bidding));
-        var sc = scan_shared(pa, base, lid);
+        var sc: Scan;
+        if TAIL_PRIVATE {
+            sc = scan_private(pa, base);
+        } else {
+            sc = scan_shared(pa, base, lid);
+        }
         sc.tie = select(0u, sc.tie, bidding);
         if share_any(sc.tie != 0u) {
             if sc.tie != 0u {
@@ -1182,6 +1227,15 @@ fn auction_tail(
             a2b[base + me] = sc.bj;
             bp[t].w = bitcast<f32>(bits);
             me = prev;
+        }
+        if TAIL_PRIVATE {
+            // The lane holding a won target in its copy takes the new price.
+            let won = share8_u32(vec4<u32>(select(0u, 1u, bidding && !lost), sc.bj, bits, 0u));
+            for (var m = 0u; m < 8u; m++) {
+                if won[m].x == 1u && won[m].y % 8u == lid && won[m].y / 8u < TAIL_LANE_TARGETS {
+                    tgt[won[m].y / 8u].w = bitcast<f32>(won[m].z);
+                }
+            }
         }
         storageBarrier();
         s.bids += s.m;

@@ -12,7 +12,9 @@
 //! run by a third entry point, `auction_tail`, dispatched after each auction dispatch: its
 //! lanes hold the bidders in registers from round to round, where the general round
 //! (whose every branch llvmpipe runs under masks) cost about as much for 1 bidder as for
-//! many. The same rounds and results, bit for bit.
+//! many; for clouds of up to 256 points it also scans a private copy of the targets
+//! (`TAIL_PRIVATE`), not the storage buffer, whose every load llvmpipe runs as a loop over
+//! the lanes. The same rounds and results, bit for bit.
 //!
 //! A dispatch stops between two steps (bid batches, resolve + assign, phase starts) once
 //! its loop-iteration budget would be passed, and the next dispatch carries on. The budget
@@ -64,6 +66,9 @@ pub const GPU_WG: u32 = 256;
 /// Workgroups of the bid dispatch the split layout aims at on GPUs (B clouds times
 /// `split` workgroups each): enough to fill a large GPU.
 pub const GPU_SPLIT_TARGET: u32 = 1024;
+/// Targets per lane that `auction_tail` can hold in its private copy (the shader's
+/// TAIL_LANE_TARGETS): clouds of up to 8 times this many points.
+const TAIL_LANE_TARGETS: usize = 32;
 /// Fixed status words per cloud (the shader's `ST_*`), then eps, rounds and bids per phase.
 const ST_FIXED: usize = 16;
 const ST_STEP: usize = 9;
@@ -342,6 +347,10 @@ pub fn auction_gpu_from(
     let tail_buffers: Vec<(u32, &wgpu::Buffer)> =
         buffers.iter().filter(|(k, _)| [1, 3, 4, 5, 9, 10].contains(k)).copied().collect();
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
+    // auction_tail keeps the targets in registers where they fit (the shader's
+    // TAIL_LANE_TARGETS vec4 a lane).
+    let tail_private = n <= 8 * TAIL_LANE_TARGETS;
+    let tail_constants = [constants[0], constants[1], ("TAIL_PRIVATE", tail_private as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
         let y = batch.min(65535);
@@ -362,7 +371,7 @@ pub fn auction_gpu_from(
             dispatches += 1;
             // With SHARE the auction leaves its rounds of at most 8 bidders to this one.
             if share {
-                g.dispatch(&TAIL_SUBGROUP, &constants, &p, &tail_buffers, groups)?;
+                g.dispatch(&TAIL_SUBGROUP, &tail_constants, &p, &tail_buffers, groups)?;
                 dispatches += 1;
             }
         }
