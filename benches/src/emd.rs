@@ -104,10 +104,15 @@ pub fn run(quick: bool) -> Vec<Row> {
     let reps = if quick { 1 } else { 3 };
     let cold = Launch::default();
 
-    // Warm-up: compiles the kernels (on lavapipe the auction shader takes ~1 s).
-    {
-        let a = vec![uniform(64, &mut rng)];
-        let b = vec![uniform(64, &mut rng)];
+    // Warm-up: compiles the kernels (on lavapipe the auction shader takes ~1 s), in both
+    // of auction_tail's forms (targets in registers up to 256 points, from storage above).
+    // The first size draws from the bench's generator, as it always did, so the timed
+    // clouds stay the same.
+    for n in [64, 300] {
+        let mut other = rand::rngs::StdRng::seed_from_u64(1);
+        let r = if n == 64 { &mut rng } else { &mut other };
+        let a = vec![uniform(n, r)];
+        let b = vec![uniform(n, r)];
         run_once(&tensor(&a), &tensor(&b), &AuctionParams::default(), None, &cold);
     }
 
