@@ -72,14 +72,46 @@ override WG: u32 = 8;
 // subgroups, part_share8_none.wgsl (SHARE_AVAILABLE = false, so never shared) elsewhere.
 // Sharing changes which lane loads what, not the order of the scan: same results.
 override SHARE: bool = false;
-// With SHARE, auction_tail keeps its cloud's targets (coordinates and prices) in a
-// private array, lane l holding targets l, l + 8, ... (the host sets it where n <=
-// 8 * TAIL_LANE_TARGETS). On llvmpipe a storage load is a loop over the 8 lanes, which
-// made the shared scan's one load per 8 targets cost about three times their distances;
-// a private array indexed by the loop counter is a plain load from the stack.
-override TAIL_PRIVATE: bool = false;
-const TAIL_LANE_TARGETS: u32 = 32u;
-var<private> tgt: array<vec4<f32>, TAIL_LANE_TARGETS>;
+// With SHARE, the scans read the cloud's targets (coordinates and prices) from a private
+// array, lane l holding targets l, l + 8, ... (the host sets PRIV where n <= 8 *
+// LANE_TARGETS). On llvmpipe a storage load is a loop over the 8 lanes, which made the
+// shared scan's one load per 8 targets cost about as much as a third of the scan; a
+// private array indexed by the loop counter is a gather from the stack. The copy is
+// loaded at each dispatch's start and after the steps that write coordinates or prices;
+// after each round's assign pass `auction` rereads its lanes' prices, and `auction_tail`
+// gives each won target's new price to the lane holding it. Same values, same results.
+override PRIV: bool = false;
+const LANE_TARGETS: u32 = 256u;
+var<private> tgt: array<vec4<f32>, LANE_TARGETS>;
+
+// Group g of 8 targets, as lane l loads it for share8: target 8 g + l.
+fn group8(base: u32, g: u32, lid: u32) -> vec4<f32> {
+    if PRIV {
+        return tgt[g];
+    }
+    return bp[base + 8u * g + lid];
+}
+
+// The private copy's whole groups of 8 targets (PRIV).
+fn private_groups() -> u32 {
+    return min(q.n / 8u, LANE_TARGETS);
+}
+
+fn reload_targets(base: u32, lid: u32) -> u32 {
+    let groups = private_groups();
+    for (var t = 0u; t < groups; t++) {
+        tgt[t] = bp[base + 8u * t + lid];
+    }
+    return groups + 4u;
+}
+
+fn reload_prices(base: u32, lid: u32) -> u32 {
+    let groups = private_groups();
+    for (var t = 0u; t < groups; t++) {
+        tgt[t].w = bp[base + 8u * t + lid].w;
+    }
+    return groups + 4u;
+}
 
 const NONE: u32 = 0xffffffffu;
 const NEG_BIG: f32 = -3.40282347e+38;
@@ -300,11 +332,11 @@ fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
     return with_tie(sc);
 }
 
-// scan_shared from the private copy (TAIL_PRIVATE): group t of 8 targets is every lane's
+// scan_shared from the private copy (PRIV): group t of 8 targets is every lane's
 // tgt[t]; the targets past the last whole group from storage. Same order, same result.
 fn scan_private(pa: vec3<f32>, base: u32) -> Scan {
     let n = q.n;
-    let groups = min(n / 8u, TAIL_LANE_TARGETS);
+    let groups = private_groups();
     var sc = scan0();
     for (var t = 0u; t < groups; t++) {
         let w = share8(tgt[t]);
@@ -549,7 +581,7 @@ fn batch(jb: Job, lid: u32) -> u32 {
         if SHARE && SHARE_AVAILABLE {
             // Lane l loads b_{j + l}; the broadcasts give every lane all 8.
             for (; j + 8u <= n; j += 8u) {
-                let w = share8(bp[base + j + lid]);
+                let w = share8(group8(base, j / 8u, lid));
                 r = take4(r, p0, p1, p2, p3, j, w[0]);
                 r = take4(r, p0, p1, p2, p3, j + 1u, w[1]);
                 r = take4(r, p0, p1, p2, p3, j + 2u, w[2]);
@@ -737,7 +769,11 @@ fn batch(jb: Job, lid: u32) -> u32 {
 
 // Resolve and assign passes, worst case; plain sweeps over a cloud's targets.
 fn settle_cost(m: u32) -> u32 {
-    return 8u + 2u * ((m + WG - 1u) / WG);
+    var cost = 8u + 2u * ((m + WG - 1u) / WG);
+    if PRIV {
+        cost += private_groups() + 4u; // reload_prices
+    }
+    return cost;
 }
 
 fn sweep_cost() -> u32 {
@@ -833,6 +869,9 @@ fn auction(
     }
     var used = 0u;
     var stop = false;
+    if PRIV {
+        used += reload_targets(base, lid);
+    }
 
     // First dispatch: coordinates and zero prices, clean round state, the extent.
     if s.step == STEP_INIT {
@@ -854,6 +893,9 @@ fn auction(
         s.bidpos = 0u;
         s.step = select(STEP_EPS, STEP_SWEEP, (q.flags & FLAG_RELATIVE) != 0u);
         storageBarrier();
+        if PRIV {
+            used += reload_targets(base, lid);
+        }
     }
 
     // Relative mode: the nearest distance of every a_i (prices are all 0 now), in bid
@@ -931,6 +973,9 @@ fn auction(
             used += 2u * sweep_cost() + reduce_cost() + q.phases + 8u;
             s.step = STEP_RUN;
             storageBarrier();
+            if PRIV {
+                used += reload_targets(base, lid);
+            }
         }
     }
 
@@ -1057,6 +1102,9 @@ fn auction(
             }
         }
         storageBarrier();
+        if PRIV {
+            reload_prices(base, lid);
+        }
         if SHARE && SHARE_AVAILABLE {
             // Lane 0's exchange, broadcast in registers.
             var next = 0u;
@@ -1104,6 +1152,9 @@ fn auction_bids(
         return;
     }
     let base = c * q.n;
+    if PRIV {
+        reload_targets(base, lid);
+    }
     let chunk = (s.m + q.split - 1u) / q.split;
     let start = min(s.m, wid.x * chunk);
     let end = min(s.m, start + chunk);
@@ -1181,13 +1232,9 @@ fn auction_tail(
         me = lists[cur + lid];
     }
     var used = 8u;
-    if TAIL_PRIVATE {
+    if PRIV {
         // This dispatch's copy of the targets (auction's rounds moved prices since).
-        let groups = min(n / 8u, TAIL_LANE_TARGETS);
-        for (var t = 0u; t < groups; t++) {
-            tgt[t] = bp[base + 8u * t + lid];
-        }
-        used += groups + 4u;
+        used += reload_targets(base, lid);
     }
     loop {
         if s.m == 0u || s.rounds >= q.max_rounds || used + tail_cost() > q.budget {
@@ -1196,7 +1243,7 @@ fn auction_tail(
         let bidding = me != NONE;
         let pa = point_a(base, select(0u, me, bidding));
         var sc: Scan;
-        if TAIL_PRIVATE {
+        if PRIV {
             sc = scan_private(pa, base);
         } else {
             sc = scan_shared(pa, base, lid);
@@ -1228,11 +1275,11 @@ fn auction_tail(
             bp[t].w = bitcast<f32>(bits);
             me = prev;
         }
-        if TAIL_PRIVATE {
+        if PRIV {
             // The lane holding a won target in its copy takes the new price.
             let won = share8_u32(vec4<u32>(select(0u, 1u, bidding && !lost), sc.bj, bits, 0u));
             for (var m = 0u; m < 8u; m++) {
-                if won[m].x == 1u && won[m].y % 8u == lid && won[m].y / 8u < TAIL_LANE_TARGETS {
+                if won[m].x == 1u && won[m].y % 8u == lid && won[m].y / 8u < private_groups() {
                     tgt[won[m].y / 8u].w = bitcast<f32>(won[m].z);
                 }
             }

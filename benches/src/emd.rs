@@ -104,11 +104,11 @@ pub fn run(quick: bool) -> Vec<Row> {
     let reps = if quick { 1 } else { 3 };
     let cold = Launch::default();
 
-    // Warm-up: compiles the kernels (on lavapipe the auction shader takes ~1 s), in both
-    // of auction_tail's forms (targets in registers up to 256 points, from storage above).
+    // Warm-up: compiles the kernels (on lavapipe the auction shader takes ~1 s), with and
+    // without their private copy of the targets (up to 2,048 points, PRIV) on llvmpipe.
     // The first size draws from the bench's generator, as it always did, so the timed
     // clouds stay the same.
-    for n in [64, 300] {
+    for n in [64, 2100] {
         let mut other = rand::rngs::StdRng::seed_from_u64(1);
         let r = if n == 64 { &mut rng } else { &mut other };
         let a = vec![uniform(n, r)];

@@ -181,6 +181,37 @@ fn matches_the_cpu_reference_auction() {
     }
 }
 
+/// On llvmpipe the scans read a private copy of the targets up to 2,048 points (`PRIV`)
+/// and the storage buffer above: clouds just either side of that size (with targets past
+/// the last whole group of 8), capped so that the call stays short, give the CPU
+/// reference's rounds, bids, assignment and prices bit for bit on a CPU adapter.
+#[test]
+fn private_copy_and_storage_scans_match_the_reference() {
+    device();
+    let exact_device = format!("{:?}", gpu().unwrap().info.device_type) == "Cpu";
+    let params = AuctionParams { max_rounds: 12, ..AuctionParams::default() };
+    for n in [2045usize, 2053] {
+        let mut r = rng(53 + n as u64);
+        let a: Vec<Cloud> = vec![uniform(n, &mut r)];
+        let b: Vec<Cloud> = vec![clustered(n, &mut r)];
+        let (ta, tb) = (tensor(&a), tensor(&b));
+        let run = auction_gpu(&ta, &tb, &params).unwrap();
+        let got = run.assign.to_vec_u32().unwrap();
+        assert!(is_bijection(&got, n), "n {n}: not a bijection");
+        let (want, stats) = auction_cpu_with_stats(&a[0], &b[0], params);
+        if exact_device {
+            let bids: Vec<u64> = run.stats.phase_bids[0].iter().map(|&x| x as u64).collect();
+            assert_eq!(run.stats.phase_rounds[0], stats.phase_rounds, "n {n}: rounds per phase");
+            assert_eq!(bids, stats.phase_bids, "n {n}: bids per phase");
+            assert_eq!(got, want.assign, "n {n}: assignment vs CPU");
+            assert_eq!(run.prices.to_vec_f32().unwrap(), want.prices, "n {n}: prices vs CPU");
+        } else {
+            let cost = auction_cost(&a[0], &b[0], &got);
+            assert!((cost - want.cost).abs() <= 1e-3 * want.cost, "n {n}: cost {cost} vs {}", want.cost);
+        }
+    }
+}
+
 /// The rounds of at most 8 bidders (on llvmpipe `auction_tail`, bidders held in registers;
 /// elsewhere the general rounds): clouds of 1 to 64 points, whose phases are mostly or
 /// wholly such rounds, with and without a cap, and with budgets that stop dispatches in

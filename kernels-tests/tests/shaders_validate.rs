@@ -156,8 +156,8 @@ fn override_sets(module: &str) -> Vec<Vec<(&'static str, f64)>> {
         "emd_auction.wgsl" => {
             for wg in [8.0, 256.0] {
                 for share in [0.0, 1.0] {
-                    for tail_private in [0.0, 1.0] {
-                        sets.push(vec![("WG", wg), ("SHARE", share), ("TAIL_PRIVATE", tail_private)]);
+                    for private in [0.0, 1.0] {
+                        sets.push(vec![("WG", wg), ("SHARE", share), ("PRIV", private)]);
                     }
                 }
             }

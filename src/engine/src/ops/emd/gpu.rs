@@ -12,9 +12,9 @@
 //! run by a third entry point, `auction_tail`, dispatched after each auction dispatch: its
 //! lanes hold the bidders in registers from round to round, where the general round
 //! (whose every branch llvmpipe runs under masks) cost about as much for 1 bidder as for
-//! many; for clouds of up to 256 points it also scans a private copy of the targets
-//! (`TAIL_PRIVATE`), not the storage buffer, whose every load llvmpipe runs as a loop over
-//! the lanes. The same rounds and results, bit for bit.
+//! many. There, for clouds of up to 2,048 points, the scans of all three read a private
+//! copy of the targets (`PRIV`), not the storage buffer, whose every load llvmpipe runs as
+//! a loop over the lanes. The same rounds and results, bit for bit.
 //!
 //! A dispatch stops between two steps (bid batches, resolve + assign, phase starts) once
 //! its loop-iteration budget would be passed, and the next dispatch carries on. The budget
@@ -66,9 +66,9 @@ pub const GPU_WG: u32 = 256;
 /// Workgroups of the bid dispatch the split layout aims at on GPUs (B clouds times
 /// `split` workgroups each): enough to fill a large GPU.
 pub const GPU_SPLIT_TARGET: u32 = 1024;
-/// Targets per lane that `auction_tail` can hold in its private copy (the shader's
-/// TAIL_LANE_TARGETS): clouds of up to 8 times this many points.
-const TAIL_LANE_TARGETS: usize = 32;
+/// Targets per lane that the scans can hold in their private copy (the shader's
+/// LANE_TARGETS, `PRIV`): clouds of up to 8 times this many points.
+const LANE_TARGETS: usize = 256;
 /// Fixed status words per cloud (the shader's `ST_*`), then eps, rounds and bids per phase.
 const ST_FIXED: usize = 16;
 const ST_STEP: usize = 9;
@@ -90,12 +90,15 @@ pub fn largest_step(n: u32, wg: u32) -> u64 {
     let wg = wg as u64;
     let sweep = 4 + 2 * n.div_ceil(wg);
     let batch = (n / 4 + 12) + (n / 4 + 8) + 16;
+    // The private copy's reloads (`PRIV`): at the start, after two steps, and the prices
+    // after a round's assign pass.
+    let reloads = if n <= 8 * LANE_TARGETS as u64 { 4 * (n / 8 + 4) } else { 0 };
     let coop = 2 * (n / 16 + 16 + wg) + 16;
     let blocks = n.div_ceil(64);
     let scale = 8 + blocks.div_ceil(wg) * 64 + blocks + 64;
     let before = (2 * sweep + 8 + wg + 64).max(scale).max(sweep + 8 + wg);
     let settle = 8 + 2 * n.div_ceil(wg);
-    batch.max(coop).max(before) + settle + 2 * sweep + 16
+    batch.max(coop).max(before) + settle + 2 * sweep + 16 + reloads
 }
 
 /// Worst-case loop iterations of one `auction_bids` slice of `chunk` list entries: one
@@ -104,7 +107,9 @@ pub fn largest_step(n: u32, wg: u32) -> u64 {
 fn slice_cost(n: u32, wg: u32, chunk: u32) -> u64 {
     let batch = (n as u64 / 4 + 12) + (n as u64 / 4 + 8) + 16;
     let coop = 2 * (n as u64 / 16 + 16 + wg as u64) + 16;
-    chunk.div_ceil(4 * wg) as u64 * batch.max(coop) + 16
+    // + the private copy's load (`PRIV`).
+    let reload = if n as usize <= 8 * LANE_TARGETS { n as u64 / 8 + 4 } else { 0 };
+    chunk.div_ceil(4 * wg) as u64 * batch.max(coop) + 16 + reload
 }
 
 /// How the auction is launched; the defaults suit the adapter. For tests and tuning.
@@ -346,11 +351,10 @@ pub fn auction_gpu_from(
         buffers.iter().filter(|(k, _)| [1, 3, 6, 7, 9, 10].contains(k)).copied().collect();
     let tail_buffers: Vec<(u32, &wgpu::Buffer)> =
         buffers.iter().filter(|(k, _)| [1, 3, 4, 5, 9, 10].contains(k)).copied().collect();
-    let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64)];
-    // auction_tail keeps the targets in registers where they fit (the shader's
-    // TAIL_LANE_TARGETS vec4 a lane).
-    let tail_private = n <= 8 * TAIL_LANE_TARGETS;
-    let tail_constants = [constants[0], constants[1], ("TAIL_PRIVATE", tail_private as u32 as f64)];
+    // The scans read a private copy of the targets where it fits (the shader's
+    // LANE_TARGETS vec4 a lane) and the loads are shared (llvmpipe).
+    let private = share && n <= 8 * LANE_TARGETS;
+    let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64), ("PRIV", private as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
         let y = batch.min(65535);
@@ -371,7 +375,7 @@ pub fn auction_gpu_from(
             dispatches += 1;
             // With SHARE the auction leaves its rounds of at most 8 bidders to this one.
             if share {
-                g.dispatch(&TAIL_SUBGROUP, &tail_constants, &p, &tail_buffers, groups)?;
+                g.dispatch(&TAIL_SUBGROUP, &constants, &p, &tail_buffers, groups)?;
                 dispatches += 1;
             }
         }
