@@ -353,12 +353,15 @@ fn host_completion_f32_is_exact_from_scratch_and_matches_f64() {
     }
 }
 
-/// The f32 completion gives the same assignment whichever build of it the CPU runs (8
-/// lanes with AVX2, 4 without), on clouds with many exactly tied path costs (every point
-/// has copies) and on uniform ones, from scratch and from a capped auction.
+/// The f32 completion gives the same assignment whichever build of it the CPU runs (16
+/// lanes with AVX-512F, 8 with AVX2, 4 without; each that this CPU has is compared with
+/// the baseline), on clouds with many exactly tied path costs (every point has copies)
+/// and on uniform ones, from scratch and from a capped auction.
 #[test]
 fn host_completion_f32_is_the_same_on_every_cpu() {
-    use logan_engine::ops::emd::exact::{complete_assignment_f32, complete_assignment_f32_baseline};
+    use logan_engine::ops::emd::exact::{
+        complete_assignment_f32, complete_assignment_f32_avx2, complete_assignment_f32_baseline,
+    };
     let mut rng = StdRng::seed_from_u64(37);
     for &n in &[13usize, 96, 203] {
         let pool = uniform(n.div_ceil(6), &mut rng);
@@ -368,11 +371,13 @@ fn host_completion_f32_is_the_same_on_every_cpu() {
             for cap in [0u32, 3] {
                 let p = AuctionParams { max_rounds: cap, ..AuctionParams::default() };
                 let (s, _) = logan_engine::ops::emd::cpu::run_phases(a, b, p, None);
-                let (mut x, mut y) = (s.a2b.clone(), s.a2b.clone());
+                let (mut x, mut y, mut z) = (s.a2b.clone(), s.a2b.clone(), s.a2b.clone());
                 let free = complete_assignment_f32(a, b, &mut x, &s.price);
                 assert_eq!(complete_assignment_f32_baseline(a, b, &mut y, &s.price), free);
+                assert_eq!(complete_assignment_f32_avx2(a, b, &mut z, &s.price), free);
                 assert!(is_bijection(&x, n), "n {n} cap {cap}: not a bijection");
-                assert_eq!(x, y, "n {n} cap {cap}: the builds differ");
+                assert_eq!(x, y, "n {n} cap {cap}: the widest build differs from the baseline");
+                assert_eq!(z, y, "n {n} cap {cap}: the AVX2 build differs from the baseline");
             }
         }
     }

@@ -269,12 +269,29 @@ pub fn complete_assignment(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], pric
 /// Each search from a free point settles most of the cloud before it reaches a free
 /// target (the auction leaves nearly every pair tight, and the free targets are the ones
 /// nobody wanted), so the cost is about n row scans per free point. The scans are in f32
-/// over the targets by axis, loops the compiler vectorizes (8 lanes wide where the CPU
-/// has AVX2, chosen at run time), and the settled targets hold NaN rather than being
+/// over the targets by axis, loops the compiler vectorizes (16 lanes wide where the CPU
+/// has AVX-512F, 8 with AVX2, chosen at run time), and the settled targets hold NaN rather than being
 /// removed: about 3x faster than [`complete_assignment_f64`] (bench `--only emd`), with
 /// the same gaps. Ties between equal path costs go to a free target, then to the lowest
 /// index: deterministic, and the same on every CPU.
 pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        return unsafe { complete_f32_avx512(a, b, a2b, price) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { complete_f32_avx2(a, b, a2b, price) };
+    }
+    complete_f32(a, b, a2b, price)
+}
+
+/// [`complete_assignment_f32`]'s AVX2 build where the CPU has AVX2, else the baseline
+/// (for the test that every build agrees).
+#[doc(hidden)]
+pub fn complete_assignment_f32_avx2(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked just above).
@@ -294,6 +311,13 @@ pub fn complete_assignment_f32_baseline(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mu
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn complete_f32_avx2(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
+    complete_f32(a, b, a2b, price)
+}
+
+/// [`complete_f32`] compiled for AVX-512F: 16 lanes a vector where the CPU has it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn complete_f32_avx512(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     complete_f32(a, b, a2b, price)
 }
 
