@@ -77,9 +77,10 @@ override SHARE: bool = false;
 // LANE_TARGETS). On llvmpipe a storage load is a loop over the 8 lanes, which made the
 // shared scan's one load per 8 targets cost about as much as a third of the scan; a
 // private array indexed by the loop counter is a gather from the stack. The copy is
-// loaded at each dispatch's start and after the steps that write coordinates or prices;
-// after each round's assign pass `auction` rereads its lanes' prices, and `auction_tail`
-// gives each won target's new price to the lane holding it. Same values, same results.
+// loaded at each dispatch's start and after the steps that write coordinates or prices,
+// and in each round's assign pass (of `auction` and of `auction_tail`) the lane holding a
+// won target takes its new price from a broadcast of the winners. Same values, same
+// results.
 override PRIV: bool = false;
 const LANE_TARGETS: u32 = 256u;
 var<private> tgt: array<vec4<f32>, LANE_TARGETS>;
@@ -101,14 +102,6 @@ fn reload_targets(base: u32, lid: u32) -> u32 {
     let groups = private_groups();
     for (var t = 0u; t < groups; t++) {
         tgt[t] = bp[base + 8u * t + lid];
-    }
-    return groups + 4u;
-}
-
-fn reload_prices(base: u32, lid: u32) -> u32 {
-    let groups = private_groups();
-    for (var t = 0u; t < groups; t++) {
-        tgt[t].w = bp[base + 8u * t + lid].w;
     }
     return groups + 4u;
 }
@@ -771,7 +764,7 @@ fn batch(jb: Job, lid: u32) -> u32 {
 fn settle_cost(m: u32) -> u32 {
     var cost = 8u + 2u * ((m + WG - 1u) / WG);
     if PRIV {
-        cost += private_groups() + 4u; // reload_prices
+        cost += 9u * ((m + WG - 1u) / WG) + 4u; // the assign pass's price broadcasts
     }
     return cost;
 }
@@ -1082,29 +1075,42 @@ fn auction(
         // winner[t] after the winner reset it: they see NONE, not themselves, as they
         // should. Winners were unassigned and evicted owners assigned, so no two
         // invocations write the same a2b entry.
-        for (var k = lid; k < m; k += WG) {
-            let i = lists[cur + k];
-            let bd = bid[base + i];
-            let t = base + bd.x;
-            if atomicLoad(&winner[t]) == i {
-                let prev = b2a[t];
-                if prev != NONE {
-                    a2b[base + prev] = NONE;
-                    lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = prev;
+        // (The trip count is the same for every lane, for the broadcast under PRIV.)
+        for (var k0 = 0u; k0 < m; k0 += WG) {
+            let k = k0 + lid;
+            var won = false;
+            var bd = vec2<u32>(0u);
+            if k < m {
+                let i = lists[cur + k];
+                bd = bid[base + i];
+                let t = base + bd.x;
+                if atomicLoad(&winner[t]) == i {
+                    let prev = b2a[t];
+                    if prev != NONE {
+                        a2b[base + prev] = NONE;
+                        lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = prev;
+                    }
+                    b2a[t] = i;
+                    a2b[base + i] = bd.x;
+                    bp[t].w = bitcast<f32>(bd.y);
+                    atomicStore(&winner[t], NONE);
+                    atomicStore(&maxbid[t], 0u);
+                    won = true;
+                } else {
+                    lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = i;
                 }
-                b2a[t] = i;
-                a2b[base + i] = bd.x;
-                bp[t].w = bitcast<f32>(bd.y);
-                atomicStore(&winner[t], NONE);
-                atomicStore(&maxbid[t], 0u);
-            } else {
-                lists[nxt + atomicAdd(&st[sidx(c, ST_NEXT)], 1u)] = i;
+            }
+            if PRIV {
+                // The lane holding a won target in its copy takes the new price.
+                let w8 = share8_u32(vec4<u32>(select(0u, 1u, won), bd.x, bd.y, 0u));
+                for (var e = 0u; e < 8u; e++) {
+                    if w8[e].x == 1u && w8[e].y % 8u == lid && w8[e].y / 8u < private_groups() {
+                        tgt[w8[e].y / 8u].w = bitcast<f32>(w8[e].z);
+                    }
+                }
             }
         }
         storageBarrier();
-        if PRIV {
-            reload_prices(base, lid);
-        }
         if SHARE && SHARE_AVAILABLE {
             // Lane 0's exchange, broadcast in registers.
             var next = 0u;

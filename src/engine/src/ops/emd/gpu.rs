@@ -90,9 +90,9 @@ pub fn largest_step(n: u32, wg: u32) -> u64 {
     let wg = wg as u64;
     let sweep = 4 + 2 * n.div_ceil(wg);
     let batch = (n / 4 + 12) + (n / 4 + 8) + 16;
-    // The private copy's reloads (`PRIV`): at the start, after two steps, and the prices
-    // after a round's assign pass.
-    let reloads = if n <= 8 * LANE_TARGETS as u64 { 4 * (n / 8 + 4) } else { 0 };
+    // The private copy (`PRIV`): its loads at the start and after two steps, and the
+    // assign pass's price broadcasts (the shader's settle_cost).
+    let reloads = if n <= 8 * LANE_TARGETS as u64 { 3 * (n / 8 + 4) + 9 * n.div_ceil(wg) + 4 } else { 0 };
     let coop = 2 * (n / 16 + 16 + wg) + 16;
     let blocks = n.div_ceil(64);
     let scale = 8 + blocks.div_ceil(wg) * 64 + blocks + 64;
