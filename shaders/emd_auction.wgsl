@@ -441,12 +441,15 @@ struct Scan4 {
 }
 
 // Target j (q = bp[j]) for four bidders: one load of b_j for four distances.
+// (-w) - d is -dist - w bit for bit (both are -(d + w) rounded once), with one negation
+// for the four bidders instead of one each.
 fn take4(r: Scan4, p0: vec3<f32>, p1: vec3<f32>, p2: vec3<f32>, p3: vec3<f32>, j: u32, q: vec4<f32>) -> Scan4 {
+    let nw = -q.w;
     return Scan4(
-        take(r.s0, j, -dist(p0, q.xyz) - q.w),
-        take(r.s1, j, -dist(p1, q.xyz) - q.w),
-        take(r.s2, j, -dist(p2, q.xyz) - q.w),
-        take(r.s3, j, -dist(p3, q.xyz) - q.w),
+        take(r.s0, j, nw - dist(p0, q.xyz)),
+        take(r.s1, j, nw - dist(p1, q.xyz)),
+        take(r.s2, j, nw - dist(p2, q.xyz)),
+        take(r.s3, j, nw - dist(p3, q.xyz)),
     );
 }
 
