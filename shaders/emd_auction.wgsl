@@ -98,6 +98,17 @@ fn private_groups() -> u32 {
     return min(q.n / 8u, LANE_TARGETS);
 }
 
+// Each lane's winner of this step (won, its target t, the bid's bits), broadcast: the
+// lane holding a won target in its copy takes the new price (PRIV).
+fn give_won_prices(won: bool, t: u32, bits: u32, lid: u32) {
+    let w8 = share8_u32(vec4<u32>(select(0u, 1u, won), t, bits, 0u));
+    for (var e = 0u; e < 8u; e++) {
+        if w8[e].x == 1u && w8[e].y % 8u == lid && w8[e].y / 8u < private_groups() {
+            tgt[w8[e].y / 8u].w = bitcast<f32>(w8[e].z);
+        }
+    }
+}
+
 fn reload_targets(base: u32, lid: u32) -> u32 {
     let groups = private_groups();
     for (var t = 0u; t < groups; t++) {
@@ -302,14 +313,15 @@ fn scan_strided(pa: vec3<f32>, base: u32, j0: u32, g: u32) -> Scan {
     return with_tie(sc);
 }
 
-// Scan of all targets, every lane its own bidder: lane l loads b_{j + l} and the
-// broadcasts give every lane all 8 (same order, same result as scan_strided).
+// Scan of all targets, every lane its own bidder: lane l loads b_{j + l} (from the
+// private copy with PRIV, see group8) and the broadcasts give every lane all 8 (same
+// order, same result as scan_strided).
 fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
     let n = q.n;
     var sc = scan0();
     var j = 0u;
     for (; j + 8u <= n; j += 8u) {
-        let w = share8(bp[base + j + lane]);
+        let w = share8(group8(base, j / 8u, lane));
         sc = take(sc, j, -dist(pa, w[0].xyz) - w[0].w);
         sc = take(sc, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
         sc = take(sc, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
@@ -320,30 +332,6 @@ fn scan_shared(pa: vec3<f32>, base: u32, lane: u32) -> Scan {
         sc = take(sc, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
     }
     for (; j < n; j++) {
-        sc = take(sc, j, value(pa, base, j));
-    }
-    return with_tie(sc);
-}
-
-// scan_shared from the private copy (PRIV): group t of 8 targets is every lane's
-// tgt[t]; the targets past the last whole group from storage. Same order, same result.
-fn scan_private(pa: vec3<f32>, base: u32) -> Scan {
-    let n = q.n;
-    let groups = private_groups();
-    var sc = scan0();
-    for (var t = 0u; t < groups; t++) {
-        let w = share8(tgt[t]);
-        let j = 8u * t;
-        sc = take(sc, j, -dist(pa, w[0].xyz) - w[0].w);
-        sc = take(sc, j + 1u, -dist(pa, w[1].xyz) - w[1].w);
-        sc = take(sc, j + 2u, -dist(pa, w[2].xyz) - w[2].w);
-        sc = take(sc, j + 3u, -dist(pa, w[3].xyz) - w[3].w);
-        sc = take(sc, j + 4u, -dist(pa, w[4].xyz) - w[4].w);
-        sc = take(sc, j + 5u, -dist(pa, w[5].xyz) - w[5].w);
-        sc = take(sc, j + 6u, -dist(pa, w[6].xyz) - w[6].w);
-        sc = take(sc, j + 7u, -dist(pa, w[7].xyz) - w[7].w);
-    }
-    for (var j = 8u * groups; j < n; j++) {
         sc = take(sc, j, value(pa, base, j));
     }
     return with_tie(sc);
@@ -1104,13 +1092,7 @@ fn auction(
                 }
             }
             if PRIV {
-                // The lane holding a won target in its copy takes the new price.
-                let w8 = share8_u32(vec4<u32>(select(0u, 1u, won), bd.x, bd.y, 0u));
-                for (var e = 0u; e < 8u; e++) {
-                    if w8[e].x == 1u && w8[e].y % 8u == lid && w8[e].y / 8u < private_groups() {
-                        tgt[w8[e].y / 8u].w = bitcast<f32>(w8[e].z);
-                    }
-                }
+                give_won_prices(won, bd.x, bd.y, lid);
             }
         }
         storageBarrier();
@@ -1251,12 +1233,7 @@ fn auction_tail(
         }
         let bidding = me != NONE;
         let pa = point_a(base, select(0u, me, bidding));
-        var sc: Scan;
-        if PRIV {
-            sc = scan_private(pa, base);
-        } else {
-            sc = scan_shared(pa, base, lid);
-        }
+        var sc = scan_shared(pa, base, lid);
         sc.tie = select(0u, sc.tie, bidding);
         if share_any(sc.tie != 0u) {
             if sc.tie != 0u {
@@ -1285,13 +1262,7 @@ fn auction_tail(
             me = prev;
         }
         if PRIV {
-            // The lane holding a won target in its copy takes the new price.
-            let won = share8_u32(vec4<u32>(select(0u, 1u, bidding && !lost), sc.bj, bits, 0u));
-            for (var m = 0u; m < 8u; m++) {
-                if won[m].x == 1u && won[m].y % 8u == lid && won[m].y / 8u < private_groups() {
-                    tgt[won[m].y / 8u].w = bitcast<f32>(won[m].z);
-                }
-            }
+            give_won_prices(bidding && !lost, sc.bj, bits, lid);
         }
         storageBarrier();
         s.bids += s.m;

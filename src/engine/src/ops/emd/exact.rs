@@ -280,16 +280,11 @@ pub fn complete_assignment_f32(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], 
         // SAFETY: the CPU has AVX-512F (checked just above).
         return unsafe { complete_f32_avx512(a, b, a2b, price) };
     }
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked just above).
-        return unsafe { complete_f32_avx2(a, b, a2b, price) };
-    }
-    complete_f32(a, b, a2b, price)
+    complete_assignment_f32_avx2(a, b, a2b, price)
 }
 
 /// [`complete_assignment_f32`]'s AVX2 build where the CPU has AVX2, else the baseline
-/// (for the test that every build agrees).
+/// (what [`complete_assignment_f32`] runs without AVX-512F; the test compares it too).
 #[doc(hidden)]
 pub fn complete_assignment_f32_avx2(a: &[[f32; 3]], b: &[[f32; 3]], a2b: &mut [u32], price: &[f32]) -> usize {
     #[cfg(target_arch = "x86_64")]
