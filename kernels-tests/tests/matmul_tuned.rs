@@ -142,6 +142,22 @@ fn odd_widths_run_padded_on_the_subgroup_kernel() {
 }
 
 #[test]
+fn outer_products_are_not_padded() {
+    device();
+    let g = logan_engine::gpu().unwrap();
+    // dx of a layer with one output (the critics' last): [128, 1] x [256, 1]^T, and the
+    // same with B stored [1, 256]. One tiled dispatch, not two padded copies and a third.
+    for (tb, seed) in [(true, 9700), (false, 9710)] {
+        assert!(!logan_engine::ops::matmul::pads_to_subgroup(g, 128, 256, 1, false), "k = 1 is not padded");
+        check(128, 1, 256, false, tb, false, false, seed);
+    }
+    // k = 2 still is where the kernel takes the padded sizes.
+    if logan_engine::ops::matmul::subgroup_kernel_fits(g, 64, 64, 64, false) {
+        assert!(logan_engine::ops::matmul::pads_to_subgroup(g, 128, 256, 2, false), "k = 2 is padded");
+    }
+}
+
+#[test]
 fn more_row_blocks_than_one_grid_dimension() {
     device();
     // 16 rows a workgroup: 1,048,577 rows need 65,537 row blocks, so the grid spills into z.

@@ -268,7 +268,12 @@ pub fn pads_to_subgroup(g: &Gpu, m: usize, n: usize, k: usize, ta: bool) -> bool
     // Only where the padded operands fit one binding each: products split into blocks
     // of rows would pad each block again.
     let fits = |values: usize| (values * 4) as u64 <= g.split_binding();
+    // Not for K = 1 (dx of a layer with one output, the critics' last): an outer product
+    // has one FMA an output for the padding to speed up, and the tiled kernel makes it in
+    // one dispatch where the padded one takes three (two copies), about 50 us each on a
+    // 2-core lavapipe.
     g.info.device_type == wgpu::DeviceType::Cpu
+        && k > 1
         && !subgroup_kernel_fits(g, m, n, k, ta)
         && up(n) >= 32
         && subgroup_kernel_fits(g, up(m), up(n), up(k), ta)
