@@ -14,6 +14,11 @@
 //!
 //! Each figure is the median of five runs of N dispatches.
 //!
+//! On llvmpipe, the same cases once more in a child process with `LP_NUM_THREADS=0`,
+//! where llvmpipe runs the workgroups on its queue thread: the difference is what the
+//! hand-off to its worker threads and back costs a dispatch (on a 2-core machine most of
+//! a small dispatch's device time).
+//!
 //! Then what a lane's load of a vec4 costs from each kind of binding (storage buffer,
 //! uniform array, sampled texture), lane-varying addresses, in a loop of 2,048 loads a
 //! lane over 512 workgroups of 8: the kernel's time per lane-load, best of five, beside
@@ -251,7 +256,56 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         us(d)
     )));
     rows.extend(load_rows(g, reps)?);
+    rows.extend(handoff_rows(g, &rows, quick));
     Ok(rows)
+}
+
+/// Set in the child that [`handoff_rows`] starts, so that it starts none itself.
+const CHILD: &str = "LOGAN_BENCH_DISPATCH_CHILD";
+
+/// On llvmpipe (with its thread pool): this module's engine rows again from a child
+/// process with `LP_NUM_THREADS=0` (the same sizes), beside this process's. Empty elsewhere.
+fn handoff_rows(g: &Gpu, here: &[Row], quick: bool) -> Vec<Row> {
+    let pool = std::env::var("LP_NUM_THREADS").map_or(true, |v| v.trim() != "0");
+    if !g.info.name.contains("llvmpipe") || !pool || std::env::var_os(CHILD).is_some() {
+        return Vec::new();
+    }
+    let mut args = vec!["--only", "dispatch", "--json"];
+    if quick {
+        args.push("--quick");
+    }
+    let child = std::env::current_exe().and_then(|exe| {
+        std::process::Command::new(exe)
+            .args(&args)
+            .env("LP_NUM_THREADS", "0")
+            .env(CHILD, "1")
+            .stderr(std::process::Stdio::null())
+            .output()
+    });
+    let rows = match child {
+        Ok(out) if out.status.success() => serde_json::from_slice::<serde_json::Value>(&out.stdout).ok(),
+        _ => None,
+    };
+    let Some(rows) = rows.as_ref().and_then(|d| d["rows"].as_array()) else {
+        return vec![Row::new("hand-off (LP_NUM_THREADS=0 child)", f64::NAN, None)
+            .note("failed: the child process gave no rows")];
+    };
+    let mut out = Vec::new();
+    for case in ["noop", "add 1024"] {
+        let name = format!("{case}: engine dispatch, cached");
+        let there = rows.iter().find(|r| r["name"] == name.as_str()).and_then(|r| r["gpu_ms"].as_f64());
+        let mine = here.iter().find(|r| r.name == name).map(|r| r.gpu_ms);
+        if let (Some(there), Some(mine)) = (there, mine) {
+            out.push(Row::new(format!("{case}: without the thread hand-off"), there, None).note(format!(
+                "LP_NUM_THREADS=0 (a child process): {} a dispatch against {} here, so the \
+                 hand-off to llvmpipe's worker threads and back is about {}",
+                us(there / 1e3),
+                us(mine / 1e3),
+                us((mine - there) / 1e3)
+            )));
+        }
+    }
+    out
 }
 
 /// The load probe's loop; `LOAD` is the expression of one vec4 at `idx`.
