@@ -191,7 +191,7 @@ fn case_rows(g: &Gpu, label: &str, c: &Case, n: usize, reps: usize) -> Result<Ve
     };
     let raw_total = s.bind + s.encode + s.finish + s.device;
     Ok(vec![
-        Row::new(format!("{label}: engine dispatch, cached"), (h + d) * 1e3, None).note(format!(
+        Row::new(cached_name(label), (h + d) * 1e3, None).note(format!(
             "per dispatch of {n} in one pass: host {} (cached params and bind group, encoding), device {} \
              (submit + run)",
             us(h),
@@ -241,6 +241,10 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
         groups: [1, 1, 1],
     };
     rows.extend(case_rows(g, "add 1024", &add, n, reps)?);
+    if std::env::var_os(CHILD).is_some() {
+        // The hand-off child: its parent reads only the rows above.
+        return Ok(rows);
+    }
 
     copies(g, x.buffer(), out.buffer(), 4096, 16)?;
     let (mut ch, mut cd) = (Vec::new(), Vec::new());
@@ -260,14 +264,20 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
     Ok(rows)
 }
 
-/// Set in the child that [`handoff_rows`] starts, so that it starts none itself.
+/// Set in the child that [`handoff_rows`] starts, so that it starts none itself and
+/// measures only the dispatch cases.
 const CHILD: &str = "LOGAN_BENCH_DISPATCH_CHILD";
+
+/// The name of a case's fused-path row (what [`handoff_rows`] matches on).
+fn cached_name(label: &str) -> String {
+    format!("{label}: engine dispatch, cached")
+}
 
 /// On llvmpipe (with its thread pool): this module's engine rows again from a child
 /// process with `LP_NUM_THREADS=0` (the same sizes), beside this process's. Empty elsewhere.
 fn handoff_rows(g: &Gpu, here: &[Row], quick: bool) -> Vec<Row> {
     let pool = std::env::var("LP_NUM_THREADS").map_or(true, |v| v.trim() != "0");
-    if !g.info.name.contains("llvmpipe") || !pool || std::env::var_os(CHILD).is_some() {
+    if !g.info.name.contains("llvmpipe") || !pool {
         return Vec::new();
     }
     let mut args = vec!["--only", "dispatch", "--json"];
@@ -292,7 +302,7 @@ fn handoff_rows(g: &Gpu, here: &[Row], quick: bool) -> Vec<Row> {
     };
     let mut out = Vec::new();
     for case in ["noop", "add 1024"] {
-        let name = format!("{case}: engine dispatch, cached");
+        let name = cached_name(case);
         let there = rows.iter().find(|r| r["name"] == name.as_str()).and_then(|r| r["gpu_ms"].as_f64());
         let mine = here.iter().find(|r| r.name == name).map(|r| r.gpu_ms);
         if let (Some(there), Some(mine)) = (there, mine) {

@@ -147,8 +147,8 @@ fn outer_products_are_not_padded() {
     let g = logan_engine::gpu().unwrap();
     // dx of a layer with one output (the critics' last): [128, 1] x [256, 1]^T, and the
     // same with B stored [1, 256]. One tiled dispatch, not two padded copies and a third.
+    assert!(!logan_engine::ops::matmul::pads_to_subgroup(g, 128, 256, 1, false), "k = 1 is not padded");
     for (tb, seed) in [(true, 9700), (false, 9710)] {
-        assert!(!logan_engine::ops::matmul::pads_to_subgroup(g, 128, 256, 1, false), "k = 1 is not padded");
         check(128, 1, 256, false, tb, false, false, seed);
     }
     // k = 2 still is where the kernel takes the padded sizes.
