@@ -214,8 +214,11 @@ pub fn run(quick: bool) -> Vec<Row> {
     ];
     let reps = if quick { 3 } else { 5 };
     // (m, k, n) of x [m, k] @ w [k, n]: a 256-wide layer at batch 32, the grouped point
-    // MLP (65,536 points, 128 -> 128) and the decoder's last layer (1024 -> 2048 x 3).
-    let shapes: &[(usize, usize, usize)] = &[(32, 256, 256), (65536, 128, 128), (32, 1024, 6144)];
+    // MLP (65,536 points, 128 -> 128), the decoder's last layer (1024 -> 2048 x 3), and a
+    // translator layer at batch 128 beside two such batches in one product (what running
+    // the two directions' chains in one dispatch would give their products).
+    let shapes: &[(usize, usize, usize)] =
+        &[(32, 256, 256), (65536, 128, 128), (32, 1024, 6144), (128, 256, 256), (256, 256, 256)];
     for &(m, k, n) in shapes {
         for prod in [Prod::Forward, Prod::GradX, Prod::GradW] {
             let mut r = bench_shape(m, k, n, prod, peak, reps, None);
