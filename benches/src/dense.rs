@@ -40,6 +40,14 @@ pub fn process_cpu_ns() -> Option<u64> {
     Some(total)
 }
 
+/// The calling thread's CPU time in ns, from /proc; None where unavailable. Beside
+/// [`process_cpu_ns`] it separates the engine's own host work (the tape, recording,
+/// submits) from the driver's threads.
+pub fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse::<u64>().ok()
+}
+
 /// Threads llvmpipe runs kernels on (its default: one per CPU).
 pub fn device_threads() -> f64 {
     std::env::var("LP_NUM_THREADS")

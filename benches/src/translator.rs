@@ -72,6 +72,8 @@ struct Measured {
     times: Vec<f64>,
     /// Process CPU time per device thread (CPU adapters): the time with the machine to itself.
     device: Vec<f64>,
+    /// CPU time of the thread that records the iteration (the tape, encoding, submits).
+    host: Vec<f64>,
 }
 
 impl Measured {
@@ -80,6 +82,9 @@ impl Measured {
     }
     fn best_device(&self) -> Option<f64> {
         self.device.iter().cloned().reduce(f64::min)
+    }
+    fn best_host(&self) -> Option<f64> {
+        self.host.iter().cloned().reduce(f64::min)
     }
     fn median(&self) -> f64 {
         let mut t = self.times.clone();
@@ -107,6 +112,7 @@ fn count(b: &mut Bench, fused: bool, seed: u32) -> Result<Measured> {
         peak: s1.bytes_peak,
         times: Vec::new(),
         device: Vec::new(),
+        host: Vec::new(),
     })
 }
 
@@ -115,10 +121,14 @@ fn timed(b: &mut Bench, m: &mut Measured, fused: bool, seed: u32) -> Result<()> 
     logan_engine::set_fused(fused);
     g.sync()?;
     let c0 = crate::dense::process_cpu_ns();
+    let h0 = crate::dense::thread_cpu_ns();
     let t = Instant::now();
     b.iteration(seed)?;
     g.sync()?;
     m.times.push(t.elapsed().as_secs_f64());
+    if let (Some(h0), Some(h1)) = (h0, crate::dense::thread_cpu_ns()) {
+        m.host.push((h1 - h0) as f64 * 1e-9);
+    }
     if let (Some(c0), Some(c1), true) =
         (c0, crate::dense::process_cpu_ns(), g.info.device_type == wgpu::DeviceType::Cpu)
     {
@@ -155,10 +165,11 @@ fn run_inner(quick: bool) -> Result<Vec<Row>> {
     let row = |label: &str, m: &Measured, extra: String| {
         let proj = m.best() * (iters * cfg.epochs) as f64;
         Row::new(format!("{name}, {label}"), m.best() * 1e3, None).note(format!(
-            "best of {reps} (median {:.1} ms{}); {} dispatches/iter ({} submits, {} bind groups made), peak {:.1} MiB; \
+            "best of {reps} (median {:.1} ms{}{}); {} dispatches/iter ({} submits, {} bind groups made), peak {:.1} MiB; \
              {} ep x {iters} iter (floor(floor({PROJ_SHAPES}/{})/2)) -> {:.2} h{extra}",
             m.median() * 1e3,
             m.best_device().map_or(String::new(), |d| format!(", device time {:.1} ms", d * 1e3)),
+            m.best_host().map_or(String::new(), |h| format!(", host thread {:.1} ms CPU", h * 1e3)),
             m.dispatches,
             m.submits,
             m.bind_groups,
