@@ -34,18 +34,21 @@ pub struct Timing {
 pub fn process_cpu_ns() -> Option<u64> {
     let mut total = 0u64;
     for e in std::fs::read_dir("/proc/self/task").ok()? {
-        let s = std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok()?;
-        total += s.split_whitespace().next()?.parse::<u64>().ok()?;
+        total += schedstat_ns(&e.ok()?.path().join("schedstat"))?;
     }
     Some(total)
+}
+
+/// The CPU time (ns) a `schedstat` file of /proc gives: its first field.
+fn schedstat_ns(path: &std::path::Path) -> Option<u64> {
+    std::fs::read_to_string(path).ok()?.split_whitespace().next()?.parse::<u64>().ok()
 }
 
 /// The calling thread's CPU time in ns, from /proc; None where unavailable. Beside
 /// [`process_cpu_ns`] it separates the engine's own host work (the tape, recording,
 /// submits) from the driver's threads.
 pub fn thread_cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse::<u64>().ok()
+    schedstat_ns(std::path::Path::new("/proc/thread-self/schedstat"))
 }
 
 /// Threads llvmpipe runs kernels on (its default: one per CPU).

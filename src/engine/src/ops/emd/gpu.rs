@@ -69,6 +69,11 @@ pub const GPU_SPLIT_TARGET: u32 = 1024;
 /// Targets per lane that the scans can hold in their private copy (the shader's
 /// LANE_TARGETS, `PRIV`): clouds of up to 8 times this many points.
 const LANE_TARGETS: usize = 256;
+
+/// Whether a cloud of `n` points fits the scans' private copy of the targets (`PRIV`).
+fn fits_private(n: usize) -> bool {
+    n <= 8 * LANE_TARGETS
+}
 /// Fixed status words per cloud (the shader's `ST_*`), then eps, rounds and bids per phase.
 const ST_FIXED: usize = 16;
 const ST_STEP: usize = 9;
@@ -92,7 +97,7 @@ pub fn largest_step(n: u32, wg: u32) -> u64 {
     let batch = (n / 4 + 12) + (n / 4 + 8) + 16;
     // The private copy (`PRIV`): its loads at the start and after two steps, and the
     // assign pass's price broadcasts (the shader's settle_cost).
-    let reloads = if n <= 8 * LANE_TARGETS as u64 { 3 * (n / 8 + 4) + 9 * n.div_ceil(wg) + 4 } else { 0 };
+    let reloads = if fits_private(n as usize) { 3 * (n / 8 + 4) + 9 * n.div_ceil(wg) + 4 } else { 0 };
     let coop = 2 * (n / 16 + 16 + wg) + 16;
     let blocks = n.div_ceil(64);
     let scale = 8 + blocks.div_ceil(wg) * 64 + blocks + 64;
@@ -108,7 +113,7 @@ fn slice_cost(n: u32, wg: u32, chunk: u32) -> u64 {
     let batch = (n as u64 / 4 + 12) + (n as u64 / 4 + 8) + 16;
     let coop = 2 * (n as u64 / 16 + 16 + wg as u64) + 16;
     // + the private copy's load (`PRIV`).
-    let reload = if n as usize <= 8 * LANE_TARGETS { n as u64 / 8 + 4 } else { 0 };
+    let reload = if fits_private(n as usize) { n as u64 / 8 + 4 } else { 0 };
     chunk.div_ceil(4 * wg) as u64 * batch.max(coop) + 16 + reload
 }
 
@@ -353,7 +358,7 @@ pub fn auction_gpu_from(
         buffers.iter().filter(|(k, _)| [1, 3, 4, 5, 9, 10].contains(k)).copied().collect();
     // The scans read a private copy of the targets where it fits (the shader's
     // LANE_TARGETS vec4 a lane) and the loads are shared (llvmpipe).
-    let private = share && n <= 8 * LANE_TARGETS;
+    let private = share && fits_private(n);
     let constants = [("WG", shape.wg as f64), ("SHARE", share as u32 as f64), ("PRIV", private as u32 as f64)];
     let groups = grid(batch as u64, 1);
     let split_groups = {
